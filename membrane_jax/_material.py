@@ -1,0 +1,100 @@
+"""Hyperelastic membrane materials: strain energy and line tensions.
+
+All quantities here are nondimensional: the strain energy is per unit reference
+volume divided by the shear modulus `mu = E/3`, and line tensions are divided by
+`C = mu * h0 = E h0 / 3` (model.md, "Constitutive law"). Tensions and their
+derivatives come from the strain energy by JAX autodiff, so a new material is one
+small class with a `strain_energy` method.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._custom_types import Scalar
+
+
+class AbstractMaterial(eqx.Module):
+    """An incompressible hyperelastic membrane material.
+
+    Subclasses implement `strain_energy(lam_s, lam_phi)`: the strain energy per unit
+    reference volume divided by the small-strain shear modulus `mu = E/3` (so that
+    every material has small-strain Young's modulus `E`), as a function of the
+    meridional and hoop principal stretches (dimensionless).
+    """
+
+    @abc.abstractmethod
+    def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
+        """Strain energy `W/mu` (dimensionless) at stretches `lam_s`, `lam_phi`."""
+
+    def tensions(self, lam_s: Scalar, lam_phi: Scalar) -> tuple[Scalar, Scalar]:
+        """Line tensions `(T_s, T_phi)` divided by `C = E h0 / 3`.
+
+        `T_s = h0 W_s / lam_phi`, `T_phi = h0 W_phi / lam_s` (force per deformed
+        length), with `W_s`, `W_phi` the partial derivatives of the strain energy.
+        """
+        W_s, W_phi = jax.grad(self.strain_energy, argnums=(0, 1))(lam_s, lam_phi)
+        return W_s / lam_phi, W_phi / lam_s
+
+    def tension_s_derivatives(
+        self, lam_s: Scalar, lam_phi: Scalar
+    ) -> tuple[Scalar, Scalar, Scalar]:
+        """`T_s`, `dT_s/dlam_s`, `dT_s/dlam_phi` (all divided by `C`)."""
+
+        def T_s(ls, lp):
+            return self.tensions(ls, lp)[0]
+
+        value = T_s(lam_s, lam_phi)
+        d_s, d_phi = jax.grad(T_s, argnums=(0, 1))(lam_s, lam_phi)
+        return value, d_s, d_phi
+
+
+class NeoHookean(AbstractMaterial):
+    """Incompressible neo-Hookean material (the paper's eq. 3; the default).
+
+    `W/mu = (lam_s^2 + lam_phi^2 + 1/(lam_s^2 lam_phi^2) - 3) / 2`.
+    """
+
+    def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
+        return 0.5 * (lam_s**2 + lam_phi**2 + 1.0 / (lam_s**2 * lam_phi**2) - 3.0)
+
+
+class MooneyRivlin(AbstractMaterial):
+    """Incompressible Mooney–Rivlin material.
+
+    `W/mu = (1 - beta)/2 (I1 - 3) + beta/2 (I2 - 3)`, with `I1`, `I2` the invariants
+    of the incompressible membrane deformation; `beta = 0` is neo-Hookean.
+
+    **Arguments:**
+
+    - `beta`: the share of the second invariant, dimensionless, in [0, 1].
+    """
+
+    beta: float = 0.0
+
+    def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
+        lam_t2 = 1.0 / (lam_s**2 * lam_phi**2)
+        I1 = lam_s**2 + lam_phi**2 + lam_t2
+        I2 = 1.0 / lam_s**2 + 1.0 / lam_phi**2 + lam_s**2 * lam_phi**2
+        return 0.5 * (1.0 - self.beta) * (I1 - 3.0) + 0.5 * self.beta * (I2 - 3.0)
+
+
+class Gent(AbstractMaterial):
+    """Incompressible Gent material (strain stiffening with limiting chain extension).
+
+    `W/mu = -Jm/2 log(1 - (I1 - 3)/Jm)`; `Jm -> inf` is neo-Hookean.
+
+    **Arguments:**
+
+    - `Jm`: the limit of `I1 - 3`, dimensionless, > 0.
+    """
+
+    Jm: float = 50.0
+
+    def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
+        I1 = lam_s**2 + lam_phi**2 + 1.0 / (lam_s**2 * lam_phi**2)
+        return -0.5 * self.Jm * jnp.log1p(-(I1 - 3.0) / self.Jm)

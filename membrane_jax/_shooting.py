@@ -1,0 +1,425 @@
+"""Multiple shooting for the nondimensional indentation problem.
+
+Unknowns (all divided by fixed scales): the free initial values at the punch edge
+(`e_s`, `alpha`, and for slip/rounded contact `e_phi = a/R0 - 1`, which fixes `R0`),
+the full state at every interior node, and `P0`. Residuals: continuity at the
+interior nodes, `z = 0`, `lam_phi = 1` and zero volume change at the clamp, and the
+corner balance (A4) for slip. Each segment depends only on its own start state and
+on `(P0, R0, G)`, so one pass of the variational equations gives the whole sparse
+Jacobian; it is exposed to JAX through a `custom_jvp`, so `jax.linearize`,
+optimistix's Newton and its implicit differentiation all use it.
+
+Robust cold start: a damped Newton method (Deuflhard's natural monotonicity test)
+from a parabolic profile whose amplitudes scale with the depth, inside an adaptive
+continuation in the gravity number `G` (each lane takes its own steps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import optimistix as optx
+
+from ._custom_types import Array, Scalar
+from ._material import AbstractMaterial, NeoHookean
+from ._ode import mesh_map, rhs_u
+
+CONTACT_LAWS = ("stick", "slip", "rounded")
+_SOLVERS = {
+    "tsit5": diffrax.Tsit5,
+    "dopri5": diffrax.Dopri5,
+    "dopri8": diffrax.Dopri8,
+    "kvaerno5": diffrax.Kvaerno5,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ShootingConfig:
+    """Static numerical configuration (hashable; changing it recompiles).
+
+    **Arguments:**
+
+    - `contact`: "stick", "slip" or "rounded".
+    - `n_segments`: number of shooting segments on R0 <= R <= Re.
+    - `mesh_cluster`: node clustering `beta` in [0, 1) towards both ends.
+    - `solver`: diffrax solver name (tsit5, dopri5, dopri8, kvaerno5).
+    - `rtol`, `atol`: ODE tolerances on the scaled state.
+    - `max_steps`: ODE step cap per segment.
+    - `newton_tol`: convergence tolerance on the scaled Newton correction.
+    - `newton_max_iter`: Newton iterations per continuation step.
+    - `max_continuation_steps`: total Newton solves allowed in the continuation.
+    - `material`: the strain-energy law.
+    """
+
+    contact: str = "stick"
+    n_segments: int = 16
+    mesh_cluster: float = 0.7
+    solver: str = "tsit5"
+    rtol: float = 1e-11
+    atol: float = 1e-13
+    max_steps: int = 4096
+    newton_tol: float = 1e-9
+    newton_max_iter: int = 25
+    max_continuation_steps: int = 24
+    material: AbstractMaterial = NeoHookean()
+
+    @property
+    def n_head(self) -> int:
+        return 3 if self.contact == "slip" else 2
+
+    @property
+    def n_unknowns(self) -> int:
+        return self.n_head + 5 * (self.n_segments - 1) + 1
+
+
+class Params(eqx.Module):
+    """Nondimensional problem parameters: `a/Re`, `d/Re`, `G = rho g Re^2 / C`.
+
+    `theta` blends the rounded (0) and stick (1) edge laws, `e_phi(R0+) =
+    (1 - theta) e_s(R0+)`: the continuation starts from the easier rounded law.
+    """
+
+    a: Array
+    delta: Array
+    G: Array
+    theta: Array = 1.0
+
+
+class Scales(eqx.Module):
+    """Fixed magnitudes of the state components and of `P0` (not differentiated)."""
+
+    state: Array  # (5,): e_s, e_phi, alpha, z, V
+    P0: Array
+
+
+# ---------------------------------------------------------------------------------
+# Segment propagation with variational equations.
+
+
+def _node_u(cfg: ShootingConfig) -> Array:
+    return jnp.linspace(0.0, 1.0, cfg.n_segments + 1)
+
+
+def _controller(cfg: ShootingConfig, norm=optx.rms_norm):
+    return diffrax.PIDController(
+        rtol=cfg.rtol,
+        atol=cfg.atol,
+        norm=norm,
+        dtmin=1e-10,
+        force_dtmin=False,
+    )
+
+
+def _integrate_segments(cfg: ShootingConfig, vector_field, Y0, args):
+    """Integrate every segment k from u_k to u_{k+1} (vmapped), end states only."""
+    u = _node_u(cfg)
+    solver = _SOLVERS[cfg.solver]()
+    norm = optx.rms_norm if not isinstance(Y0, tuple) else (lambda e: optx.rms_norm(e[0]))
+
+    def one(u0, u1, y0):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(vector_field),
+            solver,
+            t0=u0,
+            t1=u1,
+            dt0=None,
+            y0=y0,
+            args=args,
+            saveat=diffrax.SaveAt(t1=True),
+            stepsize_controller=_controller(cfg, norm),
+            max_steps=cfg.max_steps,
+            throw=False,
+        )
+        ok = sol.result == diffrax.RESULTS.successful
+        end = jax.tree_util.tree_map(lambda leaf: leaf[-1], sol.ys)
+        end = jax.tree_util.tree_map(lambda leaf: jnp.where(ok, leaf, jnp.nan), end)
+        return end, sol.stats["num_steps"]
+
+    return jax.vmap(one)(u[:-1], u[1:], Y0)
+
+
+def _primal_vf(cfg: ShootingConfig):
+    def vf(u, y, args):
+        P0, R0, G, scales = args
+        return rhs_u(u, y, P0, R0, G, scales, cfg.mesh_cluster, cfg.material)
+
+    return vf
+
+
+def _variational_vf(cfg: ShootingConfig):
+    def f(u, y, q, scales):
+        P0, R0, G = q
+        return rhs_u(u, y, P0, R0, G, scales, cfg.mesh_cluster, cfg.material)
+
+    def vf(u, state, args):
+        y, S = state
+        P0, R0, G, scales = args
+        q = jnp.stack([P0, R0, G])
+        fy, (J_y, J_q) = f(u, y, q, scales), jax.jacfwd(f, argnums=(1, 2))(u, y, q, scales)
+        dS = J_y @ S + jnp.concatenate([jnp.zeros((5, 5)), J_q], axis=1)
+        return fy, dS
+
+    return vf
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def propagate(cfg: ShootingConfig, Y0: Array, P0, R0, G, scales: Array) -> Array:
+    """End states of all segments, shape (n_segments, 5), from start states `Y0`."""
+    end, _ = _integrate_segments(cfg, _primal_vf(cfg), Y0, (P0, R0, G, scales))
+    return end
+
+
+def propagate_with_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
+    """End states and `d(end)/d(start, P0, R0, G)`, shape (n_segments, 5, 8)."""
+    n = Y0.shape[0]
+    S0 = jnp.broadcast_to(jnp.concatenate([jnp.eye(5), jnp.zeros((5, 3))], axis=1), (n, 5, 8))
+    (end, S), steps = _integrate_segments(
+        cfg, _variational_vf(cfg), (Y0, S0), (P0, R0, G, scales)
+    )
+    return end, S, steps
+
+
+@propagate.defjvp
+def _propagate_jvp(cfg, primals, tangents):
+    Y0, P0, R0, G, scales = primals
+    dY0, dP0, dR0, dG, _ = tangents
+    end, S, _ = propagate_with_sensitivities(cfg, Y0, P0, R0, G, jax.lax.stop_gradient(scales))
+    dq = jnp.stack([jnp.asarray(dP0), jnp.asarray(dR0), jnp.asarray(dG)])
+    d_end = jnp.einsum("nij,nj->ni", S[:, :, :5], dY0) + jnp.einsum("nij,j->ni", S[:, :, 5:], dq)
+    return end, d_end
+
+
+# ---------------------------------------------------------------------------------
+# Unknowns, residual and outputs.
+
+
+class EdgeState(eqx.Module):
+    """The physical (unscaled, nondimensional) state at the punch edge R0+."""
+
+    e_s: Array
+    e_phi: Array
+    alpha: Array
+    R0: Array
+    P0: Array
+
+
+def unpack(cfg: ShootingConfig, x: Array, params: Params, scales: Scales):
+    """Split the scaled unknowns into (edge state, node states (scaled), P0)."""
+    sc = scales.state
+    head, body, P0 = x[: cfg.n_head], x[cfg.n_head : -1], x[-1] * scales.P0
+    if cfg.contact == "slip":
+        e_s0, alpha0, e_phi0 = head[0] * sc[0], head[1] * sc[2], head[2] * sc[1]
+    else:
+        # stick (theta = 1): lam_phi = 1, R0 = a; rounded (theta = 0): lam_s = lam_phi
+        # at R0+, the meridional tension is continuous over the corner.
+        e_s0, alpha0 = head[0] * sc[0], head[1] * sc[2]
+        e_phi0 = (1.0 - params.theta) * e_s0
+    R0 = params.a / (1.0 + e_phi0)
+    edge = EdgeState(e_s=e_s0, e_phi=e_phi0, alpha=alpha0, R0=R0, P0=P0)
+    y0 = jnp.stack([e_s0, e_phi0, alpha0, -params.delta, jnp.zeros_like(e_s0)]) / sc
+    Y = jnp.concatenate([y0[None], body.reshape(cfg.n_segments - 1, 5)], axis=0)
+    return edge, Y
+
+
+def corner_balance(material: AbstractMaterial, edge: EdgeState) -> Array:
+    """A4: equibiaxial tension under the punch = `T_s(R0+) cos(alpha)` (divided by C)."""
+    lam_phi = 1.0 + edge.e_phi
+    T_under, _ = material.tensions(lam_phi, lam_phi)
+    T_s, _ = material.tensions(1.0 + edge.e_s, lam_phi)
+    return T_under - T_s * jnp.cos(edge.alpha)
+
+
+def residual_from_ends(cfg, x, params, scales, end):
+    edge, Y = unpack(cfg, x, params, scales)
+    sc = scales.state
+    continuity = (end[:-1] - Y[1:]).reshape(-1)
+    last = end[-1]
+    volume = last[4] - jnp.pi * params.a**2 * params.delta / sc[4]
+    parts = [continuity, jnp.stack([last[3], last[1], volume])]
+    if cfg.contact == "slip":
+        parts.append((corner_balance(cfg.material, edge) / sc[0])[None])
+    return jnp.concatenate(parts)
+
+
+def residual(x: Array, args) -> Array:
+    """Shooting residual (scaled); zero at the solution."""
+    cfg, params, scales = args
+    edge, Y = unpack(cfg, x, params, scales)
+    end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    return residual_from_ends(cfg, x, params, scales, end)
+
+
+def forces(cfg: ShootingConfig, edge: EdgeState, params: Params):
+    """Nondimensional `(F, Fm, Fp)` (divided by `C Re`), eqs. 11–12."""
+    T_s, _ = cfg.material.tensions(1.0 + edge.e_s, 1.0 + edge.e_phi)
+    Fm = 2.0 * jnp.pi * params.a * T_s * jnp.sin(edge.alpha)
+    Fp = jnp.pi * params.a**2 * (edge.P0 + params.G * params.delta)
+    return Fm + Fp, Fm, Fp
+
+
+# ---------------------------------------------------------------------------------
+# Initial guess.
+
+
+def parabola(params: Params, R0):
+    """Coefficients of `z = c1 R^2 + c2 R + c3` meeting eqs. 4, 7 and 10 (r ~ R)."""
+    one = jnp.ones_like(R0)
+    A = jnp.array(
+        [
+            [R0**2, R0, one],
+            [one, one, one],
+            [(1 - R0**4) / 4, (1 - R0**3) / 3, (1 - R0**2) / 2],
+        ]
+    )
+    b = jnp.stack([-params.delta, 0.0 * one, params.a**2 * params.delta / 2])
+    return jnp.linalg.solve(A, b)
+
+
+def make_scales(params: Params) -> Scales:
+    """State and pressure scales from the depth (small-depth asymptotics, model.md)."""
+    a, delta = params.a, params.delta
+    slope = 2.0 * delta / (1.0 - a)
+    e = 0.5 * slope**2
+    state = jnp.stack([e, e, slope, delta, jnp.pi * a**2 * delta])
+    P0 = slope**3 + params.G * a**2 * delta
+    return jax.lax.stop_gradient(Scales(state=state, P0=P0))
+
+
+def initial_guess(cfg: ShootingConfig, params: Params, scales: Scales) -> Array:
+    """Cold-start unknowns from the parabolic profile (paper eq. 9), scaled."""
+    sc = scales.state
+    R0 = params.a
+    c1, c2, c3 = parabola(params, R0)
+    g, _ = mesh_map(_node_u(cfg), cfg.mesh_cluster)
+    R = R0 + (1.0 - R0) * g
+    z = c1 * R**2 + c2 * R + c3
+    dz = 2 * c1 * R + c2
+    alpha = jnp.arctan(dz)
+    e_s = jnp.sqrt(1.0 + dz**2) - 1.0
+    # Volume swept from R0 (with r = R) on the parabola.
+    V = 2 * jnp.pi * (
+        c1 * (R**4 - R0**4) / 4 + c2 * (R**3 - R0**3) / 3 + c3 * (R**2 - R0**2) / 2
+    )
+    e_phi0 = e_s[0] if cfg.contact == "slip" else (1.0 - params.theta) * e_s[0]
+    e_phi = e_phi0 * (1.0 - g)
+    # P0 from the normal equilibrium of the guess, averaged along the membrane.
+    lam_s = 1.0 + e_s
+    T_s, T_phi = jax.vmap(cfg.material.tensions)(lam_s, 1.0 + e_phi)
+    d_alpha = 2 * c1 / (1.0 + dz**2)
+    p = -(T_s * d_alpha / lam_s + T_phi * jnp.sin(alpha) / R)
+    P0 = jnp.mean(p + params.G * z)
+    head = jnp.stack([e_s[0] / sc[0], alpha[0] / sc[2], e_phi0 / sc[1]])[: cfg.n_head]
+    body = jnp.stack([e_s, e_phi, alpha, z, V], axis=1)[1:-1] / sc
+    return jnp.concatenate([head, body.reshape(-1), (P0 / scales.P0)[None]])
+
+
+# ---------------------------------------------------------------------------------
+# Damped Newton and continuation.
+
+
+class NewtonResult(eqx.Module):
+    x: Array
+    converged: Array
+    iterations: Array
+    residual_norm: Array
+
+
+def _linearise(cfg, x, args):
+    """Residual and dense Jacobian in one variational pass."""
+    r, lin = jax.linearize(lambda v: residual(v, args), x)
+    J = jax.vmap(lin, out_axes=1)(jnp.eye(x.shape[0]))
+    return r, J
+
+
+def damped_newton(cfg: ShootingConfig, x0: Array, args) -> NewtonResult:
+    """Newton's method with Deuflhard's natural monotonicity damping (NLEQ-ERR)."""
+    lam_min = 1e-3
+
+    def cond(carry):
+        x, it, lam, done, failed, dx_norm = carry
+        return ~done & ~failed & (it < cfg.newton_max_iter)
+
+    def body(carry):
+        x, it, lam, done, failed, _ = carry
+        r, J = _linearise(cfg, x, args)
+        lu = jsl.lu_factor(J)
+        dx = -jsl.lu_solve(lu, r)
+        dx_norm = jnp.max(jnp.abs(dx))
+        bad = ~jnp.all(jnp.isfinite(dx))
+        small = dx_norm <= cfg.newton_tol * (1.0 + jnp.max(jnp.abs(x)))
+
+        def trial_cond(tc):
+            lam_t, accepted = tc[0], tc[1]
+            return ~accepted & (lam_t >= lam_min)
+
+        def trial_body(tc):
+            lam_t, _, _ = tc
+            x_t = x + lam_t * dx
+            r_t = residual(x_t, args)
+            dx_bar = -jsl.lu_solve(lu, r_t)
+            ok = jnp.all(jnp.isfinite(dx_bar)) & (
+                jnp.max(jnp.abs(dx_bar)) <= (1.0 - lam_t / 4.0) * dx_norm
+            )
+            lam_next = jnp.where(ok, lam_t, lam_t / 4.0)
+            return lam_next, ok, x_t
+
+        lam0 = jnp.minimum(1.0, 4.0 * lam)
+        lam_t, accepted, x_t = jax.lax.while_loop(
+            trial_cond, trial_body, (lam0, jnp.array(False), x)
+        )
+        # A converged step is taken in full without the trial loop's verdict.
+        x_new = jnp.where(small, x + dx, jnp.where(accepted, x_t, x))
+        failed = bad | (~small & ~accepted)
+        return x_new, it + 1, lam_t, small & ~bad, failed, dx_norm
+
+    init = (x0, jnp.array(0), jnp.array(0.25), jnp.array(False), jnp.array(False), jnp.array(jnp.inf))
+    x, it, _, done, failed, dx_norm = jax.lax.while_loop(cond, body, init)
+    r = residual(x, args)
+    return NewtonResult(x=x, converged=done & ~failed, iterations=it, residual_norm=jnp.max(jnp.abs(r)))
+
+
+def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any, Array, Array]:
+    """Cold-start solve: G = 0 from the parabola, then adaptive steps in G to target.
+
+    **Returns:** `(x, converged, total Newton iterations, continuation steps)`.
+    """
+    scales = make_scales(params)
+    zero = jnp.zeros_like(params.G)
+    theta_target = 1.0 if cfg.contact == "stick" else 0.0
+
+    def args_at(s):
+        p = Params(params.a, params.delta, params.G * s, theta_target * s)
+        return (cfg, p, scales)
+
+    first_args = args_at(zero)
+    x_guess = initial_guess(cfg, first_args[1], scales)
+    first = damped_newton(cfg, x_guess, first_args)
+    trivial = (params.G == 0.0) & (theta_target == 0.0)
+
+    def cond(carry):
+        x, s, ds, ok, n, iters = carry
+        return ok & (s < 1.0) & (n < cfg.max_continuation_steps) & (ds > 1e-4)
+
+    def body(carry):
+        x, s, ds, ok, n, iters = carry
+        s_try = jnp.minimum(1.0, s + ds)
+        res = damped_newton(cfg, x, args_at(s_try))
+        accept = res.converged
+        x = jnp.where(accept, res.x, x)
+        s = jnp.where(accept, s_try, s)
+        ds = jnp.where(accept, 2.0 * ds, ds / 4.0)
+        return x, s, ds, ok, n + 1, iters + res.iterations
+
+    s0 = jnp.where(trivial, 1.0, 0.0)
+    x, s, ds, ok, n, iters = jax.lax.while_loop(
+        cond, body, (first.x, s0, jnp.array(1.0), first.converged, jnp.array(0), first.iterations)
+    )
+    converged = ok & (s >= 1.0)
+    return x, converged, iters, n

@@ -1,0 +1,452 @@
+"""Independent reference solver for the membrane indentation problem (test use only).
+
+Solves the boundary-value problem of ``/work/shared/docs/model.md`` (neo-Hookean
+membrane on an incompressible liquid, indented by a flat punch; contact laws
+``"stick"``, ``"slip"`` (A4) and ``"rounded"``; pressure ``p = P0 - rho g z``;
+volume constraint in the ``dr`` form) with ``scipy.integrate.solve_bvp``
+(4th-order collocation), not by shooting, and without autodiff.
+
+Method
+------
+* Nondimensional form: lengths by ``Re``, tensions by ``C = E h0 / 3``, pressure by
+  ``C / Re``, force by ``C Re``; gravity number ``G = rho g Re^2 / C``.
+* State ``(e_s, e_phi, alpha, z, V)`` with strains ``e = lam - 1`` (precision at small
+  depth, where ``lam - 1 ~ (d/Re)^2``) and the swept volume ``V`` as an extra ODE state
+  (``dV/dR = 2 pi r z lam_s cos(alpha)``, ``V(R0) = 0``). Internally the states are
+  further divided by their expected magnitudes (``(d/Re)^2`` for strains, ``d/Re`` for
+  ``alpha``, ``z``, ``V``), so that solve_bvp's tolerance is a relative one.
+* ``R in [R0, 1]`` is mapped onto a fixed ``s in [0, 1]``, ``R = R0 + (1 - R0) s``,
+  so that ``R0`` (slip, rounded) is a solve_bvp unknown parameter next to ``P0``.
+* Neo-Hookean tensions and their partial derivatives are written out by hand.
+* Boundary conditions: at ``R0``: ``z = -d``, ``V = 0`` and the contact law (stick:
+  ``R0 = a``, ``lam_phi = 1``; slip: ``lam_phi = a/R0`` and A4,
+  ``1 - lam_phi^-6 = T_s cos(alpha)``; rounded: ``lam_phi = lam_s = a/R0``); at
+  ``R = 1``: ``z = 0``, ``lam_phi = 1``, ``V(1) + pi a^2 z(R0) = 0``.
+* Initial guess: parabola ``z = c1 R^2 + c2 R + c3`` through ``z(R0) = -d``, ``z(1) = 0``
+  with zero volume change; ``alpha`` from its slope, ``lam_s = 1 + z'^2/2``,
+  ``lam_phi = 1``; ``P0`` from a least-squares fit of normal equilibrium to that guess.
+  If the direct solve fails, continuation in ``G`` (from 0 to the target, adaptive
+  steps), with depth continuation at ``G = 0`` as the fallback seed.
+* Mesh: a few hundred nodes clustered at both ends (cosine spacing); ``max_nodes`` 1e5.
+
+``success`` is True only when solve_bvp returned status 0 (and the edge angle stays below
+``pi/2``; a folded membrane is outside the model and is reported with ``folded=True``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.integrate import solve_bvp
+
+__all__ = ["reference_solve", "reference_profile"]
+
+_CONTACTS = ("stick", "slip", "rounded")
+
+
+# --------------------------------------------------------------------------- material
+def _tensions(es, ep):
+    """Nondimensional neo-Hookean tensions (T_s, T_phi) from strains e = lam - 1."""
+    ls = 1.0 + es
+    lp = 1.0 + ep
+    m = es + ep + es * ep  # lam_s lam_phi - 1
+    vol = m * (3.0 + 3.0 * m + m * m) / (1.0 + m) ** 3  # 1 - 1/(lam_s lam_phi)^3
+    T_s = (es - ep) / lp + vol
+    T_phi = (ep - es) / ls + vol
+    return T_s, T_phi
+
+
+def _dTs(es, ep):
+    """Partial derivatives dT_s/dlam_s and dT_s/dlam_phi (nondimensional)."""
+    ls = 1.0 + es
+    lp = 1.0 + ep
+    dTs_dls = 1.0 / lp + 3.0 / (ls**4 * lp**3)
+    dTs_dlp = -ls / lp**2 + 3.0 / (ls**3 * lp**4)
+    return dTs_dls, dTs_dlp
+
+
+# --------------------------------------------------------------------------- problem
+class _Problem:
+    """Nondimensional BVP on s in [0, 1] with scaled states."""
+
+    def __init__(self, contact, a, d, G, scale=None, SP=None):
+        self.contact = contact
+        self.a = a
+        self.d = d
+        self.G = G
+        # magnitudes used to scale states and the pressure parameter: a priori from the
+        # small-depth asymptotics, or measured from a previous solution
+        if scale is None:
+            scale = np.array([d * d, d * d, d, d, d])
+        self.scale = np.asarray(scale, dtype=float)[:, None]
+        self.S1 = d
+        self.S2 = d * d
+        self.SP = d**3 + G * d if SP is None else SP
+
+    def rescaled(self, sol=None, G=None):
+        """Same problem (optionally another G) with scales measured from ``sol``."""
+        G = self.G if G is None else G
+        if sol is None:
+            return _Problem(self.contact, self.a, self.d, G, self.scale[:, 0], self.SP)
+        y = sol.y * self.scale
+        mag = np.max(np.abs(y), axis=1)
+        floor = np.array([self.d**2, self.d**2, self.d, self.d, self.d]) * 1e-3
+        P0 = abs(sol.p[0] * self.SP)
+        SP = max(P0, 1e-3 * (self.d**3 + G * self.d))
+        return _Problem(self.contact, self.a, self.d, G, np.maximum(mag, floor), SP)
+
+    # parameters: p[0] = P0 / SP, (p[1] = R0 for slip / rounded)
+    def R0(self, p):
+        return self.a if self.contact == "stick" else p[1]
+
+    def rhs_R(self, R, y, P0):
+        """dy/dR in physical nondimensional variables y = (es, ep, alpha, z, V)."""
+        es, ep, alpha, z, _ = y
+        ls = 1.0 + es
+        lp = 1.0 + ep
+        r = R * lp
+        T_s, T_phi = _tensions(es, ep)
+        dTs_dls, dTs_dlp = _dTs(es, ep)
+        sa = np.sin(alpha)
+        ca = np.cos(alpha)
+        pres = P0 - self.G * z
+        # lam_s cos(alpha) - lam_phi written without cancellation
+        dep = (es - ep - 2.0 * ls * np.sin(0.5 * alpha) ** 2) / R
+        dz = ls * sa
+        dalpha = -ls * (pres + T_phi * sa / r) / T_s
+        T_diff = (ep - es) * (1.0 / ls + 1.0 / lp)  # T_phi - T_s
+        des = (ls * ca * T_diff / r - dTs_dlp * dep) / dTs_dls
+        dV = 2.0 * np.pi * r * z * ls * ca
+        return np.array([des, dep, dalpha, dz, dV])
+
+    def fun(self, s, Y, p):
+        R0 = self.R0(p)
+        L = 1.0 - R0
+        R = R0 + L * s
+        y = Y * self.scale
+        dy = self.rhs_R(R, y, p[0] * self.SP)
+        return L * dy / self.scale
+
+    def bc(self, Ya, Yb, p):
+        a, d = self.a, self.d
+        ya = Ya * self.scale[:, 0]
+        yb = Yb * self.scale[:, 0]
+        es0, ep0, alpha0, z0, V0 = ya
+        res = [
+            (z0 + d) / self.S1,
+            V0 / self.S1,
+            yb[3] / self.S1,
+            yb[1] / self.S2,
+            (yb[4] + np.pi * a * a * z0) / self.S1,
+        ]
+        if self.contact == "stick":
+            res.append(ep0 / self.S2)
+        else:
+            R0 = p[1]
+            lam = a / R0
+            res.append((1.0 + ep0 - lam) / self.S2)
+            if self.contact == "slip":
+                T_s, _ = _tensions(es0, ep0)
+                T_minus = -np.expm1(-6.0 * np.log1p(ep0))  # 1 - lam_phi^-6
+                res.append((T_minus - T_s * np.cos(alpha0)) / self.S2)
+            else:  # rounded
+                res.append((es0 - ep0) / self.S2)
+        return np.array(res)
+
+
+# --------------------------------------------------------------------------- guess
+def _mesh(n):
+    t = np.linspace(0.0, 1.0, n)
+    return 0.5 * (1.0 - np.cos(np.pi * t))
+
+
+def _parabola(R0, a, d):
+    """z = c1 R^2 + c2 R + c3 on [R0, 1]: z(R0) = -d, z(1) = 0, zero volume change."""
+    # rows: z(R0) = -d ; z(1) = 0 ; int_R0^1 2 pi R z dR - pi a^2 d = 0
+    A = np.array(
+        [
+            [R0**2, R0, 1.0],
+            [1.0, 1.0, 1.0],
+            [
+                2 * np.pi * (1 - R0**4) / 4,
+                2 * np.pi * (1 - R0**3) / 3,
+                2 * np.pi * (1 - R0**2) / 2,
+            ],
+        ]
+    )
+    b = np.array([-d, 0.0, np.pi * a * a * d])
+    return np.linalg.solve(A, b)
+
+
+def _initial_guess(prob, s):
+    a, d = prob.a, prob.d
+    # first pass with R0 = a to estimate the edge slope (slip / rounded R0 guess)
+    c = _parabola(a, a, d)
+    slope0 = 2 * c[0] * a + c[1]
+    if prob.contact == "stick":
+        R0 = a
+    else:
+        R0 = a / (1.0 + 0.5 * slope0**2)
+        c = _parabola(R0, a, d)
+    L = 1.0 - R0
+    R = R0 + L * s
+    z = c[0] * R**2 + c[1] * R + c[2]
+    zp = 2 * c[0] * R + c[1]
+    zpp = 2 * c[0]
+    alpha = np.arctan(zp)
+    # the geometric stretch 1 + z'^2/2, averaged: a local z'^2/2 makes T_s vary by
+    # orders of magnitude along R, and solve_bvp then diverges (stick)
+    es = np.full_like(R, np.mean(0.5 * zp**2))
+    if prob.contact == "stick":
+        ep = np.zeros_like(R)
+    else:
+        ep0 = a / R0 - 1.0
+        ep = ep0 * (1.0 - s)
+        if prob.contact == "rounded":
+            es = es + (ep0 - es[0]) * (1.0 - s) ** 2
+    ls = 1.0 + es
+    lp = 1.0 + ep
+    r = R * lp
+    # V from the guess (trapezoid in R) so that V(R0) = 0
+    integrand = 2 * np.pi * r * z * ls * np.cos(alpha)
+    V = np.concatenate([[0.0], np.cumsum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(R))])
+    T_s, T_phi = _tensions(es, ep)
+    dalpha_dR = zpp / (1.0 + zp**2)
+    # normal equilibrium: P0 - G z = -T_s alpha'/lam_s - T_phi sin(alpha)/r
+    P0 = np.mean(-T_s * dalpha_dR / ls - T_phi * np.sin(alpha) / r + prob.G * z)
+    y = np.vstack([es, ep, alpha, z, V])
+    p = [P0 / prob.SP] + ([] if prob.contact == "stick" else [R0])
+    return y / prob.scale, np.array(p)
+
+
+# --------------------------------------------------------------------------- solve
+def _run(prob, s, Y, p, tol, max_nodes):
+    try:
+        with np.errstate(all="ignore"):
+            sol = solve_bvp(
+                prob.fun, prob.bc, s, Y, p=p, tol=tol, bc_tol=tol, max_nodes=max_nodes
+            )
+    except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+        return None
+    if not np.all(np.isfinite(sol.y)) or not np.all(np.isfinite(sol.p)):
+        return None
+    if prob.contact != "stick" and not (0.0 < sol.p[1] < 1.0):
+        return None
+    return sol
+
+
+def _transfer(sol_old, prob_old, prob_new):
+    """Initial guess for ``prob_new`` from a solution of ``prob_old`` (other scales)."""
+    y = sol_old.y * prob_old.scale
+    p = np.array(sol_old.p, dtype=float)
+    p[0] = p[0] * prob_old.SP / prob_new.SP
+    return sol_old.x, y / prob_new.scale, p
+
+
+def _ok(sol):
+    return sol is not None and sol.status == 0
+
+
+def _depth_continuation(contact, a, d, G, s, tol, max_nodes, log):
+    """Solve at d/8 from the parabolic guess, then step the depth up to d."""
+    frac, step = 1.0 / 8.0, 1.0 / 8.0
+    prob = _Problem(contact, a, d * frac, G)
+    sol = _run(prob, s, *_initial_guess(prob, s), tol, max_nodes)
+    log.append(("depth", G, d * frac, _ok(sol)))
+    if not _ok(sol):
+        return None, None
+    while frac < 1.0:
+        f_new = min(1.0, frac + step)
+        prob_new = _Problem(contact, a, d * f_new, G)
+        sol_new = _run(prob_new, *_transfer(sol, prob, prob_new), tol, max_nodes)
+        log.append(("depth", G, d * f_new, _ok(sol_new)))
+        if _ok(sol_new):
+            prob, sol, frac = prob_new, sol_new, f_new
+            step *= 1.5
+        else:
+            step *= 0.5
+            if step < 1e-3:
+                return None, None
+    return prob, sol
+
+
+def _gravity_continuation(prob, sol, G, tol, max_nodes, log):
+    """From a solution at G = 0, raise G geometrically (adaptive steps) to the target."""
+    G_cur = 0.0
+    lo = min(G, 1e-4)
+    G_next = lo
+    factor = (G / lo) ** (1.0 / 4.0) if G > lo else 1.0
+    while True:
+        prob_new = prob.rescaled(sol, G=G_next)
+        sol_new = _run(prob_new, *_transfer(sol, prob, prob_new), tol, max_nodes)
+        log.append(("G", G_next, prob.d, _ok(sol_new)))
+        if _ok(sol_new):
+            prob, sol, G_cur = prob_new, sol_new, G_next
+            if G_cur >= G:
+                return prob, sol
+            factor = factor**1.5 if factor > 1 else factor
+            G_next = min(G, G_cur * factor)
+        else:
+            if G_cur == 0.0:
+                return None, None
+            factor = np.sqrt(factor)
+            if factor < 1.0 + 1e-3:
+                return None, None
+            G_next = min(G, G_cur * factor)
+
+
+def _solve_nd(contact, a, d, G, tol, n_nodes, max_nodes, log):
+    """Two stages: a loose solve (direct, else continuation), then tighten to ``tol``."""
+    s = _mesh(n_nodes)
+    tol_loose = max(tol, 1e-6)
+    prob = _Problem(contact, a, d, G)
+    sol = _run(prob, s, *_initial_guess(prob, s), tol_loose, max_nodes)
+    log.append(("direct", G, d, _ok(sol)))
+    if not _ok(sol):
+        prob0 = _Problem(contact, a, d, 0.0)
+        sol0 = _run(prob0, s, *_initial_guess(prob0, s), tol_loose, max_nodes)
+        log.append(("G=0", 0.0, d, _ok(sol0)))
+        if not _ok(sol0):
+            prob0, sol0 = _depth_continuation(contact, a, d, 0.0, s, tol_loose, max_nodes, log)
+        if sol0 is None:
+            return prob, sol, False
+        if G == 0.0:
+            prob, sol = prob0, sol0
+        else:
+            prob_c, sol_c = _gravity_continuation(prob0, sol0, G, tol_loose, max_nodes, log)
+            if sol_c is None:
+                return prob, sol, False
+            prob, sol = prob_c, sol_c
+    if tol_loose == tol:
+        return prob, sol, _ok(sol)
+    # tighten, with states rescaled to their measured magnitudes
+    for t in (tol * 100.0, tol) if tol < 1e-8 else (tol,):
+        prob_new = prob.rescaled(sol)
+        sol_new = _run(prob_new, *_transfer(sol, prob, prob_new), t, max_nodes)
+        log.append(("tol", t, d, _ok(sol_new)))
+        if sol_new is None:
+            return prob, sol, False
+        if not _ok(sol_new):
+            return prob_new, sol_new, False
+        prob, sol = prob_new, sol_new
+    return prob, sol, True
+
+
+def reference_solve(
+    E,
+    h0,
+    depth,
+    contact="stick",
+    a=5.5e-3,
+    Re=0.05,
+    rho=1000.0,
+    g=9.81,
+    tol=1e-10,
+    n_nodes=401,
+    max_nodes=100000,
+) -> dict:
+    """Solve the indentation problem with scipy's solve_bvp (independent reference).
+
+    **Arguments:** ``E`` Young's modulus (Pa), ``h0`` thickness (m), ``depth`` indentation
+    depth ``d > 0`` (m), ``contact`` one of ``"stick"``, ``"slip"``, ``"rounded"``,
+    ``a`` punch radius (m), ``Re`` membrane radius (m), ``rho`` liquid density (kg/m^3),
+    ``g`` gravity (m/s^2), ``tol`` solve_bvp tolerance (on the scaled collocation
+    residual), ``n_nodes`` initial mesh size, ``max_nodes`` mesh cap.
+
+    **Returns:** dict with ``force``, ``force_membrane``, ``force_pressure`` (N),
+    ``pressure`` (P0, Pa), ``R0`` (m), ``lam_s0``, ``lam_phi0``, ``alpha0`` (at R0+),
+    ``success`` (solve_bvp status 0 and no fold), ``folded``, ``bvp`` (scipy result),
+    ``log`` (continuation steps), and the scales needed by :func:`reference_profile`.
+    """
+    if contact not in _CONTACTS:
+        raise ValueError(f"contact must be one of {_CONTACTS}, got {contact!r}")
+    if not depth > 0:
+        raise ValueError(f"depth must be > 0, got {depth!r}")
+    C = E * h0 / 3.0
+    a_nd = a / Re
+    d_nd = depth / Re
+    G = rho * g * Re**2 / C
+    log: list = []
+    prob, sol, converged = _solve_nd(contact, a_nd, d_nd, G, tol, n_nodes, max_nodes, log)
+
+    out = dict(
+        success=False, folded=False, bvp=sol, log=log, contact=contact,
+        C=C, Re=Re, a=a, depth=depth, G=G, rho=rho, g=g, _problem=prob,
+    )
+    nan = float("nan")
+    if sol is None:
+        out.update(force=nan, force_membrane=nan, force_pressure=nan, pressure=nan,
+                   R0=nan, lam_s0=nan, lam_phi0=nan, alpha0=nan)
+        return out
+    y0 = sol.y[:, 0] * prob.scale[:, 0]
+    es0, ep0, alpha0 = y0[0], y0[1], y0[2]
+    P0 = sol.p[0] * prob.SP
+    R0 = prob.R0(sol.p)
+    T_s0, _ = _tensions(es0, ep0)
+    Fm = 2.0 * np.pi * a_nd * T_s0 * np.sin(alpha0)
+    Fp = np.pi * a_nd**2 * (P0 + G * d_nd)
+    alpha_all = sol.y[2] * prob.scale[2, 0]
+    folded = bool(np.max(np.abs(alpha_all)) >= np.pi / 2)
+    out.update(
+        force=float((Fm + Fp) * C * Re),
+        force_membrane=float(Fm * C * Re),
+        force_pressure=float(Fp * C * Re),
+        pressure=float(P0 * C / Re),
+        R0=float(R0 * Re),
+        lam_s0=float(1.0 + es0),
+        lam_phi0=float(1.0 + ep0),
+        alpha0=float(alpha0),
+        folded=folded,
+        success=bool(converged and sol.status == 0 and not folded),
+    )
+    return out
+
+
+def reference_profile(result: dict, R):
+    """Profiles at dimensional material radius ``R`` (m), from solve_bvp's interpolant.
+
+    **Arguments:** ``result`` from :func:`reference_solve`; ``R`` array of material radii
+    in ``[0, Re]`` (m). Under the punch (``R < R0``) the flat, equibiaxial state is
+    returned (stick: ``lam = 1``; slip/rounded: ``lam = a/R0``), with ``alpha = 0``.
+
+    **Returns:** dict with ``lam_s``, ``lam_phi``, ``alpha`` (rad), ``z`` (m), ``r`` (m),
+    ``T_s``, ``T_phi`` (N/m).
+    """
+    sol = result["bvp"]
+    prob = result["_problem"]
+    Re = result["Re"]
+    C = result["C"]
+    R_nd = np.atleast_1d(np.asarray(R, dtype=float)) / Re
+    R0 = prob.R0(sol.p)
+    L = 1.0 - R0
+    s = np.clip((R_nd - R0) / L, 0.0, 1.0)
+    y = sol.sol(s) * prob.scale
+    es, ep, alpha, z = y[0], y[1], y[2], y[3]
+    under = R_nd < R0
+    lam_under = prob.a / R0
+    es = np.where(under, lam_under - 1.0, es)
+    ep = np.where(under, lam_under - 1.0, ep)
+    alpha = np.where(under, 0.0, alpha)
+    z = np.where(under, -prob.d, z)
+    T_s, T_phi = _tensions(es, ep)
+    return dict(
+        lam_s=1.0 + es, lam_phi=1.0 + ep, alpha=alpha, z=z * Re,
+        r=R_nd * (1.0 + ep) * Re, T_s=T_s * C, T_phi=T_phi * C,
+    )
+
+
+def first_integral(result: dict, at_nodes: bool = True):
+    """Nondimensional Q(R) = 2 pi r T_s sin(alpha) + pi p r^2 at the mesh nodes.
+
+    **Returns:** ``(R, Q)`` nondimensional (R by Re, Q by C Re).
+    """
+    sol = result["bvp"]
+    prob = result["_problem"]
+    R0 = prob.R0(sol.p)
+    R = R0 + (1.0 - R0) * sol.x
+    y = sol.y * prob.scale
+    es, ep, alpha, z = y[0], y[1], y[2], y[3]
+    P0 = sol.p[0] * prob.SP
+    r = R * (1.0 + ep)
+    T_s, _ = _tensions(es, ep)
+    Q = 2 * np.pi * r * T_s * np.sin(alpha) + np.pi * (P0 - prob.G * z) * r**2
+    return R, Q

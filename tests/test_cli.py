@@ -1,0 +1,493 @@
+"""The `membrane-jax` command line, mostly against a fake solver (fast, no JAX)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import stat
+from pathlib import Path
+from types import SimpleNamespace
+
+import membrane_jax
+import numpy as np
+import pytest
+from membrane_jax import _cli
+from membrane_jax._cli import build_parser, main, write_text_atomic
+from membrane_jax._validate import DEFAULTS
+
+RESULT_KEYS = [
+    "force",
+    "force_membrane",
+    "force_pressure",
+    "pressure",
+    "R0",
+    "edge_angle",
+    "edge_tension",
+    "min_hoop_tension",
+    "wrinkled",
+    "success",
+    "message",
+]
+INPUT_KEYS = ["E", "h0", "depth", "contact", "a", "Re", "rho", "g"]
+PROFILE_KEYS = ["R", "r", "z", "lam_s", "lam_phi", "T_s", "T_phi"]
+
+
+class FakeSolver:
+    """Stands in for `membrane_jax.solve`: force = E*h0*depth; records its calls.
+
+    A case fails when E < 1e3 Pa (its force is then NaN); E == 7e7 Pa is "successful"
+    but carries a NaN force, to check the CLI never reports such a case as solved.
+    """
+
+    def __init__(self):
+        self.calls: list[dict] = []
+
+    def __call__(self, *, E, h0, depth, contact, a, Re, rho, g, throw=True, **kwargs):
+        self.calls.append(
+            dict(
+                E=E,
+                h0=h0,
+                depth=depth,
+                contact=contact,
+                a=a,
+                Re=Re,
+                rho=rho,
+                g=g,
+                throw=throw,
+                **kwargs,
+            )
+        )
+        E, h0, depth, a, Re, rho, g = np.broadcast_arrays(
+            *(np.asarray(x, dtype=np.float64) for x in (E, h0, depth, a, Re, rho, g))
+        )
+        success = E >= 1e3
+        force = np.where(success & (E != 7e7), E * h0 * depth, np.nan)
+        sol = SimpleNamespace(
+            force=force,
+            force_membrane=0.75 * force,
+            force_pressure=0.25 * force,
+            pressure=rho * g * depth,
+            R0=a * {"stick": 1.0, "slip": 0.9, "rounded": 0.8}[contact],
+            edge_angle=np.full(E.shape, 0.5),
+            edge_tension=E * h0,
+            min_hoop_tension=np.where(success, depth - 3e-3, np.inf),
+            wrinkled=depth < 3e-3,
+            success=success,
+            message=np.where(success, "converged", "no convergence: fake failure"),
+        )
+        if kwargs.get("profiles"):
+            R = np.linspace(0.0, float(Re), 5)
+            sol.profiles = {k: R * (i + 1) for i, k in enumerate(PROFILE_KEYS)}
+        return sol
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    solver = FakeSolver()
+    monkeypatch.setattr(membrane_jax, "solve", solver, raising=False)
+    return solver
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def write_csv(tmp_path: Path, text: str, name: str = "cases.csv") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+# ------------------------------------------------------------------- single case
+
+
+def test_defaults_are_the_papers_case(fake, capsys):
+    code, out, err = run(capsys, "solve", "--json")
+    assert code == 0, err
+    record = json.loads(out)
+    assert list(record) == RESULT_KEYS + INPUT_KEYS
+    for key in INPUT_KEYS:
+        assert record[key] == DEFAULTS[key]
+    (call,) = fake.calls
+    assert call["throw"] is False
+    assert call["contact"] == "stick"
+    assert call["E"] == 1e6 and call["depth"] == 6e-3
+    assert record["force"] == pytest.approx(1e6 * 1e-3 * 6e-3)
+    assert record["success"] is True and record["message"] == "converged"
+    assert record["wrinkled"] is False
+
+
+def test_options_are_passed_through(fake, capsys):
+    code, out, err = run(
+        capsys,
+        "solve",
+        "--E",
+        "2e5",
+        "--h0",
+        "5e-4",
+        "--depth",
+        "1e-3",
+        "--contact",
+        "slip",
+        "--a",
+        "4e-3",
+        "--Re",
+        "0.04",
+        "--rho",
+        "0",
+        "--g",
+        "0",
+        "--json",
+    )
+    assert code == 0, err
+    (call,) = fake.calls
+    assert {k: call[k] for k in INPUT_KEYS} == dict(
+        E=2e5, h0=5e-4, depth=1e-3, contact="slip", a=4e-3, Re=0.04, rho=0.0, g=0.0
+    )
+    record = json.loads(out)
+    assert record["contact"] == "slip" and record["R0"] == pytest.approx(0.9 * 4e-3)
+    assert record["wrinkled"] is True
+
+
+def test_summary_is_readable(fake, capsys):
+    code, out, err = run(capsys, "solve", "--contact", "slip")
+    assert code == 0, err
+    assert "contact = slip" in out
+    for fragment in (
+        " N",
+        " Pa",
+        " m",
+        " rad",
+        " deg",
+        " N/m",
+        "Fp/F = 25.00 %",
+        "wrinkled: no",
+        "success: yes",
+        "converged",
+    ):
+        assert fragment in out, fragment
+    assert "nan" not in out.lower()
+
+
+def test_failed_case_exit_1_and_null_in_json(fake, capsys):
+    code, out, err = run(capsys, "solve", "--E", "500", "--json")
+    assert code == 1
+    assert "NaN" not in out and "Infinity" not in out
+    record = json.loads(out)
+    assert record["success"] is False
+    assert record["force"] is None and record["min_hoop_tension"] is None
+    assert record["message"] == "no convergence: fake failure"
+    assert record["E"] == 500.0
+
+
+def test_failed_case_summary(fake, capsys):
+    code, out, _ = run(capsys, "solve", "--E", "500")
+    assert code == 1
+    assert "success: NO" in out and "fake failure" in out and "n/a" in out
+
+
+def test_nan_marked_successful_is_demoted(fake, capsys):
+    code, out, _ = run(capsys, "solve", "--E", "7e7", "--json")
+    assert code == 1
+    record = json.loads(out)
+    assert record["success"] is False and record["force"] is None
+    assert "non-finite force" in record["message"]
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["--E", "-1"], "E must be finite and > 0 Pa; got E=-1.0"),
+        (["--E", "nan"], "got E=nan"),
+        (["--h0", "0"], "h0 must be finite and > 0 m"),
+        (["--a", "0.05"], "a must be < Re"),
+        (["--depth", "6"], "looks like millimetres"),
+        (["--rho", "-1"], "rho must be finite and >= 0"),
+    ],
+)
+def test_bad_single_input_exit_2(fake, capsys, argv, fragment):
+    code, out, err = run(capsys, "solve", *argv)
+    assert code == 2
+    assert fragment in err
+    assert "Traceback" not in err and out == ""
+    assert fake.calls == []
+
+
+@pytest.mark.parametrize(
+    "argv", [["--E", "abc"], ["--contact", "sticky"], ["--bogus"], ["--d", "1e-3"]]
+)
+def test_argparse_errors_exit_2(fake, capsys, argv):
+    code, _, err = run(capsys, "solve", *argv)
+    assert code == 2 and "error" in err
+    assert fake.calls == []
+
+
+def test_suspicious_units_warn_on_stderr(fake, capsys):
+    code, out, err = run(capsys, "solve", "--h0", "0.03", "--json")
+    assert code == 0
+    assert "membrane-jax: warning: h0=0.03 m looks like millimetres" in err
+    json.loads(out)
+
+
+def test_no_subcommand_prints_help(capsys):
+    code, out, _ = run(capsys)
+    assert code == 0
+    assert "solve" in out and "usage" in out
+
+
+def test_help_exits_0(capsys):
+    code, out, _ = run(capsys, "solve", "--help")
+    assert code == 0 and "--cases" in out and "--profiles-out" in out
+
+
+def test_parser_is_extensible(fake, capsys, monkeypatch):
+    def add_hello(subparsers):
+        p = subparsers.add_parser("hello")
+        p.add_argument("--name", default="world")
+        p.set_defaults(handler=lambda args: print(f"hello {args.name}") or 0)
+
+    parser = build_parser()
+    assert hasattr(parser, "subparsers")
+    add_hello(parser.subparsers)
+    assert parser.parse_args(["hello"]).name == "world"
+
+    import sys
+    import types
+
+    module = types.ModuleType("_fake_cli_extension")
+    module.add_hello = add_hello
+    monkeypatch.setitem(sys.modules, "_fake_cli_extension", module)
+    monkeypatch.setattr(_cli, "_EXTRA_COMMANDS", ["_fake_cli_extension:add_hello"])
+    code, out, _ = run(capsys, "hello", "--name", "membrane")
+    assert code == 0 and out == "hello membrane\n"
+
+
+# --------------------------------------------------------------------------- cases
+
+
+CASES = (
+    "E,depth,contact\n"
+    "1e6,6e-3,slip\n"
+    "2e6,2e-3,stick\n"
+    "3e6,1e-3,slip\n"
+    "4e6,4e-3,rounded\n"
+    "5e6,5e-3,stick\n"
+)
+
+
+def test_cases_grouped_by_contact_and_in_row_order(fake, capsys, tmp_path):
+    path = write_csv(tmp_path, CASES)
+    code, out, err = run(capsys, "solve", "--cases", str(path), "--json")
+    assert code == 0, err
+    records = json.loads(out)
+    assert isinstance(records, list) and len(records) == 5
+    assert [r["E"] for r in records] == [1e6, 2e6, 3e6, 4e6, 5e6]
+    assert [r["contact"] for r in records] == ["slip", "stick", "slip", "rounded", "stick"]
+    for r in records:
+        assert list(r) == RESULT_KEYS + INPUT_KEYS
+        assert r["force"] == pytest.approx(r["E"] * r["h0"] * r["depth"])
+        assert r["R0"] == pytest.approx(
+            r["a"] * {"stick": 1.0, "slip": 0.9, "rounded": 0.8}[r["contact"]]
+        )
+        assert r["h0"] == DEFAULTS["h0"] and r["rho"] == DEFAULTS["rho"]
+
+    assert sorted(c["contact"] for c in fake.calls) == ["rounded", "slip", "stick"]
+    by_contact = {c["contact"]: c for c in fake.calls}
+    np.testing.assert_array_equal(by_contact["slip"]["E"], [1e6, 3e6])
+    np.testing.assert_array_equal(by_contact["stick"]["depth"], [2e-3, 5e-3])
+    assert isinstance(by_contact["rounded"]["E"], np.ndarray)
+    assert all(c["throw"] is False for c in fake.calls)
+
+
+def test_cases_one_row_is_still_an_array(fake, capsys, tmp_path):
+    path = write_csv(tmp_path, "E\n1e6\n")
+    code, out, _ = run(capsys, "solve", "--cases", str(path), "--json")
+    assert code == 0
+    records = json.loads(out)
+    assert isinstance(records, list) and len(records) == 1
+
+
+def test_cases_some_fail_exit_1_all_printed(fake, capsys, tmp_path):
+    path = write_csv(tmp_path, "E,contact\n1e6,stick\n500,stick\n2e6,slip\n")
+    code, out, _ = run(capsys, "solve", "--cases", str(path), "--json")
+    assert code == 1
+    records = json.loads(out)
+    assert [r["success"] for r in records] == [True, False, True]
+    assert records[1]["force"] is None
+    assert records[1]["message"] == "no convergence: fake failure"
+    assert records[0]["force"] == pytest.approx(6.0)
+
+
+def test_cases_table(fake, capsys, tmp_path):
+    path = write_csv(tmp_path, "E,contact\n1e6,stick\n500,slip\n")
+    code, out, _ = run(capsys, "solve", "--cases", str(path))
+    assert code == 1
+    lines = out.splitlines()
+    assert lines[0].split()[:3] == ["row", "contact", "E"]
+    assert "[N]" in lines[1] and "[Pa]" in lines[1]
+    assert lines[2].split()[:2] == ["1", "stick"] and "converged" in lines[2]
+    assert lines[3].split()[:2] == ["2", "slip"] and "fake failure" in lines[3]
+    assert lines[-1] == "1 of 2 cases solved"
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("E,depth\n1e6,6e-3\nabc,6e-3\n", "row 2 (line 3), column 'E': 'abc' is not a number"),
+        ("E,depth\n-1,6e-3\n", "row 1 (line 2), column 'E': E must be finite and > 0 Pa"),
+        ("E,a\n1e6,0.05\n", "row 1 (line 2), column 'a': a must be < Re"),
+        ("E,contact\n1e6,stick\n1e6,sticky\n", "row 2 (line 3), column 'contact'"),
+        ("E,depth\n1e6,\n", "row 1 (line 2), column 'depth': empty cell"),
+        ("E,speed\n1e6,3\n", "unknown column(s) 'speed'"),
+        ("", "empty file"),
+        ("E,depth\n", "no data rows"),
+    ],
+)
+def test_bad_cases_exit_2_naming_row_and_column(fake, capsys, tmp_path, text, fragment):
+    path = write_csv(tmp_path, text)
+    code, out, err = run(capsys, "solve", "--cases", str(path), "--json")
+    assert code == 2
+    assert "cases.csv" in err and fragment in err, err
+    assert "Traceback" not in err and out == ""
+    assert fake.calls == []
+
+
+def test_missing_cases_file_exit_2(fake, capsys, tmp_path):
+    code, _, err = run(capsys, "solve", "--cases", str(tmp_path / "gone.csv"))
+    assert code == 2 and "no such file" in err
+
+
+def test_cases_with_single_options_refused(fake, capsys, tmp_path):
+    path = write_csv(tmp_path, "E\n1e6\n")
+    code, _, err = run(capsys, "solve", "--cases", str(path), "--E", "1e6")
+    assert code == 2 and "--cases cannot be combined with --E" in err
+    code, _, err = run(capsys, "solve", "--cases", str(path), "--profiles-out", "p.csv")
+    assert code == 2 and "--profiles-out" in err
+
+
+# --------------------------------------------------------------------------- files
+
+
+def test_out_writes_json(fake, capsys, tmp_path):
+    path = write_csv(tmp_path, CASES)
+    target = tmp_path / "result.json"
+    code, out, _ = run(capsys, "solve", "--cases", str(path), "--out", str(target))
+    assert code == 0
+    assert "row" in out  # summary table on stdout
+    records = json.loads(target.read_text())
+    assert [r["E"] for r in records] == [1e6, 2e6, 3e6, 4e6, 5e6]
+    assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
+
+
+def test_out_with_json_matches_stdout(fake, capsys, tmp_path):
+    target = tmp_path / "one.json"
+    code, out, _ = run(capsys, "solve", "--json", "--out", str(target))
+    assert code == 0 and out == target.read_text()
+
+
+def test_existing_out_untouched_on_bad_input(fake, capsys, tmp_path):
+    target = tmp_path / "result.json"
+    target.write_text("precious")
+    bad = write_csv(tmp_path, "E\n1e6\n-5\n")
+    code, _, _ = run(capsys, "solve", "--cases", str(bad), "--out", str(target))
+    assert code == 2
+    assert target.read_text() == "precious"
+
+
+def test_existing_out_untouched_when_solver_raises(capsys, tmp_path, monkeypatch):
+    def broken(**kwargs):
+        raise RuntimeError("solver crashed")
+
+    monkeypatch.setattr(membrane_jax, "solve", broken, raising=False)
+    target = tmp_path / "result.json"
+    target.write_text("precious")
+    with pytest.raises(RuntimeError, match="solver crashed"):
+        main(["solve", "--out", str(target)])
+    assert target.read_text() == "precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json"]
+
+
+def test_existing_out_untouched_when_writing_fails(fake, capsys, tmp_path, monkeypatch):
+    target = tmp_path / "result.json"
+    target.write_text("precious")
+
+    def fail_replace(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(_cli.os, "replace", fail_replace)
+    code, _, err = run(capsys, "solve", "--json", "--out", str(target))
+    assert code == 2 and "cannot write" in err and "No space left" in err
+    assert target.read_text() == "precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json"]
+
+
+def test_out_directory_missing_is_caught_before_solving(fake, capsys, tmp_path):
+    code, _, err = run(capsys, "solve", "--out", str(tmp_path / "no" / "such.json"))
+    assert code == 2 and "does not exist" in err
+    assert fake.calls == []
+
+
+def test_profiles_out(fake, capsys, tmp_path):
+    target = tmp_path / "profiles.csv"
+    code, _, _ = run(capsys, "solve", "--contact", "slip", "--profiles-out", str(target))
+    assert code == 0
+    (call,) = fake.calls
+    assert call["profiles"] is True
+    lines = target.read_text().splitlines()
+    assert lines[0] == ",".join(PROFILE_KEYS)
+    assert len(lines) == 6
+    last = [float(x) for x in lines[-1].split(",")]
+    assert last == pytest.approx([0.05 * (i + 1) for i in range(7)])
+
+
+def test_force_only_path_does_not_ask_for_profiles(fake, capsys):
+    run(capsys, "solve")
+    assert "profiles" not in fake.calls[0]
+
+
+def test_write_text_atomic(tmp_path):
+    target = tmp_path / "a.txt"
+    write_text_atomic(target, "one\r\nline é\n")
+    assert target.read_bytes() == "one\r\nline é\n".encode()
+    os.chmod(target, 0o640)
+    write_text_atomic(str(target), "two")
+    assert target.read_text() == "two"
+    assert stat.S_IMODE(os.stat(target).st_mode) == 0o640
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]
+
+
+def test_write_text_atomic_failure_leaves_nothing(tmp_path):
+    with pytest.raises(OSError):
+        write_text_atomic(tmp_path / "missing" / "a.txt", "x")
+    target = tmp_path / "b.txt"
+    target.write_text("old")
+    with pytest.raises(UnicodeEncodeError):
+        write_text_atomic(target, "\udcff")
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.txt"]
+
+
+# --------------------------------------------------------------------- real solver
+
+
+@pytest.mark.integration
+def test_real_solver_default_case(capsys):
+    pytest.importorskip("jax")
+    try:
+        from membrane_jax import solve  # noqa: F401
+    except ImportError:
+        pytest.skip("membrane_jax.solve is not available yet")
+    if isinstance(getattr(membrane_jax, "solve", None), FakeSolver):
+        pytest.skip("solver is faked")
+    code, out, err = run(capsys, "solve", "--json")
+    assert code == 0, err
+    record = json.loads(out)
+    assert list(record) == RESULT_KEYS + INPUT_KEYS
+    assert record["success"] is True
+    assert math.isfinite(record["force"]) and record["force"] > 0
+    assert record["force"] == pytest.approx(
+        record["force_membrane"] + record["force_pressure"], rel=1e-9
+    )
