@@ -62,6 +62,23 @@ class NeoHookean(AbstractMaterial):
     def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
         return 0.5 * (lam_s**2 + lam_phi**2 + 1.0 / (lam_s**2 * lam_phi**2) - 3.0)
 
+    # Closed forms of what autodiff gives from `strain_energy` (tested equal): the
+    # vector field's Jacobian differentiates these again, and the shorter expressions
+    # compile to far fewer kernels.
+    def tensions(self, lam_s: Scalar, lam_phi: Scalar) -> tuple[Scalar, Scalar]:
+        inv = 1.0 / (lam_s * lam_phi) ** 3
+        return lam_s / lam_phi - inv, lam_phi / lam_s - inv
+
+    def tension_s_derivatives(
+        self, lam_s: Scalar, lam_phi: Scalar
+    ) -> tuple[Scalar, Scalar, Scalar]:
+        inv = 1.0 / (lam_s * lam_phi) ** 3
+        return (
+            lam_s / lam_phi - inv,
+            1.0 / lam_phi + 3.0 * inv / lam_s,
+            -lam_s / lam_phi**2 + 3.0 * inv / lam_phi,
+        )
+
 
 class MooneyRivlin(AbstractMaterial):
     """Incompressible Mooney–Rivlin material.

@@ -29,6 +29,7 @@ import optimistix as optx
 
 from ._custom_types import Array, Scalar
 from ._material import AbstractMaterial, NeoHookean
+from ._guess import profile_guess
 from ._ode import mesh_map, rhs_u
 
 CONTACT_LAWS = ("stick", "slip", "rounded")
@@ -61,13 +62,13 @@ class ShootingConfig:
     contact: str = "stick"
     n_segments: int = 16
     mesh_cluster: float = 0.7
-    solver: str = "tsit5"
-    rtol: float = 1e-11
-    atol: float = 1e-13
+    solver: str = "dopri8"
+    rtol: float = 1e-10
+    atol: float = 1e-12
     max_steps: int = 4096
     newton_tol: float = 1e-9
-    newton_max_iter: int = 25
-    max_continuation_steps: int = 24
+    newton_max_iter: int = 20
+    max_continuation_steps: int = 16
     material: AbstractMaterial = NeoHookean()
 
     @property
@@ -268,55 +269,61 @@ def forces(cfg: ShootingConfig, edge: EdgeState, params: Params):
 # Initial guess.
 
 
-def parabola(params: Params, R0):
-    """Coefficients of `z = c1 R^2 + c2 R + c3` meeting eqs. 4, 7 and 10 (r ~ R)."""
-    one = jnp.ones_like(R0)
-    A = jnp.array(
-        [
-            [R0**2, R0, one],
-            [one, one, one],
-            [(1 - R0**4) / 4, (1 - R0**3) / 3, (1 - R0**2) / 2],
-        ]
-    )
-    b = jnp.stack([-params.delta, 0.0 * one, params.a**2 * params.delta / 2])
-    return jnp.linalg.solve(A, b)
+def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 32):
+    """Physical node states `(n_segments + 1, 5)`, `P0` and `e_phi(R0+)` of the guess.
+
+    The profile comes from `profile_guess`; the meridional strain is taken uniform and
+    chosen so that the radial displacement `u = r - R` (from `du/dR = lam_s cos(alpha) - 1`)
+    returns to zero at the clamp; `e_phi = u / R`.
+    """
+    a, delta, G = params.a, params.delta, params.G
+    n_fine = cfg.n_segments * points_per_segment + 1
+    g, _ = mesh_map(jnp.linspace(0.0, 1.0, n_fine), cfg.mesh_cluster)
+    R = a + (1.0 - a) * g
+    z, dz, e_mean, _, P0 = profile_guess(R, a, a, delta, G)
+    cos_a = 1.0 / jnp.sqrt(1.0 + dz**2)
+    alpha = jnp.arctan(dz)
+
+    def cumtrapz(f):
+        return jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (f[1:] + f[:-1]) * jnp.diff(R))])
+
+    if cfg.contact == "slip":
+        e_phi0 = e_mean
+    else:
+        e_phi0 = (1.0 - params.theta) * e_mean
+    # Material points moved vertically only (u = 0) is kinematically consistent with
+    # e_phi = 0 and lam_s = 1/cos(alpha); e_phi(R0+) is then relaxed linearly to 0.
+    e_s = 1.0 / cos_a - 1.0
+    e_phi = e_phi0 * (1.0 - g)
+    r = R * (1.0 + e_phi)
+    dr = jnp.gradient(r, R)
+    V = cumtrapz(2.0 * jnp.pi * r * z * dr)
+    states = jnp.stack([e_s, e_phi, alpha, z, V], axis=1)
+    nodes = states[::points_per_segment]
+    if cfg.contact != "slip":
+        nodes = nodes.at[0, 0].set(jnp.where(params.theta < 1.0, e_phi0, nodes[0, 0]))
+    return nodes, P0, e_phi0
 
 
-def make_scales(params: Params) -> Scales:
-    """State and pressure scales from the depth (small-depth asymptotics, model.md)."""
-    a, delta = params.a, params.delta
-    slope = 2.0 * delta / (1.0 - a)
-    e = 0.5 * slope**2
-    state = jnp.stack([e, e, slope, delta, jnp.pi * a**2 * delta])
-    P0 = slope**3 + params.G * a**2 * delta
-    return jax.lax.stop_gradient(Scales(state=state, P0=P0))
+def make_scales(cfg: ShootingConfig, params: Params) -> Scales:
+    """Magnitudes of the state components and of `P0`, from the guess at `params`."""
+    nodes, P0, _ = guess_nodes(cfg, params)
+    tiny = 1e-300
+    e = jnp.maximum(jnp.max(jnp.abs(nodes[:, :2])), tiny)
+    alpha = jnp.maximum(jnp.max(jnp.abs(nodes[:, 2])), tiny)
+    delta = params.delta
+    state = jnp.stack([e, e, alpha, delta, jnp.pi * params.a**2 * delta])
+    P_scale = jnp.maximum(jnp.abs(P0), alpha**3)
+    return jax.lax.stop_gradient(Scales(state=state, P0=P_scale))
 
 
 def initial_guess(cfg: ShootingConfig, params: Params, scales: Scales) -> Array:
-    """Cold-start unknowns from the parabolic profile (paper eq. 9), scaled."""
+    """Cold-start unknowns (scaled) from `guess_nodes`."""
+    nodes, P0, e_phi0 = guess_nodes(cfg, params)
     sc = scales.state
-    R0 = params.a
-    c1, c2, c3 = parabola(params, R0)
-    g, _ = mesh_map(_node_u(cfg), cfg.mesh_cluster)
-    R = R0 + (1.0 - R0) * g
-    z = c1 * R**2 + c2 * R + c3
-    dz = 2 * c1 * R + c2
-    alpha = jnp.arctan(dz)
-    e_s = jnp.sqrt(1.0 + dz**2) - 1.0
-    # Volume swept from R0 (with r = R) on the parabola.
-    V = 2 * jnp.pi * (
-        c1 * (R**4 - R0**4) / 4 + c2 * (R**3 - R0**3) / 3 + c3 * (R**2 - R0**2) / 2
-    )
-    e_phi0 = e_s[0] if cfg.contact == "slip" else (1.0 - params.theta) * e_s[0]
-    e_phi = e_phi0 * (1.0 - g)
-    # P0 from the normal equilibrium of the guess, averaged along the membrane.
-    lam_s = 1.0 + e_s
-    T_s, T_phi = jax.vmap(cfg.material.tensions)(lam_s, 1.0 + e_phi)
-    d_alpha = 2 * c1 / (1.0 + dz**2)
-    p = -(T_s * d_alpha / lam_s + T_phi * jnp.sin(alpha) / R)
-    P0 = jnp.mean(p + params.G * z)
-    head = jnp.stack([e_s[0] / sc[0], alpha[0] / sc[2], e_phi0 / sc[1]])[: cfg.n_head]
-    body = jnp.stack([e_s, e_phi, alpha, z, V], axis=1)[1:-1] / sc
+    y0 = nodes[0]
+    head = jnp.stack([y0[0] / sc[0], y0[2] / sc[2], e_phi0 / sc[1]])[: cfg.n_head]
+    body = nodes[1:-1] / sc
     return jnp.concatenate([head, body.reshape(-1), (P0 / scales.P0)[None]])
 
 
@@ -386,40 +393,43 @@ def damped_newton(cfg: ShootingConfig, x0: Array, args) -> NewtonResult:
 
 
 def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any, Array, Array]:
-    """Cold-start solve: G = 0 from the parabola, then adaptive steps in G to target.
+    """Cold-start solve of one case.
 
-    **Returns:** `(x, converged, total Newton iterations, continuation steps)`.
+    First a damped Newton solve from the guess at the target parameters; if that
+    fails, a solve of the easiest problem (rounded edge for stick, no gravity) and
+    adaptive continuation steps towards the target (`G s`, `theta s`, s -> 1).
+
+    **Returns:** `(x, converged, total Newton iterations, Newton solves)`.
     """
-    scales = make_scales(params)
-    zero = jnp.zeros_like(params.G)
+    scales = make_scales(cfg, params)
     theta_target = 1.0 if cfg.contact == "stick" else 0.0
 
-    def args_at(s):
-        p = Params(params.a, params.delta, params.G * s, theta_target * s)
-        return (cfg, p, scales)
+    def params_at(s):
+        return Params(params.a, params.delta, params.G * s, theta_target * s)
 
-    first_args = args_at(zero)
-    x_guess = initial_guess(cfg, first_args[1], scales)
-    first = damped_newton(cfg, x_guess, first_args)
-    trivial = (params.G == 0.0) & (theta_target == 0.0)
+    x_direct = initial_guess(cfg, params_at(1.0), scales)
+    x_easy = initial_guess(cfg, params_at(0.0), scales)
 
     def cond(carry):
-        x, s, ds, ok, n, iters = carry
-        return ok & (s < 1.0) & (n < cfg.max_continuation_steps) & (ds > 1e-4)
+        x, s, ds, stage, n, iters = carry
+        return (s < 1.0) & (n < cfg.max_continuation_steps) & (ds > 1e-3)
 
     def body(carry):
-        x, s, ds, ok, n, iters = carry
-        s_try = jnp.minimum(1.0, s + ds)
-        res = damped_newton(cfg, x, args_at(s_try))
-        accept = res.converged
-        x = jnp.where(accept, res.x, x)
-        s = jnp.where(accept, s_try, s)
-        ds = jnp.where(accept, 2.0 * ds, ds / 4.0)
-        return x, s, ds, ok, n + 1, iters + res.iterations
+        x, s, ds, stage, n, iters = carry
+        # stage 0: direct attempt; 1: easy problem; 2: continuation from (x, s).
+        s_try = jnp.where(stage == 0, 1.0, jnp.where(stage == 1, 0.0, jnp.minimum(1.0, s + ds)))
+        x_try = jnp.where(stage == 0, x_direct, jnp.where(stage == 1, x_easy, x))
+        res = damped_newton(cfg, x_try, (cfg, params_at(s_try), scales))
+        ok = res.converged
+        x = jnp.where(ok, res.x, x)
+        s_new = jnp.where(ok, s_try, s)
+        # s = -1 marks "nothing solved yet".
+        s_new = jnp.where((stage == 1) & ~ok, 2.0, s_new)
+        ds = jnp.where(stage == 2, jnp.where(ok, 2.0 * ds, ds / 4.0), ds)
+        stage = jnp.minimum(stage + 1, 2)
+        return x, s_new, ds, stage, n + 1, iters + res.iterations
 
-    s0 = jnp.where(trivial, 1.0, 0.0)
-    x, s, ds, ok, n, iters = jax.lax.while_loop(
-        cond, body, (first.x, s0, jnp.array(1.0), first.converged, jnp.array(0), first.iterations)
-    )
-    converged = ok & (s >= 1.0)
+    init = (x_direct, jnp.array(-1.0), jnp.array(1.0), jnp.array(0), jnp.array(0), jnp.array(0))
+    x, s, ds, stage, n, iters = jax.lax.while_loop(cond, body, init)
+    converged = s == 1.0
     return x, converged, iters, n

@@ -29,8 +29,11 @@ Method
   steps), with depth continuation at ``G = 0`` as the fallback seed.
 * Mesh: a few hundred nodes clustered at both ends (cosine spacing); ``max_nodes`` 1e5.
 
-``success`` is True only when solve_bvp returned status 0 (and the edge angle stays below
-``pi/2``; a folded membrane is outside the model and is reported with ``folded=True``).
+Tightening: the first solve uses ``tol = 1e-6``; the tolerance is then lowered by decades
+to the requested one, each time rescaling the states by their measured magnitudes (soft
+membranes have strains far above ``(d/Re)^2``). ``success`` is True only when solve_bvp
+returned status 0 at the requested tolerance and ``|alpha| < pi/2`` everywhere (a folded
+membrane is outside the model; ``folded=True``).
 """
 
 from __future__ import annotations
@@ -234,12 +237,16 @@ def _run(prob, s, Y, p, tol, max_nodes):
     return sol
 
 
-def _transfer(sol_old, prob_old, prob_new):
-    """Initial guess for ``prob_new`` from a solution of ``prob_old`` (other scales)."""
-    y = sol_old.y * prob_old.scale
+def _transfer(sol_old, prob_old, prob_new, x=None):
+    """Initial guess for ``prob_new`` from a solution of ``prob_old`` (other scales),
+    on the old mesh or, if ``x`` is given, interpolated onto ``x``."""
+    if x is None:
+        x, y = sol_old.x, sol_old.y * prob_old.scale
+    else:
+        y = sol_old.sol(x) * prob_old.scale
     p = np.array(sol_old.p, dtype=float)
     p[0] = p[0] * prob_old.SP / prob_new.SP
-    return sol_old.x, y / prob_new.scale, p
+    return x, y / prob_new.scale, p
 
 
 def _ok(sol):
@@ -308,27 +315,36 @@ def _solve_nd(contact, a, d, G, tol, n_nodes, max_nodes, log):
         if not _ok(sol0):
             prob0, sol0 = _depth_continuation(contact, a, d, 0.0, s, tol_loose, max_nodes, log)
         if sol0 is None:
-            return prob, sol, False
+            return prob, sol, False, None
         if G == 0.0:
             prob, sol = prob0, sol0
         else:
             prob_c, sol_c = _gravity_continuation(prob0, sol0, G, tol_loose, max_nodes, log)
             if sol_c is None:
-                return prob, sol, False
+                return prob, sol, False, None
             prob, sol = prob_c, sol_c
     if tol_loose == tol:
-        return prob, sol, _ok(sol)
-    # tighten, with states rescaled to their measured magnitudes
-    for t in (tol * 100.0, tol) if tol < 1e-8 else (tol,):
+        return prob, sol, _ok(sol), (tol if _ok(sol) else None)
+    # tighten by decades, with states rescaled to their measured magnitudes; on failure
+    # keep the last converged (looser) solution and report the tolerance it met
+    ladder = []
+    t = tol_loose / 10.0
+    while t > tol * 1.0001:
+        ladder.append(t)
+        t /= 10.0
+    ladder.append(tol)
+    tol_met = tol_loose
+    for i, t in enumerate(ladder):
         prob_new = prob.rescaled(sol)
-        sol_new = _run(prob_new, *_transfer(sol, prob, prob_new), t, max_nodes)
+        # a mesh inherited from continuation can be bloated where roundoff then limits
+        # the residual; start the ladder from the fresh clustered mesh instead
+        x = s if i == 0 else None
+        sol_new = _run(prob_new, *_transfer(sol, prob, prob_new, x), t, max_nodes)
         log.append(("tol", t, d, _ok(sol_new)))
-        if sol_new is None:
-            return prob, sol, False
         if not _ok(sol_new):
-            return prob_new, sol_new, False
-        prob, sol = prob_new, sol_new
-    return prob, sol, True
+            return prob, sol, False, tol_met
+        prob, sol, tol_met = prob_new, sol_new, t
+    return prob, sol, True, tol_met
 
 
 def reference_solve(
@@ -354,7 +370,10 @@ def reference_solve(
 
     **Returns:** dict with ``force``, ``force_membrane``, ``force_pressure`` (N),
     ``pressure`` (P0, Pa), ``R0`` (m), ``lam_s0``, ``lam_phi0``, ``alpha0`` (at R0+),
-    ``success`` (solve_bvp status 0 and no fold), ``folded``, ``bvp`` (scipy result),
+    ``success`` (solve_bvp status 0 at the requested ``tol`` and no fold), ``folded``
+    (``|alpha| >= pi/2`` somewhere: outside the model), ``tol_met`` (tightest tolerance
+    at which solve_bvp converged; when tightening to ``tol`` fails, the numbers are
+    those of that looser solution and ``success`` is False), ``bvp`` (scipy result),
     ``log`` (continuation steps), and the scales needed by :func:`reference_profile`.
     """
     if contact not in _CONTACTS:
@@ -366,10 +385,10 @@ def reference_solve(
     d_nd = depth / Re
     G = rho * g * Re**2 / C
     log: list = []
-    prob, sol, converged = _solve_nd(contact, a_nd, d_nd, G, tol, n_nodes, max_nodes, log)
+    prob, sol, converged, tol_met = _solve_nd(contact, a_nd, d_nd, G, tol, n_nodes, max_nodes, log)
 
     out = dict(
-        success=False, folded=False, bvp=sol, log=log, contact=contact,
+        success=False, folded=False, bvp=sol, log=log, contact=contact, tol_met=tol_met,
         C=C, Re=Re, a=a, depth=depth, G=G, rho=rho, g=g, _problem=prob,
     )
     nan = float("nan")
