@@ -1,1 +1,24 @@
-"""membrane_jax: indentation of a neo-Hookean membrane on an incompressible liquid."""
+"""membrane_jax: indentation of a neo-Hookean membrane on an incompressible liquid.
+
+float64 is required (strains of 1e-6 must keep ten digits): importing this package
+switches on `jax_enable_x64` -- the one place the package sets a global JAX flag.
+"""
+
+import importlib.metadata
+
+import jax as _jax
+
+_jax.config.update("jax_enable_x64", True)
+
+from ._material import AbstractMaterial as AbstractMaterial  # noqa: E402
+from ._material import Gent as Gent  # noqa: E402
+from ._material import MooneyRivlin as MooneyRivlin  # noqa: E402
+from ._material import NeoHookean as NeoHookean  # noqa: E402
+from ._solution import RESULTS as RESULTS  # noqa: E402
+from ._solution import Profiles as Profiles  # noqa: E402
+from ._solution import Solution as Solution  # noqa: E402
+from ._solve import SolverError as SolverError  # noqa: E402
+from ._solve import solve as solve  # noqa: E402
+from ._validate import CONTACT_LAWS as CONTACT_LAWS  # noqa: E402
+
+__version__ = importlib.metadata.version("membrane_jax")

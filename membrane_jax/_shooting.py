@@ -67,7 +67,7 @@ class ShootingConfig:
     atol: float = 1e-12
     max_steps: int = 4096
     newton_tol: float = 1e-9
-    newton_max_iter: int = 20
+    newton_max_iter: int = 16
     max_continuation_steps: int = 16
     material: AbstractMaterial = NeoHookean()
 
@@ -395,41 +395,139 @@ def damped_newton(cfg: ShootingConfig, x0: Array, args) -> NewtonResult:
 def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any, Array, Array]:
     """Cold-start solve of one case.
 
-    First a damped Newton solve from the guess at the target parameters; if that
-    fails, a solve of the easiest problem (rounded edge for stick, no gravity) and
-    adaptive continuation steps towards the target (`G s`, `theta s`, s -> 1).
+    The base problem is the target with the rounded edge law in place of stick (the
+    rounded law converges from the guess far more often). Stage 0 solves it from the
+    guess; if that fails, stage 1 solves it without gravity. Then adaptive continuation
+    steps in `s` move `(theta, G)` from where the last success was to the target
+    (`theta = theta_target s`, and `G = G_target` if stage 0 succeeded, else `G s`).
 
     **Returns:** `(x, converged, total Newton iterations, Newton solves)`.
     """
     scales = make_scales(cfg, params)
     theta_target = 1.0 if cfg.contact == "stick" else 0.0
 
-    def params_at(s):
-        return Params(params.a, params.delta, params.G * s, theta_target * s)
+    def params_at(s, gravity_from_start):
+        G = jnp.where(gravity_from_start, params.G, params.G * s)
+        return Params(params.a, params.delta, G, theta_target * s)
 
-    x_direct = initial_guess(cfg, params_at(1.0), scales)
-    x_easy = initial_guess(cfg, params_at(0.0), scales)
+    x_direct = initial_guess(cfg, params_at(0.0, True), scales)
+    x_easy = initial_guess(cfg, params_at(0.0, False), scales)
+    needs_continuation = (params.G > 0.0) | (theta_target > 0.0)
 
     def cond(carry):
-        x, s, ds, stage, n, iters = carry
+        x, s, ds, stage, gravity_on, n, iters = carry
         return (s < 1.0) & (n < cfg.max_continuation_steps) & (ds > 1e-3)
 
     def body(carry):
-        x, s, ds, stage, n, iters = carry
-        # stage 0: direct attempt; 1: easy problem; 2: continuation from (x, s).
-        s_try = jnp.where(stage == 0, 1.0, jnp.where(stage == 1, 0.0, jnp.minimum(1.0, s + ds)))
+        x, s, ds, stage, gravity_on, n, iters = carry
+        s_try = jnp.where(stage < 2, 0.0, jnp.minimum(1.0, s + ds))
         x_try = jnp.where(stage == 0, x_direct, jnp.where(stage == 1, x_easy, x))
-        res = damped_newton(cfg, x_try, (cfg, params_at(s_try), scales))
+        gravity_try = jnp.where(stage == 0, True, jnp.where(stage == 1, False, gravity_on))
+        res = damped_newton(cfg, x_try, (cfg, params_at(s_try, gravity_try), scales))
         ok = res.converged
         x = jnp.where(ok, res.x, x)
         s_new = jnp.where(ok, s_try, s)
-        # s = -1 marks "nothing solved yet".
+        # Stage 0 solved: the base problem already has the target gravity.
+        gravity_on = jnp.where(stage < 2, jnp.where(ok, gravity_try, gravity_on), gravity_on)
+        done_base = (stage < 2) & ok & ~needs_continuation
+        s_new = jnp.where(done_base, 1.0, s_new)
+        # Both base attempts failed: give up (s = 2 ends the loop as a failure).
         s_new = jnp.where((stage == 1) & ~ok, 2.0, s_new)
         ds = jnp.where(stage == 2, jnp.where(ok, 2.0 * ds, ds / 4.0), ds)
-        stage = jnp.minimum(stage + 1, 2)
-        return x, s_new, ds, stage, n + 1, iters + res.iterations
+        stage = jnp.where((stage == 0) & ok, 2, jnp.minimum(stage + 1, 2))
+        return x, s_new, ds, stage, gravity_on, n + 1, iters + res.iterations
 
-    init = (x_direct, jnp.array(-1.0), jnp.array(1.0), jnp.array(0), jnp.array(0), jnp.array(0))
-    x, s, ds, stage, n, iters = jax.lax.while_loop(cond, body, init)
+    init = (
+        x_direct,
+        jnp.array(-1.0),
+        jnp.array(1.0),
+        jnp.array(0),
+        jnp.array(True),
+        jnp.array(0),
+        jnp.array(0),
+    )
+    x, s, ds, stage, gravity_on, n, iters = jax.lax.while_loop(cond, body, init)
     converged = s == 1.0
     return x, converged, iters, n
+
+
+# ---------------------------------------------------------------------------------
+# Dense evaluation of a converged state: checks and profiles.
+
+
+def dense_states(cfg: ShootingConfig, x: Array, params: Params, scales: Scales, per_segment: int):
+    """States on `per_segment` points per segment (ends included), and `W(R)`.
+
+    `W = int_R0^R pi G r^2 dz` is the gravity correction to the first integral:
+    `Q(R) + W(R) = F` all along an exact solution (model.md).
+
+    **Returns:** `(R, y, W)`: material radii / Re, physical states (n, 5), `W` (n,).
+    """
+    edge, Y = unpack(cfg, x, params, scales)
+    sc = scales.state
+    beta = cfg.mesh_cluster
+    solver = _SOLVERS[cfg.solver]()
+    u = _node_u(cfg)
+
+    def vf(t, state, args):
+        y, _ = state
+        dy = rhs_u(t, y, edge.P0, edge.R0, params.G, sc, beta, cfg.material)
+        phys, dphys = y * sc, dy * sc
+        g, _ = mesh_map(t, beta)
+        r = (edge.R0 + (1.0 - edge.R0) * g) * (1.0 + phys[1])
+        return dy, jnp.pi * params.G * r**2 * dphys[3]
+
+    def one(u0, u1, y0):
+        ts = jnp.linspace(u0, u1, per_segment)
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(vf),
+            solver,
+            t0=u0,
+            t1=u1,
+            dt0=None,
+            y0=(y0, jnp.zeros(())),
+            saveat=diffrax.SaveAt(ts=ts),
+            stepsize_controller=_controller(cfg, lambda e: optx.rms_norm(e[0])),
+            max_steps=cfg.max_steps,
+            throw=False,
+        )
+        ok = sol.result == diffrax.RESULTS.successful
+        ys, Ws = sol.ys
+        return jnp.where(ok, ys, jnp.nan), jnp.where(ok, Ws, jnp.nan), ts
+
+    ys, Ws, ts = jax.vmap(one)(u[:-1], u[1:], Y)
+    # W restarts at each segment: accumulate the segment totals.
+    offsets = jnp.concatenate([jnp.zeros(1), jnp.cumsum(Ws[:, -1])[:-1]])
+    W = (Ws + offsets[:, None]).reshape(-1)
+    g, _ = mesh_map(ts.reshape(-1), beta)
+    R = edge.R0 + (1.0 - edge.R0) * g
+    return R, ys.reshape(-1, 5) * sc, W
+
+
+class Checks(eqx.Module):
+    """Validity figures of a converged state (nondimensional)."""
+
+    max_alpha: Array
+    min_T_phi: Array
+    first_integral_error: Array
+    finite: Array
+
+
+def check_state(cfg: ShootingConfig, x, params, scales, per_segment: int = 9) -> Checks:
+    """Dense checks: largest |alpha|, smallest T_phi, first-integral violation."""
+    edge, _ = unpack(cfg, x, params, scales)
+    F, _, _ = forces(cfg, edge, params)
+    R, y, W = dense_states(cfg, x, params, scales, per_segment)
+    lam_s, lam_phi = 1.0 + y[:, 0], 1.0 + y[:, 1]
+    T_s, T_phi = jax.vmap(cfg.material.tensions)(lam_s, lam_phi)
+    r = R * lam_phi
+    p = edge.P0 - params.G * y[:, 3]
+    Q = 2.0 * jnp.pi * r * T_s * jnp.sin(y[:, 2]) + jnp.pi * p * r**2
+    err = jnp.max(jnp.abs(Q + W - F)) / jnp.abs(F)
+    finite = jnp.all(jnp.isfinite(y)) & jnp.isfinite(err) & jnp.all(jnp.isfinite(x))
+    return Checks(
+        max_alpha=jnp.max(jnp.abs(y[:, 2])),
+        min_T_phi=jnp.min(T_phi),
+        first_integral_error=err,
+        finite=finite,
+    )

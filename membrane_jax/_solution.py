@@ -1,0 +1,113 @@
+"""Result types: the solution of a (batch of) indentation problem(s)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import numpy as np
+
+from ._custom_types import Array
+
+
+class RESULTS:
+    """Integer result codes carried by every lane, and their messages."""
+
+    successful = 0
+    no_convergence = 1
+    no_convergence_steep = 2
+    edge_folded = 3
+    verification_failed = 4
+    invalid_input = 5
+
+    messages = (
+        "",
+        "no convergence: the shooting Newton iteration and its continuation did not "
+        "converge from the cold start (a numerical failure; more shooting segments, "
+        "n_segments=..., may help)",
+        "no convergence while the edge angle approached pi/2: the membrane is close to "
+        "folding over the punch, where the model stops",
+        "outside the model: the meridian angle reaches pi/2 (the membrane folds over "
+        "the punch); no number is returned",
+        "verification failed: the converged state breaks the global vertical balance "
+        "(first integral) or the final Newton check",
+        "invalid input: a parameter is non-finite or out of range",
+    )
+
+    @classmethod
+    def message(cls, code: int) -> str:
+        return cls.messages[int(code)]
+
+
+class Profiles(eqx.Module):
+    """Distributions along the material radius, `0 <= R <= Re` (one row per case).
+
+    Under the punch (`R < R0`): stick, `lam = 1`, `T = 0`; slip and rounded, the
+    equibiaxial state `lam_s = lam_phi = a/R0`.
+
+    **Fields:** `R` (m, material radius), `r` (m, deformed radius), `z` (m),
+    `lam_s`, `lam_phi` (-), `T_s`, `T_phi` (N/m), `alpha` (rad).
+    """
+
+    R: Array
+    r: Array
+    z: Array
+    lam_s: Array
+    lam_phi: Array
+    T_s: Array
+    T_phi: Array
+    alpha: Array
+
+
+class Solution(eqx.Module):
+    """Solution of the indentation problem; arrays have the broadcast input shape.
+
+    **Fields:**
+
+    - `force`: total punch force `F = Fm + Fp` (N), eqs. 11–12.
+    - `force_membrane`: `Fm = 2 pi a T_s(R0+) sin(alpha0)` (N).
+    - `force_pressure`: `Fp = pi a^2 (P0 + rho g d)` (N).
+    - `pressure`: the liquid pressure constant `P0` (Pa); `p(z) = P0 - rho g z`.
+    - `R0`: material radius that ends at the punch edge (m); `a` for stick.
+    - `edge_angle`: meridian angle `alpha(R0+)` (rad).
+    - `edge_tension`: meridional tension `T_s(R0+)` (N/m).
+    - `lam_s0`, `lam_phi0`: stretches at `R0+` (-).
+    - `min_hoop_tension`: minimum of `T_phi` over `R0 <= R <= Re` (N/m), sampled
+      densely; `wrinkled` is true where it is negative (the real membrane wrinkles).
+    - `first_integral_error`: largest relative violation of the global vertical
+      balance `Q(R) + int pi rho g r^2 dz = F` along the membrane (-).
+    - `success`, `result` (code, see `RESULTS`), `message` (property),
+      `iterations` (Newton iterations, all continuation steps together).
+    - `contact`: the edge law used ("stick", "slip" (A4) or "rounded").
+    - `profiles`: `Profiles` when requested, else None.
+
+    Values of failed lanes are NaN; check `success`.
+    """
+
+    force: Array
+    force_membrane: Array
+    force_pressure: Array
+    pressure: Array
+    R0: Array
+    edge_angle: Array
+    edge_tension: Array
+    lam_s0: Array
+    lam_phi0: Array
+    min_hoop_tension: Array
+    wrinkled: Array
+    first_integral_error: Array
+    success: Array
+    result: Array
+    iterations: Array
+    contact: str = eqx.field(static=True)
+    profiles: Profiles | None = None
+
+    @property
+    def message(self) -> np.ndarray:
+        """Readable reason per case ("" where successful), as a numpy str array."""
+        codes = np.asarray(self.result)
+        out = np.vectorize(RESULTS.message, otypes=[object])(codes) if codes.size else codes
+        return np.asarray(out, dtype=str).reshape(codes.shape)
+
+    @property
+    def force_pressure_ratio(self) -> Array:
+        """`Fp / F` (-), the pressure's share of the force (paper Fig. 9)."""
+        return self.force_pressure / self.force

@@ -1,0 +1,342 @@
+"""The public forward solver: SI parameters in, `Solution` out.
+
+Data flow: SI parameters -> nondimensional `Params` (a/Re, d/Re, G) -> cold-start
+multiple shooting (`continuation_solve`, not differentiated) -> an optimistix Newton
+polish from the converged point (implicit differentiation of the root, so `jax.grad`
+and `jax.jacfwd` of the force never unroll iterations) -> checks -> SI outputs.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from . import _validate
+from ._guess import profile_guess
+from ._material import AbstractMaterial, NeoHookean
+from ._shooting import (
+    Params,
+    ShootingConfig,
+    check_state,
+    continuation_solve,
+    dense_states,
+    forces,
+    make_scales,
+    residual,
+    unpack,
+)
+from ._solution import RESULTS, Profiles, Solution
+
+SEGMENT_LADDER = (16, 32, 64, 128)
+# Segments per unit of k (Re - a), k = sqrt(rho g / T) the inverse boundary-layer
+# width of the guess: measured, 16 segments fail beyond k (Re - a) ~ 15.
+_SEGMENTS_PER_DECAY = 1.3
+
+
+class SolverError(RuntimeError):
+    """Raised by `solve(..., throw=True)` when some case did not succeed."""
+
+
+def _is_concrete(*values: Any) -> bool:
+    return not any(isinstance(v, jax.core.Tracer) for v in values)
+
+
+@jax.jit
+def _decay_number(a, delta, G):
+    """`k (1 - a)` of the guess: how many boundary-layer widths fit in Re - a."""
+
+    def one(a, delta, G):
+        R = a + (1.0 - a) * jnp.linspace(0.0, 1.0, 400)
+        _, _, _, T, _ = profile_guess(R, a, a, delta, G)
+        return jnp.sqrt(G / T) * (1.0 - a)
+
+    return jax.vmap(one)(a, delta, G)
+
+
+def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """Number of shooting segments per case, from the ladder (nondimensional inputs)."""
+    k = np.asarray(_decay_number(jnp.asarray(a), jnp.asarray(delta), jnp.asarray(G)))
+    need = _SEGMENTS_PER_DECAY * np.where(np.isfinite(k), k, 0.0)
+    ladder = np.asarray(SEGMENT_LADDER)
+    index = np.searchsorted(ladder, need)
+    return ladder[np.minimum(index, len(ladder) - 1)]
+
+
+class _LaneOutput(eqx.Module):
+    F: Any
+    Fm: Any
+    Fp: Any
+    P0: Any
+    R0: Any
+    alpha0: Any
+    T_s0: Any
+    lam_s0: Any
+    lam_phi0: Any
+    min_T_phi: Any
+    first_integral_error: Any
+    result: Any
+    iterations: Any
+    profile: Any
+
+
+def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
+    theta = 1.0 if cfg.contact == "stick" else 0.0
+    params = Params(a, delta, G, jnp.asarray(theta))
+    x_cold, converged, iterations, _ = continuation_solve(cfg, jax.lax.stop_gradient(params))
+    x_cold = jax.lax.stop_gradient(x_cold)
+    scales = make_scales(cfg, params)
+
+    def fn(x, p):
+        return residual(x, (cfg, p, scales))
+
+    root = optx.root_find(
+        fn,
+        optx.Newton(rtol=polish_tol, atol=polish_tol),
+        x_cold,
+        args=params,
+        max_steps=8,
+        throw=False,
+    )
+    x = root.value
+    edge, _ = unpack(cfg, x, params, scales)
+    F, Fm, Fp = forces(cfg, edge, params)
+    T_s0, _ = cfg.material.tensions(1.0 + edge.e_s, 1.0 + edge.e_phi)
+    checks = check_state(cfg, jax.lax.stop_gradient(x), jax.lax.stop_gradient(params), scales)
+
+    polished = root.result == optx.RESULTS.successful
+    folded = checks.max_alpha >= 0.5 * jnp.pi
+    verified = checks.finite & (checks.first_integral_error < 1e-6) & polished
+    steep = jnp.abs(edge.alpha) > 1.3
+    result = jnp.where(
+        ~converged,
+        jnp.where(steep, RESULTS.no_convergence_steep, RESULTS.no_convergence),
+        jnp.where(folded, RESULTS.edge_folded, jnp.where(verified, RESULTS.successful, RESULTS.verification_failed)),
+    )
+    ok = result == RESULTS.successful
+    nan = jnp.nan
+
+    def mask(v):
+        return jnp.where(ok, v, nan)
+
+    profile = None
+    if n_profile:
+        per_segment = max(2, math.ceil(n_profile / cfg.n_segments) + 1)
+        R, y, _ = dense_states(cfg, x, params, scales, per_segment)
+        profile = jax.tree_util.tree_map(mask, (R, y, edge.R0, edge.e_phi))
+    return _LaneOutput(
+        F=mask(F),
+        Fm=mask(Fm),
+        Fp=mask(Fp),
+        P0=mask(edge.P0),
+        R0=mask(edge.R0),
+        alpha0=mask(edge.alpha),
+        T_s0=mask(T_s0),
+        lam_s0=mask(1.0 + edge.e_s),
+        lam_phi0=mask(1.0 + edge.e_phi),
+        min_T_phi=mask(checks.min_T_phi),
+        first_integral_error=jnp.where(checks.finite, checks.first_integral_error, nan),
+        result=result,
+        iterations=iterations,
+        profile=profile,
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
+    lane = functools.partial(_solve_lane, cfg, polish_tol, n_profile)
+    return jax.vmap(lane)(a, delta, G)
+
+
+def _profiles_si(cfg, out: _LaneOutput, a, Re, C, n_under: int = 16) -> Profiles:
+    """Profiles in SI on `0 <= R <= Re`, the flat part under the punch prepended."""
+    R_nd, y, R0, e_phi0 = out.profile
+    lam_s, lam_phi = 1.0 + y[..., 0], 1.0 + y[..., 1]
+    T_s, T_phi = jax.vmap(jax.vmap(cfg.material.tensions))(lam_s, lam_phi)
+    t = jnp.linspace(0.0, 1.0, n_under, endpoint=False)
+    R_under = R0[:, None] * t[None, :]
+    lam_under = jnp.broadcast_to((1.0 + e_phi0)[:, None], R_under.shape)
+    T_under, _ = jax.vmap(jax.vmap(cfg.material.tensions))(lam_under, lam_under)
+    z_under = y[:, :1, 3] * jnp.ones_like(R_under)
+
+    def cat(under, over):
+        return jnp.concatenate([under, over], axis=1)
+
+    Re_ = Re[:, None]
+    C_ = C[:, None]
+    return Profiles(
+        R=cat(R_under, R_nd) * Re_,
+        r=cat(R_under * lam_under, R_nd * lam_phi) * Re_,
+        z=cat(z_under, y[..., 3]) * Re_,
+        lam_s=cat(lam_under, lam_s),
+        lam_phi=cat(lam_under, lam_phi),
+        T_s=cat(T_under, T_s) * C_,
+        T_phi=cat(T_under, T_phi) * C_,
+        alpha=cat(jnp.zeros_like(R_under), y[..., 2]),
+    )
+
+
+def solve(
+    E: Any,
+    h0: Any,
+    depth: Any,
+    contact: str = "stick",
+    a: Any = 5.5e-3,
+    Re: Any = 0.05,
+    rho: Any = 1000.0,
+    g: Any = 9.81,
+    *,
+    profiles: bool = False,
+    n_profile_points: int = 256,
+    throw: bool = True,
+    n_segments: int | None = None,
+    rtol: float = 1e-10,
+    solver: str = "dopri8",
+    material: AbstractMaterial = NeoHookean(),
+) -> Solution:
+    """Solve the indentation of a membrane on an incompressible liquid.
+
+    Array-valued parameters broadcast together and are solved as one `vmap`-ed batch
+    in which every case succeeds or fails on its own. `jax.grad` / `jax.jacfwd` of
+    the outputs with respect to any numeric parameter work (implicit differentiation
+    of the shooting root); under such a transform the inputs are not validated.
+
+    **Arguments:**
+
+    - `E`: Young's modulus of the membrane (Pa), > 0.
+    - `h0`: membrane thickness (m), > 0.
+    - `depth`: indentation depth `d` of the punch (m), > 0 (the paper's `z0 = -d`).
+    - `contact`: "stick" (no slip, eq. 5), "slip" (frictionless flat face, A4) or
+      "rounded" (frictionless rounded edge, continuous meridional tension).
+    - `a`: punch radius (m), 0 < a < Re.
+    - `Re`: clamped outer radius of the membrane (m).
+    - `rho`: liquid density (kg/m^3), >= 0; `rho = 0` switches gravity off.
+    - `g`: gravitational acceleration (m/s^2), >= 0.
+    - `profiles`: also return `Solution.profiles` (costs one dense pass more).
+    - `n_profile_points`: approximate number of profile points on `R0 <= R <= Re`.
+    - `throw`: raise `SolverError` if any case fails (use False for batches).
+    - `n_segments`: shooting segments; default chosen per case from the expected
+      boundary-layer width (16 to 128).
+    - `rtol`: relative tolerance of the ODE integration (the force is accurate to
+      about this, relative); the Newton tolerance follows it.
+    - `solver`: diffrax solver: "dopri8" (default), "tsit5", "dopri5" or "kvaerno5".
+    - `material`: strain-energy law, `NeoHookean()` by default.
+
+    **Returns:** a `Solution` (SI units; see its docstring).
+    """
+    numeric = dict(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, g=g)
+    concrete = _is_concrete(*numeric.values())
+    if concrete:
+        checked = _validate.check_parameters(contact=contact, **numeric)
+        contact = checked.pop("contact")
+        shape = np.shape(checked["E"])
+        values = {k: jnp.asarray(np.reshape(v, -1)) for k, v in checked.items()}
+    else:
+        contact = _validate.check_contact(contact)
+        arrays = jnp.broadcast_arrays(*[jnp.asarray(v, dtype=jnp.float64) for v in numeric.values()])
+        shape = arrays[0].shape
+        values = {k: jnp.reshape(v, -1) for k, v in zip(numeric, arrays)}
+
+    E_, h0_, d_, a_, Re_, rho_, g_ = (values[k] for k in ("E", "h0", "depth", "a", "Re", "rho", "g"))
+    C = E_ * h0_ / 3.0
+    a_nd, delta, G = a_ / Re_, d_ / Re_, rho_ * g_ * Re_**2 / C
+    n = a_nd.shape[0]
+
+    if n_segments is not None:
+        seg = np.full(n, int(n_segments))
+    elif concrete:
+        seg = segments_for(np.asarray(a_nd), np.asarray(delta), np.asarray(G))
+    else:
+        seg = np.full(n, SEGMENT_LADDER[1])
+
+    polish_tol = max(10.0 * rtol, 1e-9)
+    n_profile = int(n_profile_points) if profiles else 0
+    outputs: list[tuple[np.ndarray, _LaneOutput, ShootingConfig]] = []
+    for N in np.unique(seg):
+        cfg = ShootingConfig(
+            contact=contact,
+            n_segments=int(N),
+            solver=solver,
+            rtol=rtol,
+            atol=rtol * 1e-2,
+            newton_tol=max(rtol * 10.0, 1e-10),
+            material=material,
+        )
+        idx = np.nonzero(seg == N)[0]
+        take = (lambda v: v) if len(idx) == n else (lambda v: v[idx])
+        outputs.append((idx, _solve_batch(cfg, polish_tol, n_profile, take(a_nd), take(delta), take(G)), cfg))
+
+    def gather(field):
+        if len(outputs) == 1:
+            return getattr(outputs[0][1], field)
+        first = getattr(outputs[0][1], field)
+        full = jnp.zeros((n,) + first.shape[1:], first.dtype)
+        for idx, out, _ in outputs:
+            full = full.at[idx].set(getattr(out, field))
+        return full
+
+    scale_F = C * Re_
+    scale_P = C / Re_
+    F, Fm, Fp = gather("F") * scale_F, gather("Fm") * scale_F, gather("Fp") * scale_F
+    result = gather("result")
+    min_T_phi = gather("min_T_phi") * C
+
+    def shaped(v):
+        return jnp.reshape(v, shape)
+
+    profs = None
+    if profiles:
+        parts = []
+        for idx, out, cfg in outputs:
+            parts.append((idx, _profiles_si(cfg, out, a_nd[idx], Re_[idx], C[idx])))
+        if len(parts) == 1:
+            profs = parts[0][1]
+        else:
+            # Different segment counts give different profile lengths: pad with NaN.
+            width = max(p.R.shape[1] for _, p in parts)
+            leaves = {}
+            for name in Profiles.__dataclass_fields__:
+                full = jnp.full((n, width), jnp.nan)
+                for idx, p in parts:
+                    v = getattr(p, name)
+                    full = full.at[idx, : v.shape[1]].set(v)
+                leaves[name] = full
+            profs = Profiles(**leaves)
+        profs = jax.tree_util.tree_map(lambda v: jnp.reshape(v, shape + v.shape[-1:]), profs)
+
+    sol = Solution(
+        force=shaped(F),
+        force_membrane=shaped(Fm),
+        force_pressure=shaped(Fp),
+        pressure=shaped(gather("P0") * scale_P),
+        R0=shaped(gather("R0") * Re_),
+        edge_angle=shaped(gather("alpha0")),
+        edge_tension=shaped(gather("T_s0") * C),
+        lam_s0=shaped(gather("lam_s0")),
+        lam_phi0=shaped(gather("lam_phi0")),
+        min_hoop_tension=shaped(min_T_phi),
+        wrinkled=shaped(min_T_phi < 0.0),
+        first_integral_error=shaped(gather("first_integral_error")),
+        success=shaped(result == RESULTS.successful),
+        result=shaped(result),
+        iterations=shaped(gather("iterations")),
+        contact=contact,
+        profiles=profs,
+    )
+    if throw and _is_concrete(sol.result):
+        bad = np.nonzero(np.reshape(np.asarray(sol.result), -1) != RESULTS.successful)[0]
+        if bad.size:
+            codes = np.reshape(np.asarray(sol.result), -1)
+            lines = [f"case {int(i)}: {RESULTS.message(codes[i])}" for i in bad[:10]]
+            more = f" (and {bad.size - 10} more)" if bad.size > 10 else ""
+            raise SolverError(
+                f"{bad.size} of {codes.size} case(s) failed{more}; pass throw=False to get "
+                "the per-case results:\n" + "\n".join(lines)
+            )
+    return sol
