@@ -25,6 +25,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 import optimistix as optx
 
 from ._custom_types import Array, Scalar
@@ -269,45 +270,63 @@ def forces(cfg: ShootingConfig, edge: EdgeState, params: Params):
 # Initial guess.
 
 
-def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 32):
-    """Physical node states `(n_segments + 1, 5)`, `P0` and `e_phi(R0+)` of the guess.
-
-    The profile comes from `profile_guess`; the meridional strain is taken uniform and
-    chosen so that the radial displacement `u = r - R` (from `du/dR = lam_s cos(alpha) - 1`)
-    returns to zero at the clamp; `e_phi = u / R`.
-    """
-    a, delta, G = params.a, params.delta, params.G
-    n_fine = cfg.n_segments * points_per_segment + 1
-    g, _ = mesh_map(jnp.linspace(0.0, 1.0, n_fine), cfg.mesh_cluster)
+def _guess_nodes_numpy(contact, n_segments, beta, points_per_segment, a, delta, G, theta):
+    """NumPy body of `guess_nodes`; inputs of any common shape, batched over it."""
+    lead = np.shape(a)
+    a, delta, G, theta = (np.asarray(v, dtype=np.float64).reshape(-1, 1) for v in (a, delta, G, theta))
+    n_fine = n_segments * points_per_segment + 1
+    u = np.linspace(0.0, 1.0, n_fine)[None, :]
+    g = u - beta * np.sin(2 * np.pi * u) / (2 * np.pi)
     R = a + (1.0 - a) * g
-    z, dz, e_mean, _, P0 = profile_guess(R, a, a, delta, G)
-    cos_a = 1.0 / jnp.sqrt(1.0 + dz**2)
-    alpha = jnp.arctan(dz)
-
-    def cumtrapz(f):
-        return jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (f[1:] + f[:-1]) * jnp.diff(R))])
-
-    if cfg.contact == "slip":
-        e_phi0 = e_mean
-    else:
-        e_phi0 = (1.0 - params.theta) * e_mean
+    z, dz, e_mean, _, P0 = profile_guess(R, a, delta, G)
+    cos_a = 1.0 / np.sqrt(1.0 + dz**2)
+    alpha = np.arctan(dz)
+    e_phi0 = e_mean[:, None] * (1.0 if contact == "slip" else (1.0 - theta))
     # Material points moved vertically only (u = 0) is kinematically consistent with
     # e_phi = 0 and lam_s = 1/cos(alpha); e_phi(R0+) is then relaxed linearly to 0.
     e_s = 1.0 / cos_a - 1.0
     e_phi = e_phi0 * (1.0 - g)
     r = R * (1.0 + e_phi)
-    dr = jnp.gradient(r, R)
-    V = cumtrapz(2.0 * jnp.pi * r * z * dr)
-    states = jnp.stack([e_s, e_phi, alpha, z, V], axis=1)
-    nodes = states[::points_per_segment]
-    if cfg.contact != "slip":
-        nodes = nodes.at[0, 0].set(jnp.where(params.theta < 1.0, e_phi0, nodes[0, 0]))
-    return nodes, P0, e_phi0
+    dr = np.gradient(r, axis=1) / np.gradient(R, axis=1)
+    f = 2.0 * np.pi * r * z * dr
+    V = np.concatenate(
+        [np.zeros_like(a), np.cumsum(0.5 * (f[:, 1:] + f[:, :-1]) * np.diff(R, axis=1), axis=1)],
+        axis=1,
+    )
+    nodes = np.stack([e_s, e_phi, alpha, z, V], axis=2)[:, ::points_per_segment]
+    if contact != "slip":
+        nodes[:, 0, 0] = np.where(theta[:, 0] < 1.0, e_phi0[:, 0], nodes[:, 0, 0])
+    return (
+        nodes.reshape(lead + nodes.shape[1:]),
+        P0.reshape(lead),
+        e_phi0.reshape(lead),
+    )
 
 
-def make_scales(cfg: ShootingConfig, params: Params) -> Scales:
-    """Magnitudes of the state components and of `P0`, from the guess at `params`."""
-    nodes, P0, _ = guess_nodes(cfg, params)
+def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 32):
+    """Physical node states `(n_segments + 1, 5)`, `P0` and `e_phi(R0+)` of the guess.
+
+    The profile comes from `profile_guess` (the Bessel-function membrane solution);
+    material points are taken to move vertically (`lam_s = 1/cos(alpha)`), which is
+    consistent with `e_phi = 0`; slip and rounded edges start from a mean hoop strain
+    at R0+ relaxed linearly to 0 at the clamp. Not differentiated (NumPy callback).
+    """
+    p = jax.lax.stop_gradient(params)
+    shapes = (
+        jax.ShapeDtypeStruct((cfg.n_segments + 1, 5), jnp.float64),
+        jax.ShapeDtypeStruct((), jnp.float64),
+        jax.ShapeDtypeStruct((), jnp.float64),
+    )
+    fn = functools.partial(
+        _guess_nodes_numpy, cfg.contact, cfg.n_segments, cfg.mesh_cluster, points_per_segment
+    )
+    theta = jnp.broadcast_to(jnp.asarray(p.theta, jnp.float64), jnp.shape(p.a))
+    G = jnp.broadcast_to(jnp.asarray(p.G, jnp.float64), jnp.shape(p.a))
+    return jax.pure_callback(fn, shapes, p.a, p.delta, G, theta, vmap_method="broadcast_all")
+
+
+def scales_from_guess(params: Params, nodes: Array, P0: Array) -> Scales:
+    """Magnitudes of the state components and of `P0`, from guessed node states."""
     tiny = 1e-300
     e = jnp.maximum(jnp.max(jnp.abs(nodes[:, :2])), tiny)
     alpha = jnp.maximum(jnp.max(jnp.abs(nodes[:, 2])), tiny)
@@ -317,14 +336,25 @@ def make_scales(cfg: ShootingConfig, params: Params) -> Scales:
     return jax.lax.stop_gradient(Scales(state=state, P0=P_scale))
 
 
-def initial_guess(cfg: ShootingConfig, params: Params, scales: Scales) -> Array:
-    """Cold-start unknowns (scaled) from `guess_nodes`."""
-    nodes, P0, e_phi0 = guess_nodes(cfg, params)
+def make_scales(cfg: ShootingConfig, params: Params) -> Scales:
+    """Scales from the guess at `params` (see `scales_from_guess`)."""
+    nodes, P0, _ = guess_nodes(cfg, params)
+    return scales_from_guess(params, nodes, P0)
+
+
+def pack_guess(cfg: ShootingConfig, guess, scales: Scales) -> Array:
+    """Scaled unknowns from `guess_nodes` output."""
+    nodes, P0, e_phi0 = guess
     sc = scales.state
     y0 = nodes[0]
     head = jnp.stack([y0[0] / sc[0], y0[2] / sc[2], e_phi0 / sc[1]])[: cfg.n_head]
     body = nodes[1:-1] / sc
     return jnp.concatenate([head, body.reshape(-1), (P0 / scales.P0)[None]])
+
+
+def initial_guess(cfg: ShootingConfig, params: Params, scales: Scales) -> Array:
+    """Cold-start unknowns (scaled) from `guess_nodes`."""
+    return pack_guess(cfg, guess_nodes(cfg, params), scales)
 
 
 # ---------------------------------------------------------------------------------
@@ -403,14 +433,17 @@ def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any,
 
     **Returns:** `(x, converged, total Newton iterations, Newton solves)`.
     """
-    scales = make_scales(cfg, params)
     theta_target = 1.0 if cfg.contact == "stick" else 0.0
 
     def params_at(s, gravity_from_start):
         G = jnp.where(gravity_from_start, params.G, params.G * s)
         return Params(params.a, params.delta, G, theta_target * s)
 
-    x_direct = initial_guess(cfg, params_at(0.0, True), scales)
+    guess_direct = guess_nodes(cfg, params_at(0.0, True))
+    # The scales must not depend on theta (stick/rounded share them): theta enters
+    # the guess only through the e_phi(R0+) of node 0.
+    scales = make_scales(cfg, params)
+    x_direct = pack_guess(cfg, guess_direct, scales)
     x_easy = initial_guess(cfg, params_at(0.0, False), scales)
     needs_continuation = (params.G > 0.0) | (theta_target > 0.0)
 

@@ -19,7 +19,7 @@ import numpy as np
 import optimistix as optx
 
 from . import _validate
-from ._guess import profile_guess
+from ._guess import decay_number
 from ._material import AbstractMaterial, NeoHookean
 from ._shooting import (
     Params,
@@ -48,21 +48,9 @@ def _is_concrete(*values: Any) -> bool:
     return not any(isinstance(v, jax.core.Tracer) for v in values)
 
 
-@jax.jit
-def _decay_number(a, delta, G):
-    """`k (1 - a)` of the guess: how many boundary-layer widths fit in Re - a."""
-
-    def one(a, delta, G):
-        R = a + (1.0 - a) * jnp.linspace(0.0, 1.0, 400)
-        _, _, _, T, _ = profile_guess(R, a, a, delta, G)
-        return jnp.sqrt(G / T) * (1.0 - a)
-
-    return jax.vmap(one)(a, delta, G)
-
-
 def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray) -> np.ndarray:
     """Number of shooting segments per case, from the ladder (nondimensional inputs)."""
-    k = np.asarray(_decay_number(jnp.asarray(a), jnp.asarray(delta), jnp.asarray(G)))
+    k = decay_number(a, delta, G)
     need = _SEGMENTS_PER_DECAY * np.where(np.isfinite(k), k, 0.0)
     ladder = np.asarray(SEGMENT_LADDER)
     index = np.searchsorted(ladder, need)
