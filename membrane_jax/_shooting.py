@@ -34,6 +34,8 @@ from ._guess import profile_guess
 from ._ode import mesh_map, rhs_u
 
 CONTACT_LAWS = ("stick", "slip", "rounded")
+# Depth / Re of the easy problem that starts the continuation when the direct solve fails.
+_EASY_DEPTH = 0.08
 _SOLVERS = {
     "tsit5": diffrax.Tsit5,
     "dopri5": diffrax.Dopri5,
@@ -427,17 +429,24 @@ def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any,
 
     The base problem is the target with the rounded edge law in place of stick (the
     rounded law converges from the guess far more often). Stage 0 solves it from the
-    guess; if that fails, stage 1 solves it without gravity. Then adaptive continuation
-    steps in `s` move `(theta, G)` from where the last success was to the target
-    (`theta = theta_target s`, and `G = G_target` if stage 0 succeeded, else `G s`).
+    guess; if that fails, stage 1 solves it without gravity and at a depth of at most
+    `_EASY_DEPTH` Re. Then adaptive continuation steps in `s` move `(theta, G, d)` from
+    where the last success was to the target (`theta = theta_target s`; gravity and
+    depth at the target if stage 0 succeeded, else `G s` and `d_easy + (d - d_easy) s`).
 
     **Returns:** `(x, converged, total Newton iterations, Newton solves)`.
     """
     theta_target = 1.0 if cfg.contact == "stick" else 0.0
 
+    # The easy problem also caps the depth: deep cases continue in depth from there.
+    delta_easy = jnp.minimum(params.delta, _EASY_DEPTH)
+
     def params_at(s, gravity_from_start):
         G = jnp.where(gravity_from_start, params.G, params.G * s)
-        return Params(params.a, params.delta, G, theta_target * s)
+        delta = jnp.where(
+            gravity_from_start, params.delta, delta_easy + (params.delta - delta_easy) * s
+        )
+        return Params(params.a, delta, G, theta_target * s)
 
     guess_direct = guess_nodes(cfg, params_at(0.0, True))
     # The scales must not depend on theta (stick/rounded share them): theta enters
@@ -445,7 +454,7 @@ def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any,
     scales = make_scales(cfg, params)
     x_direct = pack_guess(cfg, guess_direct, scales)
     x_easy = initial_guess(cfg, params_at(0.0, False), scales)
-    needs_continuation = (params.G > 0.0) | (theta_target > 0.0)
+    needs_continuation = (params.G > 0.0) | (theta_target > 0.0) | (params.delta > delta_easy)
 
     def cond(carry):
         x, s, ds, stage, gravity_on, n, iters = carry
