@@ -17,6 +17,7 @@ class RESULTS:
     edge_folded = 3
     verification_failed = 4
     invalid_input = 5
+    boundary_layer_too_thin = 6
 
     messages = (
         "",
@@ -30,6 +31,9 @@ class RESULTS:
         "verification failed: the converged state breaks the global vertical balance "
         "(first integral) or the final Newton check",
         "invalid input: a parameter is non-finite or out of range",
+        "not attempted: the gravity boundary layer (width Re/k, k = sqrt(rho g / T)) is "
+        "thinner than 128 shooting segments resolve (k (Re - a) / Re > 100; a numerical "
+        "limit of this solver, not of the model; pass n_segments=... to force a try)",
     )
 
     @classmethod

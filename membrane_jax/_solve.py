@@ -48,13 +48,21 @@ def _is_concrete(*values: Any) -> bool:
     return not any(isinstance(v, jax.core.Tracer) for v in values)
 
 
+# Beyond this many boundary-layer widths in Re - a, 128 segments are not enough.
+MAX_DECAY_NUMBER = 100.0
+
+
 def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray) -> np.ndarray:
-    """Number of shooting segments per case, from the ladder (nondimensional inputs)."""
+    """Number of shooting segments per case, from the ladder (nondimensional inputs).
+
+    0 marks a case whose boundary layer is too thin to attempt (see `RESULTS`).
+    """
     k = decay_number(a, delta, G)
     need = _SEGMENTS_PER_DECAY * np.where(np.isfinite(k), k, 0.0)
     ladder = np.asarray(SEGMENT_LADDER)
     index = np.searchsorted(ladder, need)
-    return ladder[np.minimum(index, len(ladder) - 1)]
+    seg = ladder[np.minimum(index, len(ladder) - 1)]
+    return np.where(need > _SEGMENTS_PER_DECAY * MAX_DECAY_NUMBER, 0, seg)
 
 
 class _LaneOutput(eqx.Module):
@@ -210,7 +218,7 @@ def solve(
     - `n_profile_points`: approximate number of profile points on `R0 <= R <= Re`.
     - `throw`: raise `SolverError` if any case fails (use False for batches).
     - `n_segments`: shooting segments; default chosen per case from the expected
-      boundary-layer width (16 to 128).
+      boundary-layer width (16 to 128; cases beyond 128 are reported, not tried).
     - `rtol`: relative tolerance of the ODE integration (the force is accurate to
       about this, relative); the Newton tolerance follows it.
     - `solver`: diffrax solver: "dopri8" (default), "tsit5", "dopri5" or "kvaerno5".
@@ -246,7 +254,8 @@ def solve(
     polish_tol = max(10.0 * rtol, 1e-9)
     n_profile = int(n_profile_points) if profiles else 0
     outputs: list[tuple[np.ndarray, _LaneOutput, ShootingConfig]] = []
-    for N in np.unique(seg):
+    skipped = np.nonzero(seg == 0)[0]
+    for N in np.unique(seg[seg > 0]):
         cfg = ShootingConfig(
             contact=contact,
             n_segments=int(N),
@@ -261,10 +270,14 @@ def solve(
         outputs.append((idx, _solve_batch(cfg, polish_tol, n_profile, take(a_nd), take(delta), take(G)), cfg))
 
     def gather(field):
-        if len(outputs) == 1:
+        if len(outputs) == 1 and not skipped.size:
             return getattr(outputs[0][1], field)
-        first = getattr(outputs[0][1], field)
-        full = jnp.zeros((n,) + first.shape[1:], first.dtype)
+        if field == "result":
+            full = jnp.full((n,), RESULTS.boundary_layer_too_thin)
+        elif field == "iterations":
+            full = jnp.zeros((n,), int)
+        else:
+            full = jnp.full((n,), jnp.nan)
         for idx, out, _ in outputs:
             full = full.at[idx].set(getattr(out, field))
         return full
@@ -279,11 +292,14 @@ def solve(
         return jnp.reshape(v, shape)
 
     profs = None
-    if profiles:
+    if profiles and not outputs:
+        empty = jnp.full((n, 1), jnp.nan)
+        profs = Profiles(*(empty for _ in Profiles.__dataclass_fields__))
+    elif profiles:
         parts = []
         for idx, out, cfg in outputs:
             parts.append((idx, _profiles_si(cfg, out, a_nd[idx], Re_[idx], C[idx])))
-        if len(parts) == 1:
+        if len(parts) == 1 and not skipped.size:
             profs = parts[0][1]
         else:
             # Different segment counts give different profile lengths: pad with NaN.
