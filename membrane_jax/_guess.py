@@ -104,21 +104,22 @@ def _basis(R, R0, a, k):
 
 def _profile(R, R0, a, delta, k):
     """`z`, `dz/dR` on `R` (B, M) and the constants `c` (B, 3) of the guess profile."""
-    (f1, d1, i1), (f2, d2, i2) = _basis(R, R0, a, k)
-    (f1a, _, _), (f2a, _, _) = _basis(R0, R0, a, k)
-    (f1b, _, _), (f2b, _, _) = _basis(np.ones_like(R0), R0, a, k)
+    # One basis evaluation on [R0, 1, R...] (NumPy call overhead dominates here).
+    grid = np.concatenate([R0 * np.ones_like(R[:, :1]), np.ones_like(R[:, :1]), R], axis=1)
+    (f1, d1, i1), (f2, d2, i2) = _basis(grid, R0, a, k)
     one = np.ones_like(R0)
     A = np.stack(
         [
-            np.concatenate([one, f1a, f2a], axis=1),
-            np.concatenate([one, f1b, f2b], axis=1),
+            np.concatenate([one, f1[:, :1], f2[:, :1]], axis=1),
+            np.concatenate([one, f1[:, 1:2], f2[:, 1:2]], axis=1),
             np.concatenate([(1 - R0**2) / 2, i1, i2], axis=1),
         ],
         axis=1,
     )
     b = np.concatenate([-delta, 0.0 * one, a**2 * delta / 2], axis=1)
     c = np.linalg.solve(A, b[..., None])[..., 0]
-    return c[:, :1] + c[:, 1:2] * f1 + c[:, 2:3] * f2, c[:, 1:2] * d1 + c[:, 2:3] * d2, c
+    z = c[:, :1] + c[:, 1:2] * f1[:, 2:] + c[:, 2:3] * f2[:, 2:]
+    return z, c[:, 1:2] * d1[:, 2:] + c[:, 2:3] * d2[:, 2:], c
 
 
 def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
@@ -135,18 +136,23 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
     a, delta, G = (np.asarray(v, dtype=np.float64).reshape(-1, 1) for v in (a, delta, G))
     R0 = a
 
-    def mean_strain(dz):
+    # The fixed point only needs the mean strain: a coarse grid (clustered at both
+    # ends like the shooting mesh) does.
+    u = np.linspace(0.0, 1.0, 97)[None, :]
+    R_coarse = R0 + (1.0 - R0) * (u - 0.9 * np.sin(2 * np.pi * u) / (2 * np.pi))
+
+    def mean_strain(dz, grid):
         f = 0.5 * dz**2
-        return np.sum(0.5 * (f[:, 1:] + f[:, :-1]) * np.diff(R, axis=1), axis=1, keepdims=True) / (
+        return np.sum(0.5 * (f[:, 1:] + f[:, :-1]) * np.diff(grid, axis=1), axis=1, keepdims=True) / (
             1.0 - R0
         )
 
-    _, dz, _ = _profile(R, R0, a, delta, np.zeros_like(G))
-    e = mean_strain(dz)
+    _, dz, _ = _profile(R_coarse, R0, a, delta, np.zeros_like(G))
+    e = mean_strain(dz, R_coarse)
     for _ in range(n_fixed_point):
         k = np.sqrt(G / (5.0 * e))
-        _, dz, _ = _profile(R, R0, a, delta, k)
-        e = np.sqrt(e * mean_strain(dz))
+        _, dz, _ = _profile(R_coarse, R0, a, delta, k)
+        e = np.sqrt(e * mean_strain(dz, R_coarse))
     T = 5.0 * e
     k = np.sqrt(G / T)
     z, dz, c = _profile(R, R0, a, delta, k)
@@ -159,7 +165,7 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
 def decay_number(a, delta, G):
     """`k (1 - a)` of the guess: how many boundary-layer widths fit in `Re - a`."""
     a = np.asarray(a, dtype=np.float64).reshape(-1)
-    R = a[:, None] + (1.0 - a[:, None]) * np.linspace(0.0, 1.0, 400)[None, :]
+    R = a[:, None] + (1.0 - a[:, None]) * np.linspace(0.0, 1.0, 2)[None, :]
     _, _, _, T, _ = profile_guess(R, a, delta, G)
     with np.errstate(all="ignore"):
         return np.sqrt(np.asarray(G, dtype=np.float64).reshape(-1) / T) * (1.0 - a)

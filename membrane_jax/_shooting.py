@@ -70,8 +70,8 @@ class ShootingConfig:
     atol: float = 1e-12
     max_steps: int = 4096
     newton_tol: float = 1e-9
-    newton_max_iter: int = 16
-    max_continuation_steps: int = 16
+    newton_max_iter: int = 12
+    max_continuation_steps: int = 10
     material: AbstractMaterial = NeoHookean()
 
     @property
@@ -424,7 +424,9 @@ def damped_newton(cfg: ShootingConfig, x0: Array, args) -> NewtonResult:
     return NewtonResult(x=x, converged=done & ~failed, iterations=it, residual_norm=jnp.max(jnp.abs(r)))
 
 
-def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any, Array, Array]:
+def continuation_solve(
+    cfg: ShootingConfig, params: Params
+) -> tuple[Array, Array, Array, Array, Scales]:
     """Cold-start solve of one case.
 
     The base problem is the target with the rounded edge law in place of stick (the
@@ -434,7 +436,8 @@ def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any,
     where the last success was to the target (`theta = theta_target s`; gravity and
     depth at the target if stage 0 succeeded, else `G s` and `d_easy + (d - d_easy) s`).
 
-    **Returns:** `(x, converged, total Newton iterations, Newton solves)`.
+    **Returns:** `(x, converged, total Newton iterations, Newton solves, scales)`; `x`
+    is scaled by `scales`.
     """
     theta_target = 1.0 if cfg.contact == "stick" else 0.0
 
@@ -449,9 +452,7 @@ def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any,
         return Params(params.a, delta, G, theta_target * s)
 
     guess_direct = guess_nodes(cfg, params_at(0.0, True))
-    # The scales must not depend on theta (stick/rounded share them): theta enters
-    # the guess only through the e_phi(R0+) of node 0.
-    scales = make_scales(cfg, params)
+    scales = scales_from_guess(params, guess_direct[0], guess_direct[1])
     x_direct = pack_guess(cfg, guess_direct, scales)
     x_easy = initial_guess(cfg, params_at(0.0, False), scales)
     needs_continuation = (params.G > 0.0) | (theta_target > 0.0) | (params.delta > delta_easy)
@@ -490,7 +491,7 @@ def continuation_solve(cfg: ShootingConfig, params: Params) -> tuple[Array, Any,
     )
     x, s, ds, stage, gravity_on, n, iters = jax.lax.while_loop(cond, body, init)
     converged = s == 1.0
-    return x, converged, iters, n
+    return x, converged, iters, n, scales
 
 
 # ---------------------------------------------------------------------------------

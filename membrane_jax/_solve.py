@@ -1,9 +1,11 @@
 """The public forward solver: SI parameters in, `Solution` out.
 
 Data flow: SI parameters -> nondimensional `Params` (a/Re, d/Re, G) -> cold-start
-multiple shooting (`continuation_solve`, not differentiated) -> an optimistix Newton
-polish from the converged point (implicit differentiation of the root, so `jax.grad`
-and `jax.jacfwd` of the force never unroll iterations) -> checks -> SI outputs.
+multiple shooting (`continuation_solve`, not differentiated) -> when the caller
+differentiates (traced inputs), an optimistix Newton polish from the converged point
+(implicit differentiation of the root, so `jax.grad` and `jax.jacfwd` of the force
+never unroll iterations) -> dense checks -> SI outputs. Concrete calls skip the polish:
+it would only repeat a converged Newton step, and it costs compile time.
 """
 
 from __future__ import annotations
@@ -28,7 +30,6 @@ from ._shooting import (
     continuation_solve,
     dense_states,
     forces,
-    make_scales,
     residual,
     unpack,
 )
@@ -82,31 +83,37 @@ class _LaneOutput(eqx.Module):
     profile: Any
 
 
-def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
+def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
     theta = 1.0 if cfg.contact == "stick" else 0.0
     params = Params(a, delta, G, jnp.asarray(theta))
-    x_cold, converged, iterations, _ = continuation_solve(cfg, jax.lax.stop_gradient(params))
+    x_cold, converged, iterations, _, scales = continuation_solve(cfg, jax.lax.stop_gradient(params))
     x_cold = jax.lax.stop_gradient(x_cold)
-    scales = make_scales(cfg, params)
 
-    def fn(x, p):
-        return residual(x, (cfg, p, scales))
+    if differentiable:
+        # An optimistix Newton polish from the converged point: its ImplicitAdjoint
+        # gives the derivatives of the root (no unrolled iterations); it also
+        # re-verifies convergence. Only traced when the caller differentiates.
+        def fn(x, p):
+            return residual(x, (cfg, p, scales))
 
-    root = optx.root_find(
-        fn,
-        optx.Newton(rtol=polish_tol, atol=polish_tol),
-        x_cold,
-        args=params,
-        max_steps=8,
-        throw=False,
-    )
-    x = root.value
+        root = optx.root_find(
+            fn,
+            optx.Newton(rtol=polish_tol, atol=polish_tol),
+            x_cold,
+            args=params,
+            max_steps=8,
+            throw=False,
+        )
+        x = root.value
+        polished = root.result == optx.RESULTS.successful
+    else:
+        x = x_cold
+        polished = jnp.array(True)
     edge, _ = unpack(cfg, x, params, scales)
     F, Fm, Fp = forces(cfg, edge, params)
     T_s0, _ = cfg.material.tensions(1.0 + edge.e_s, 1.0 + edge.e_phi)
     checks = check_state(cfg, jax.lax.stop_gradient(x), jax.lax.stop_gradient(params), scales)
 
-    polished = root.result == optx.RESULTS.successful
     folded = checks.max_alpha >= 0.5 * jnp.pi
     verified = checks.finite & (checks.first_integral_error < 1e-6) & polished
     steep = jnp.abs(edge.alpha) > 1.3
@@ -144,9 +151,9 @@ def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta
     )
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
-    lane = functools.partial(_solve_lane, cfg, polish_tol, n_profile)
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
+    lane = functools.partial(_solve_lane, cfg, polish_tol, n_profile, differentiable)
     return jax.vmap(lane)(a, delta, G)
 
 
@@ -267,7 +274,7 @@ def solve(
         )
         idx = np.nonzero(seg == N)[0]
         take = (lambda v: v) if len(idx) == n else (lambda v: v[idx])
-        outputs.append((idx, _solve_batch(cfg, polish_tol, n_profile, take(a_nd), take(delta), take(G)), cfg))
+        outputs.append((idx, _solve_batch(cfg, polish_tol, n_profile, not concrete, take(a_nd), take(delta), take(G)), cfg))
 
     def gather(field):
         if len(outputs) == 1 and not skipped.size:
