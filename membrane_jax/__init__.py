@@ -10,6 +10,14 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from ._fit import FitBatch as FitBatch  # noqa: E402
+from ._fit import FitResult as FitResult  # noqa: E402
+from ._fit import IdentifiabilityError as IdentifiabilityError  # noqa: E402
+from ._fit import fit as fit  # noqa: E402
+from ._fit import fit_batch as fit_batch  # noqa: E402
+from ._fit import fit_contacts as fit_contacts  # noqa: E402
+from ._fit import fit_stiffness as fit_stiffness  # noqa: E402
+from ._fit import plot_fit as plot_fit  # noqa: E402
 from ._material import AbstractMaterial as AbstractMaterial  # noqa: E402
 from ._material import Gent as Gent  # noqa: E402
 from ._material import MooneyRivlin as MooneyRivlin  # noqa: E402

@@ -40,7 +40,10 @@ PROG = "membrane-jax"
 
 # Subcommands contributed by other modules, as "module:function"; each function takes
 # the subparsers action and adds one subcommand (see `add_solve_command`).
-_EXTRA_COMMANDS: list[str] = []
+_EXTRA_COMMANDS: list[str] = [
+    "membrane_jax._figures_cli:add_figures_command",
+    "membrane_jax._fit_cli:add_fit_command",
+]
 
 INPUT_KEYS: tuple[str, ...] = ("E", "h0", "depth", "contact", "a", "Re", "rho", "g")
 RESULT_KEYS: tuple[str, ...] = (

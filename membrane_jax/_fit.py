@@ -1,0 +1,815 @@
+"""Inverse problem: fit Young's modulus to a measured force-depth curve.
+
+Data flow:
+
+1. The data are checked in NumPy (`check_data`) before anything is traced.
+2. Cold start from the scaling law (model.md): without gravity `F` is exactly
+   proportional to `E h0`, so one solve at a reference modulus with `rho g = 0`
+   gives `E_guess = E_ref * argmin_s |F_data - s F_ref|` in closed form. With
+   `rho g = 0` and no depth offset this *is* the least-squares optimum and no further
+   solve is needed; with gravity it is a guess within a factor of a few.
+3. Otherwise an optimistix Levenberg-Marquardt least-squares fit of `log E` (and
+   optionally a depth offset) runs as one jitted program: every residual evaluation
+   is one batched `solve` over the whole (padded) depth vector, and its Jacobian comes
+   from `jax.jacfwd`/`jax.linearize` through the solver (implicit differentiation of
+   the shooting root). The number of shooting segments is chosen once from concrete
+   values and re-checked after convergence (a softer fitted modulus may need more).
+4. Uncertainty: `cov = s^2 (J^T W J)^-1` at the optimum (`s^2` the weighted residual
+   variance, or 1 with `absolute_sigma=True`), the 95 % interval from the Student t
+   quantile on `n - p` degrees of freedom, taken on `log E` (so it stays positive).
+
+Force data identify only `E h0` (model.md): `fit` needs `h0`; `fit_stiffness` fits
+the membrane stiffness `E h0` (N/m) when `h0` is unknown; a joint `E`+`h0` fit is
+refused with that explanation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import io
+import math
+import os
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from . import _validate
+from ._solution import RESULTS
+from ._solve import SEGMENT_LADDER, segments_for, solve
+
+__all__ = [
+    "FitResult",
+    "FitBatch",
+    "IdentifiabilityError",
+    "fit",
+    "fit_stiffness",
+    "fit_contacts",
+    "fit_batch",
+    "plot_fit",
+    "check_data",
+    "t_quantile_975",
+]
+
+# Student t 0.975 quantiles for 1..30 degrees of freedom (from scipy.stats.t.ppf).
+_T975 = (
+    12.7062047362, 4.3026527297, 3.1824463053, 2.7764451052, 2.5705818356,
+    2.4469118511, 2.3646242516, 2.3060041352, 2.2621571628, 2.2281388520,
+    2.2009851601, 2.1788128297, 2.1603686565, 2.1447866879, 2.1314495456,
+    2.1199052992, 2.1098155778, 2.1009220402, 2.0930240544, 2.0859634473,
+    2.0796138447, 2.0738730679, 2.0686576104, 2.0638985616, 2.0595385528,
+    2.0555294386, 2.0518305165, 2.0484071418, 2.0452296421, 2.0422724563,
+)  # fmt: skip
+_Z975 = 1.959963984540054
+
+# The reference modulus of the scaling-law cold start (any value works: F ~ E there).
+_E_REF = 1e6
+# Padded lengths of the depth vector: one compiled program serves every curve of up to
+# that many points (padded lanes get weight 0).
+_BUCKETS = (24, 48, 96, 192, 384, 768)
+
+HUBER_DELTA = 1.345  # 95 % efficiency at the normal distribution
+_VERBOSE = bool(os.environ.get("MEMBRANE_JAX_FIT_VERBOSE"))
+
+
+class IdentifiabilityError(ValueError):
+    """A fit that the data cannot determine (e.g. `E` and `h0` together)."""
+
+
+JOINT_E_H0_MESSAGE = (
+    "E and h0 cannot be fitted together: the force depends on them only through the "
+    "membrane stiffness E*h0 (F = C Re f(a/Re, d/Re, G) with C = E h0/3 and "
+    "G = rho g Re^2/C, model.md), so every pair with the same product fits the data "
+    "equally well. Give h0 (measured separately) to fit E, or call fit_stiffness(...) "
+    "(CLI: omit --h0) to fit the stiffness E*h0 in N/m."
+)
+
+
+def t_quantile_975(dof: float) -> float:
+    """The 0.975 quantile of Student's t distribution (two-sided 95 %).
+
+    A table for 1..30 degrees of freedom, a fourth-order Cornish-Fisher expansion
+    beyond (error below 1e-7 there); NaN for `dof < 1`.
+    """
+    if not dof >= 1:
+        return math.nan
+    if dof <= 30 and float(dof).is_integer():
+        return _T975[int(dof) - 1]
+    if dof < 30:
+        lo, hi = int(math.floor(dof)), int(math.ceil(dof))
+        w = dof - lo
+        return (1 - w) * _T975[lo - 1] + w * _T975[hi - 1]
+    z, v = _Z975, float(dof)
+    g1 = (z**3 + z) / 4
+    g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
+    g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
+    g4 = (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / 92160
+    return z + g1 / v + g2 / v**2 + g3 / v**3 + g4 / v**4
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """The result of fitting one force-depth curve (SI units).
+
+    **Fields:**
+
+    - `E`, `E_stderr`, `E_ci95`: Young's modulus (Pa), its standard error and 95 %
+      interval `(lo, hi)` (t quantile on `log E`; NaN where undefined). NaN for
+      `fit_stiffness`, which does not know `h0`.
+    - `stiffness`, `stiffness_stderr`, `stiffness_ci95`: the membrane stiffness `E h0`
+      (N/m), what the data determine by themselves.
+    - `depth_offset`, `depth_offset_stderr`: the fitted offset `delta` (m) with model
+      depth = data depth + delta (0 and NaN when not fitted).
+    - `rms`: root mean square of the force residuals (N, unweighted, over points
+      with nonzero weight); `weighted_rms` that of the weighted residuals.
+    - `n_points`, `n_params`, `dof`: data points used, parameters, `n - p`.
+    - `iterations`: Levenberg-Marquardt steps (0 for the closed-form case), summed over
+      refits and robust reweightings.
+    - `success`, `message`: whether the fit converged to a verified solution; why not.
+    - `contact`, `h0`, `a`, `Re`, `rho`, `g`: the model the fit used.
+    - `loss`: "linear" or "huber"; `weights`: final per-point weights (robust weights
+      times the user's); `covariance`: of `(log E, delta)` (or `log E` alone).
+    - `depth`, `force`, `fitted_force`, `residuals`: the data, the model at the
+      optimum, and `force - fitted_force` (N).
+    - `n_segments`: shooting segments used by the solver.
+    """
+
+    E: float
+    E_stderr: float
+    E_ci95: tuple[float, float]
+    stiffness: float
+    stiffness_stderr: float
+    stiffness_ci95: tuple[float, float]
+    depth_offset: float
+    depth_offset_stderr: float
+    rms: float
+    weighted_rms: float
+    n_points: int
+    n_params: int
+    dof: int
+    iterations: int
+    success: bool
+    message: str
+    contact: str
+    h0: float | None
+    a: float
+    Re: float
+    rho: float
+    g: float
+    loss: str
+    weights: np.ndarray
+    covariance: np.ndarray
+    depth: np.ndarray
+    force: np.ndarray
+    fitted_force: np.ndarray
+    residuals: np.ndarray
+    n_segments: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary: E, E_stderr, E_ci95, rms, n_points, success, message, ..."""
+
+        def f(x):
+            x = float(x)
+            return x if math.isfinite(x) else None
+
+        return {
+            "E": f(self.E),
+            "E_stderr": f(self.E_stderr),
+            "E_ci95": [f(v) for v in self.E_ci95],
+            "stiffness": f(self.stiffness),
+            "stiffness_stderr": f(self.stiffness_stderr),
+            "stiffness_ci95": [f(v) for v in self.stiffness_ci95],
+            "depth_offset": f(self.depth_offset),
+            "depth_offset_stderr": f(self.depth_offset_stderr),
+            "rms": f(self.rms),
+            "weighted_rms": f(self.weighted_rms),
+            "n_points": int(self.n_points),
+            "dof": int(self.dof),
+            "iterations": int(self.iterations),
+            "success": bool(self.success),
+            "message": self.message,
+            "contact": self.contact,
+            "loss": self.loss,
+            "h0": None if self.h0 is None else f(self.h0),
+            "a": f(self.a),
+            "Re": f(self.Re),
+            "rho": f(self.rho),
+            "g": f(self.g),
+        }
+
+    def summary(self) -> str:
+        """A readable multi-line report."""
+
+        def n(x, unit=""):
+            return f"{x:.6g} {unit}".rstrip() if math.isfinite(x) else "n/a"
+
+        lines = [f"fit: contact = {self.contact}, loss = {self.loss}, n = {self.n_points}"]
+        if self.h0 is not None:
+            lo, hi = self.E_ci95
+            lines.append(f"  E          = {n(self.E, 'Pa')}  +- {n(self.E_stderr)}  (95 %: {n(lo)} .. {n(hi)})")
+        lo, hi = self.stiffness_ci95
+        lines.append(
+            f"  E*h0       = {n(self.stiffness, 'N/m')}  +- {n(self.stiffness_stderr)}  (95 %: {n(lo)} .. {n(hi)})"
+        )
+        if math.isfinite(self.depth_offset_stderr):
+            lines.append(f"  depth off. = {n(self.depth_offset, 'm')}  +- {n(self.depth_offset_stderr)}")
+        lines.append(f"  rms        = {n(self.rms, 'N')}   (dof {self.dof}, {self.iterations} LM steps)")
+        lines.append(f"  success: {'yes' if self.success else 'NO'}  {self.message}".rstrip())
+        return "\n".join(lines)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitBatch:
+    """Fits of many curves: arrays over curves plus the individual `FitResult`s."""
+
+    E: np.ndarray
+    E_stderr: np.ndarray
+    E_ci95: np.ndarray
+    rms: np.ndarray
+    success: np.ndarray
+    message: list[str]
+    results: list[FitResult]
+
+    def __len__(self) -> int:
+        return len(self.results)
+
+
+# --------------------------------------------------------------------------- data
+
+
+def check_data(depth: Any, force: Any, sigma: Any = None, weights: Any = None, *, n_params: int = 1,
+               allow_zero_depth: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Check a force-depth curve; return `(depth, force, w)` with `w = 1/sigma^2 * weights`.
+
+    **Raises:** `ValueError` with a readable message on: shapes that differ or are not
+    1-D, non-numeric or non-finite values, non-positive depths, fewer points than
+    parameters, forces all zero or all negative, a force that is the same at
+    different depths, bad sigmas or weights.
+    """
+
+    def arr(name, v):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", np.exceptions.ComplexWarning)
+                x = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError, np.exceptions.ComplexWarning) as e:
+            raise ValueError(f"{name} must be numbers; got {v!r} ({e})") from None
+        if x.ndim == 0:
+            x = x.reshape(1)
+        if x.ndim != 1:
+            raise ValueError(f"{name} must be one-dimensional; got shape {x.shape}")
+        bad = ~np.isfinite(x)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"{name} has a non-finite value {x[i]!r} at point {i}; remove it")
+        return x
+
+    d, F = arr("depth", depth), arr("force", force)
+    if d.shape != F.shape:
+        raise ValueError(f"depth and force differ in length: {d.size} and {F.size}")
+    if d.size < n_params:
+        raise ValueError(
+            f"{d.size} data point(s) for {n_params} parameter(s): at least {n_params} needed"
+        )
+    neg = (d < 0) if allow_zero_depth else (d <= 0)
+    if neg.any():
+        i = int(np.flatnonzero(neg)[0])
+        rule = ">= 0" if allow_zero_depth else "> 0"
+        raise ValueError(f"depth must be {rule} m (the punch pushes down); point {i} has {d[i]!r}")
+    if (d > 0.05).any():
+        warnings.warn("depth above 50 mm looks like millimetres; depth is in metres", stacklevel=3)
+    w = np.ones_like(d)
+    if sigma is not None:
+        s = arr("sigma", np.broadcast_to(np.asarray(sigma, dtype=object), d.shape) if np.ndim(sigma) == 0 else sigma)
+        if s.shape != d.shape:
+            raise ValueError(f"sigma has {s.size} values for {d.size} points")
+        if (s <= 0).any():
+            i = int(np.flatnonzero(s <= 0)[0])
+            raise ValueError(f"sigma must be > 0 N; point {i} has {s[i]!r}")
+        w = w / s**2
+    if weights is not None:
+        u = arr("weights", np.broadcast_to(np.asarray(weights, dtype=object), d.shape) if np.ndim(weights) == 0 else weights)
+        if u.shape != d.shape:
+            raise ValueError(f"weights has {u.size} values for {d.size} points")
+        if (u < 0).any():
+            i = int(np.flatnonzero(u < 0)[0])
+            raise ValueError(f"weights must be >= 0; point {i} has {u[i]!r}")
+        w = w * u
+    if np.count_nonzero(w > 0) < n_params:
+        raise ValueError(f"fewer points with nonzero weight than parameters ({n_params})")
+    used = w > 0
+    if np.all(F[used] == 0):
+        raise ValueError("the force is zero at every point: the data carry no stiffness information")
+    if np.all(F[used] <= 0):
+        raise ValueError(
+            "every force is <= 0: the model force is positive (N, the punch pushes the "
+            "membrane down); check the sign convention of the data"
+        )
+    if np.ptp(F[used]) == 0 and np.ptp(d[used]) > 0:
+        raise ValueError(
+            "the force is the same at every depth: a membrane's force grows with depth, so "
+            "these data cannot be fitted (is the force column right?)"
+        )
+    return d, F, w
+
+
+def _bucket(n: int) -> int:
+    for b in _BUCKETS:
+        if n <= b:
+            return b
+    return int(math.ceil(n / _BUCKETS[-1]) * _BUCKETS[-1])
+
+
+def _pad(x: np.ndarray, n: int, fill: float) -> np.ndarray:
+    return np.concatenate([x, np.full(n - x.size, fill)])
+
+
+# --------------------------------------------------------------------------- core
+
+
+@functools.partial(
+    jax.jit, static_argnames=("contact", "n_segments", "use_offset", "max_steps", "solve_rtol", "tol")
+)
+def _lm_program(theta0, logE_ref, depth, force, sw, h0, a, Re, rho, g, dscale, *,
+                contact, n_segments, use_offset, max_steps, solve_rtol, tol):
+    """Levenberg-Marquardt on `theta = (log(E/E_ref), delta/dscale)`; one XLA program."""
+
+    def model(theta):
+        d = depth + theta[1] * dscale if use_offset else depth
+        sol = solve(jnp.exp(logE_ref + theta[0]), h0, d, contact, a, Re, rho, g,
+                    throw=False, n_segments=n_segments, rtol=solve_rtol)
+        return sol.force, sol.result
+
+    def model_jac(theta):
+        # Jacobian by forward-mode implicit differentiation through the solver.
+        return jax.jacfwd(lambda t: (lambda o: (o[0], o))(model(t)), has_aux=True)(theta)
+
+    # The residual carries its materialised Jacobian as a custom JVP: the linear map
+    # Levenberg-Marquardt builds (and transposes, for J^T r) is then the plain matrix J.
+    @jax.custom_jvp
+    def force_of(theta):
+        return model(theta)[0]
+
+    @force_of.defjvp
+    def _force_jvp(primals, tangents):
+        (theta,), (t,) = primals, tangents
+        J, (F, _res) = model_jac(theta)
+        return F, J @ t
+
+    def fn(theta, _):
+        return sw * (force_of(theta) - force)
+
+    out = optx.least_squares(
+        fn, optx.LevenbergMarquardt(rtol=tol, atol=tol, verbose=_VERBOSE), theta0, max_steps=max_steps, throw=False
+    )
+    theta = out.value
+    J, (F, res) = model_jac(theta)
+    return theta, F, J, res, out.result == optx.RESULTS.successful, out.stats["num_steps"]
+
+
+def _reference_force(d, h0, contact, a, Re):
+    """Force at `E_ref` without gravity: the scaling-law basis (F ~ E exactly)."""
+    sol = solve(_E_REF, h0, d, contact, a, Re, 0.0, 0.0, throw=False, n_segments=SEGMENT_LADDER[0])
+    return np.asarray(sol.force), np.asarray(sol.result)
+
+
+def _failure_text(codes: np.ndarray, depth: np.ndarray) -> str:
+    bad = np.flatnonzero(codes != RESULTS.successful)
+    i = int(bad[0])
+    return (
+        f"the forward solve failed at {bad.size} point(s), first at depth {depth[i]:.6g} m: "
+        f"{RESULTS.message(codes[i])}"
+    )
+
+
+def _segments(a, Re, depth, h0, E, rho, g) -> int:
+    C = E * h0 / 3.0
+    G = rho * g * Re**2 / C
+    n = depth.size
+    seg = segments_for(np.full(n, a / Re), depth / Re, np.full(n, G))
+    return int(np.max(seg))
+
+
+def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_sigma,
+             max_steps, solve_rtol, tol, ref=None):
+    """A weighted least-squares fit (no robust loss); returns a dict of raw results."""
+    n = d.size
+    nb = _bucket(n)
+    p = 2 if depth_offset else 1
+    fscale = float(np.sqrt(np.sum(w * F**2) / np.sum(w)))  # residuals O(1)
+    sw = np.sqrt(w) / fscale
+    d_pad = _pad(d, nb, float(np.max(d)))
+    F_pad = _pad(F, nb, 0.0)
+    sw_pad = _pad(sw, nb, 0.0)
+    used = w > 0
+    gravity = rho * g > 0
+
+    if E0 is None:
+        if ref is None:
+            Fr, codes = _reference_force(d_pad, h0, contact, a, Re)
+            ref = (Fr[:n], codes[:n])
+        Fr, codes = ref
+        if np.any(codes[used] != RESULTS.successful):
+            return dict(fail=_failure_text(np.where(used, codes, 0), d))
+        scale = float(np.sum(w * F * Fr) / np.sum(w * Fr**2))
+        if not scale > 0:
+            return dict(fail="the data do not increase the force with depth as the model does "
+                        "(least-squares stiffness <= 0)")
+        E_guess = _E_REF * scale
+        if not gravity and not depth_offset:
+            # Closed form, exact: F(E) = F_ref E / E_ref, J = dF/dlog E = F.
+            Ff = Fr * scale
+            return dict(E=E_guess, delta=0.0, F=Ff, J=Ff[:, None], iterations=0, converged=True, ref=ref,
+                        n_segments=SEGMENT_LADDER[0], note="closed form: F is proportional to E*h0 without gravity")
+    else:
+        E_guess = float(E0)
+
+    delta = 0.0
+    dscale = float(np.max(d))
+    iterations = 0
+    E_cur = E_guess
+    seg = _segments(a, Re, d, h0, E_cur, rho, g)
+    for _ in range(4):
+        theta0 = jnp.asarray([0.0, delta / dscale] if depth_offset else [0.0])
+        theta, Fm, J, codes, conv, steps = _lm_program(
+            theta0, jnp.asarray(math.log(E_cur)), jnp.asarray(d_pad), jnp.asarray(F_pad),
+            jnp.asarray(sw_pad), h0, a, Re, rho, g, dscale, contact=contact, n_segments=seg,
+            use_offset=bool(depth_offset), max_steps=max_steps, solve_rtol=solve_rtol, tol=tol)
+        iterations += int(steps)
+        theta = np.asarray(theta)
+        E_new = E_cur * math.exp(float(theta[0]))
+        delta_new = float(theta[1]) * dscale if depth_offset else 0.0
+        codes = np.asarray(codes)[:n]
+        ok_lanes = bool(np.all(codes[used] == RESULTS.successful))
+        finite = np.all(np.isfinite(theta))
+        need = _segments(a, Re, d + delta_new, h0, E_new, rho, g) if finite and E_new > 0 else seg
+        if ok_lanes and bool(conv) and need <= seg:
+            J = np.asarray(J)[:n, :p]
+            return dict(E=E_new, delta=delta_new, F=np.asarray(Fm)[:n], J=J, iterations=iterations,
+                        converged=True, n_segments=seg, note="")
+        if finite and ok_lanes:
+            E_cur, delta = E_new, delta_new
+        if need > seg or not ok_lanes:
+            if seg >= SEGMENT_LADDER[-1] and need <= seg:
+                break
+            seg = max(need, min(2 * seg, SEGMENT_LADDER[-1]))
+        elif not bool(conv):
+            break  # LM stalled with a valid model: report it
+    if not ok_lanes:
+        return dict(fail=_failure_text(np.where(used, codes, 0), d + delta_new), iterations=iterations)
+    return dict(fail=f"Levenberg-Marquardt did not converge in {max_steps} steps", iterations=iterations,
+                E=E_new, delta=delta_new)
+
+
+def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth_offset, loss,
+            absolute_sigma, iterations_extra=0, robust_note=""):
+    n = int(np.count_nonzero(w > 0))
+    p = 2 if depth_offset else 1
+    dof = n - p
+    nan = math.nan
+    if "fail" in raw:
+        E = raw.get("E", nan)
+        return FitResult(
+            E=E if h0_known else nan, E_stderr=nan, E_ci95=(nan, nan), stiffness=E * h0,
+            stiffness_stderr=nan, stiffness_ci95=(nan, nan), depth_offset=raw.get("delta", nan),
+            depth_offset_stderr=nan, rms=nan, weighted_rms=nan, n_points=n, n_params=p, dof=dof,
+            iterations=raw.get("iterations", 0) + iterations_extra, success=False, message=raw["fail"],
+            contact=contact, h0=h0 if h0_known else None, a=a, Re=Re, rho=rho, g=g, loss=loss,
+            weights=w, covariance=np.full((p, p), nan), depth=d, force=F,
+            fitted_force=np.full_like(F, nan), residuals=np.full_like(F, nan), n_segments=0)
+    E, delta, Ff, J = raw["E"], raw["delta"], raw["F"], raw["J"]
+    r = F - Ff
+    used = w > 0
+    rms = float(np.sqrt(np.mean(r[used] ** 2)))
+    wrss = float(np.sum(w * r**2))
+    # J columns: dF/dlog E and dF/d(delta/dscale) -> convert the second to dF/d delta.
+    Jp = J.copy()
+    if depth_offset:
+        Jp[:, 1] = J[:, 1] / float(np.max(d))
+    A = Jp.T @ (w[:, None] * Jp)
+    message = raw.get("note", "")
+    try:
+        cov = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        cov = np.full((p, p), nan)
+        message = "singular Jacobian: the parameters are not determined by these data"
+    if absolute_sigma:
+        s2 = 1.0
+    else:
+        s2 = wrss / dof if dof > 0 else nan
+    cov = cov * s2
+    if dof <= 0 and not absolute_sigma:
+        message = (message + "; " if message else "") + (
+            "as many parameters as points: no residual degrees of freedom, standard errors undefined")
+    se_log = math.sqrt(cov[0, 0]) if cov[0, 0] >= 0 else nan
+    t = t_quantile_975(dof) if not absolute_sigma else _Z975
+    ci_log = (math.exp(-t * se_log), math.exp(t * se_log)) if math.isfinite(se_log) else (nan, nan)
+    S = E * h0
+    if robust_note:
+        message = (message + "; " if message else "") + robust_note
+    return FitResult(
+        E=E if h0_known else nan,
+        E_stderr=E * se_log if h0_known else nan,
+        E_ci95=(E * ci_log[0], E * ci_log[1]) if h0_known else (nan, nan),
+        stiffness=S, stiffness_stderr=S * se_log, stiffness_ci95=(S * ci_log[0], S * ci_log[1]),
+        depth_offset=delta if depth_offset else 0.0,
+        depth_offset_stderr=math.sqrt(cov[1, 1]) if depth_offset and cov[1, 1] >= 0 else nan,
+        rms=rms, weighted_rms=math.sqrt(wrss / n), n_points=n, n_params=p, dof=dof,
+        iterations=int(raw["iterations"]) + iterations_extra, success=True,
+        message=message or "converged", contact=contact, h0=h0 if h0_known else None, a=a, Re=Re,
+        rho=rho, g=g, loss=loss, weights=w,
+        covariance=cov, depth=d, force=F, fitted_force=Ff, residuals=r, n_segments=int(raw["n_segments"]))
+
+
+def _fit_impl(depth, force, *, h0, h0_known, contact, a, Re, rho, g, sigma, weights, absolute_sigma,
+              depth_offset, loss, huber_delta, E0, max_steps, solve_rtol, tol, max_reweight):
+    contact = _validate.check_contact(contact)
+    p = 2 if depth_offset else 1
+    d, F, w = check_data(depth, force, sigma, weights, n_params=p, allow_zero_depth=depth_offset)
+    checked = _validate.check_parameters(E=_E_REF, h0=h0, depth=float(np.max(d)), contact=contact,
+                                         a=a, Re=Re, rho=rho, g=g)
+    h0, a, Re, rho, g = (float(checked[k]) for k in ("h0", "a", "Re", "rho", "g"))
+    if E0 is not None and not (np.isfinite(E0) and E0 > 0):
+        raise ValueError(f"E0 must be finite and > 0 Pa; got {E0!r}")
+    if loss not in ("linear", "huber"):
+        raise ValueError(f"loss must be 'linear' or 'huber'; got {loss!r}")
+    kw = dict(h0=h0, contact=contact, a=a, Re=Re, rho=rho, g=g, depth_offset=depth_offset,
+              absolute_sigma=absolute_sigma, max_steps=max_steps, solve_rtol=solve_rtol, tol=tol)
+    fin = dict(h0=h0, h0_known=h0_known, contact=contact, a=a, Re=Re, rho=rho, g=g,
+               depth_offset=depth_offset, loss=loss, absolute_sigma=absolute_sigma)
+    raw = _one_fit(d, F, w, E0=E0, **kw)
+    if loss == "linear" or "fail" in raw:
+        return _finish(raw, d, F, w, w, **fin)
+    # Huber loss by iteratively reweighted least squares: w_i = min(1, k s / |r_i|),
+    # s a robust (MAD) scale of the weighted residuals.
+    extra = 0
+    w_rob = w
+    note = ""
+    for it in range(max_reweight):
+        r = np.sqrt(w) * (F - raw["F"])
+        used = w > 0
+        s = 1.4826 * float(np.median(np.abs(r[used] - np.median(r[used]))))
+        if not s > 0:
+            note = f"robust: residual scale is zero after {it} reweighting(s)"
+            break
+        u = np.minimum(1.0, huber_delta * s / np.maximum(np.abs(r), 1e-300))
+        w_new = w * u
+        extra += int(raw["iterations"])
+        E_prev = raw["E"]
+        cheap = not (rho * g > 0 or depth_offset)
+        raw = _one_fit(d, F, w_new, E0=None if cheap else raw["E"], ref=raw.get("ref"), **kw)
+        w_rob = w_new
+        if "fail" in raw:
+            break
+        if abs(raw["E"] / E_prev - 1) < 1e-9:
+            note = f"robust: Huber IRLS converged in {it + 1} reweighting(s)"
+            break
+    else:
+        note = f"robust: Huber IRLS stopped after {max_reweight} reweightings"
+    res = _finish(raw, d, F, w_rob, w, iterations_extra=extra if "fail" not in raw else 0,
+                  robust_note=note, **fin)
+    return res
+
+
+def fit(
+    depth: Any,
+    force: Any,
+    h0: Any = None,
+    contact: str = "stick",
+    a: float = 5.5e-3,
+    Re: float = 0.05,
+    rho: float = 1000.0,
+    g: float = 9.81,
+    *,
+    sigma: Any = None,
+    weights: Any = None,
+    absolute_sigma: bool = False,
+    depth_offset: bool = False,
+    loss: str = "linear",
+    huber_delta: float = HUBER_DELTA,
+    E0: float | None = None,
+    fit_h0: bool = False,
+    max_steps: int = 64,
+    solve_rtol: float = 1e-10,
+    tol: float = 1e-9,
+    max_reweight: int = 20,
+) -> FitResult:
+    """Fit Young's modulus `E` to a force-depth curve (weighted least squares in `log E`).
+
+    **Arguments:**
+
+    - `depth`, `force`: the data (m, N), 1-D of equal length, depth > 0.
+    - `h0`: membrane thickness (m), required: force data identify only `E*h0` (use
+      `fit_stiffness` when `h0` is unknown).
+    - `contact`: "stick", "slip" or "rounded" (see `fit_contacts` for both laws).
+    - `a`, `Re`, `rho`, `g`: as in `solve`; `rho = 0` or `g = 0` switches gravity off.
+    - `sigma`: per-point standard deviations of the force (N); `weights`: per-point
+      weights (multiply `1/sigma^2`). A zero weight drops a point.
+    - `absolute_sigma`: take `sigma` as absolute (covariance `(J^T W J)^-1`, normal
+      quantile) instead of relative (scaled by the residual variance, t quantile).
+    - `depth_offset`: also fit `delta` with model depth = depth + delta (unknown
+      contact point); depths >= 0 are then allowed.
+    - `loss`: "linear" (least squares) or "huber" (robust, by iterative reweighting,
+      threshold `huber_delta` robust standard deviations).
+    - `E0`: start Levenberg-Marquardt from this modulus; default (None) is the
+      scaling-law cold start, which is the exact answer without gravity.
+    - `fit_h0`: asking for `h0` too raises `IdentifiabilityError` (see its message).
+    - `max_steps`, `tol`: Levenberg-Marquardt limits (tolerance on `log E`);
+      `solve_rtol`: accuracy of the forward solves.
+
+    **Returns:** a `FitResult`; `success` is False (with `message`) when the fit failed.
+
+    **Raises:** `ValueError` on bad data or parameters, `IdentifiabilityError` for a
+    joint `E`+`h0` fit or a missing `h0`.
+    """
+    if fit_h0:
+        raise IdentifiabilityError(JOINT_E_H0_MESSAGE)
+    if h0 is None:
+        raise IdentifiabilityError("h0 is required to fit E. " + JOINT_E_H0_MESSAGE)
+    return _fit_impl(depth, force, h0=h0, h0_known=True, contact=contact, a=a, Re=Re, rho=rho, g=g,
+                     sigma=sigma, weights=weights, absolute_sigma=absolute_sigma,
+                     depth_offset=depth_offset, loss=loss, huber_delta=huber_delta, E0=E0,
+                     max_steps=max_steps, solve_rtol=solve_rtol, tol=tol, max_reweight=max_reweight)
+
+
+# A thickness used only to carry the stiffness through the solver (the nondimensional
+# problem depends on E h0 alone, so any value gives the same fit of E*h0).
+_H0_CARRIER = 1e-3
+
+
+def fit_stiffness(
+    depth: Any,
+    force: Any,
+    contact: str = "stick",
+    a: float = 5.5e-3,
+    Re: float = 0.05,
+    rho: float = 1000.0,
+    g: float = 9.81,
+    *,
+    S0: float | None = None,
+    **kwargs: Any,
+) -> FitResult:
+    """Fit the membrane stiffness `S = E*h0` (N/m) when `h0` is unknown.
+
+    Same options as `fit` (`S0` is the starting stiffness). The result's `stiffness*`
+    fields hold the answer; its `E*` fields are NaN and `h0` is None.
+    """
+    E0 = None if S0 is None else float(S0) / _H0_CARRIER
+    return _fit_impl(depth, force, h0=_H0_CARRIER, h0_known=False, contact=contact, a=a, Re=Re,
+                     rho=rho, g=g, E0=E0, **_fit_defaults(kwargs))
+
+
+def _fit_defaults(kwargs: dict[str, Any]) -> dict[str, Any]:
+    out = dict(sigma=None, weights=None, absolute_sigma=False, depth_offset=False, loss="linear",
+               huber_delta=HUBER_DELTA, max_steps=64, solve_rtol=1e-10, tol=1e-9, max_reweight=20)
+    unknown = set(kwargs) - set(out)
+    if unknown:
+        raise TypeError(f"unexpected keyword argument(s): {', '.join(sorted(unknown))}")
+    out.update(kwargs)
+    return out
+
+
+def fit_contacts(
+    depth: Any,
+    force: Any,
+    h0: Any = None,
+    contacts: Sequence[str] = ("stick", "slip"),
+    **kwargs: Any,
+) -> dict[str, FitResult]:
+    """Fit the same curve with several contact laws (default stick and slip).
+
+    The paper brackets a real, poorly controlled contact by stick and slip: compare the
+    moduli and residuals side by side (`format_contacts`). `h0=None` fits the
+    stiffness `E*h0` instead. Other keyword arguments go to `fit`.
+    """
+    out = {}
+    for c in contacts:
+        if h0 is None:
+            out[c] = fit_stiffness(depth, force, contact=c, **kwargs)
+        else:
+            out[c] = fit(depth, force, h0, contact=c, **kwargs)
+    return out
+
+
+def format_contacts(results: dict[str, FitResult]) -> str:
+    """A side-by-side table of fits under different contact laws."""
+    known = all(r.h0 is not None for r in results.values())
+    name, unit = ("E", "Pa") if known else ("E*h0", "N/m")
+    head = f"{'contact':<8} {name + ' [' + unit + ']':>14} {'stderr':>11} {'95 % interval':>25} {'rms [N]':>11}  ok"
+    lines = [head]
+    for c, r in results.items():
+        v, se, ci = (r.E, r.E_stderr, r.E_ci95) if known else (r.stiffness, r.stiffness_stderr, r.stiffness_ci95)
+        lines.append(f"{c:<8} {v:>14.6g} {se:>11.3g} {ci[0]:>12.6g}..{ci[1]:<12.6g} {r.rms:>11.3g}  "
+                     f"{'yes' if r.success else 'NO: ' + r.message}")
+    return "\n".join(lines)
+
+
+def fit_batch(
+    depths: Sequence[Any],
+    forces: Sequence[Any],
+    h0: Any = None,
+    contact: str = "stick",
+    *,
+    sigmas: Sequence[Any] | None = None,
+    **kwargs: Any,
+) -> FitBatch:
+    """Fit many curves (e.g. one per patient), each with its own success flag.
+
+    `depths`, `forces` (and `sigmas`): sequences of 1-D arrays (ragged allowed) or 2-D
+    arrays, one row per curve. `h0` is a scalar or one value per curve. The curves are
+    fitted one after another with the same compiled programs (curves of up to 24
+    points share one); a curve with bad data gets `success=False` and the error as
+    its message instead of stopping the batch. Other keyword arguments go to `fit`.
+    """
+    m = len(depths)
+    if len(forces) != m:
+        raise ValueError(f"{m} depth curves but {len(forces)} force curves")
+    h0s = np.broadcast_to(np.asarray(h0, dtype=object), (m,)) if h0 is not None else [None] * m
+    results = []
+    for i in range(m):
+        kw = dict(kwargs, contact=contact)
+        if sigmas is not None:
+            kw["sigma"] = sigmas[i]
+        try:
+            if h0s[i] is None:
+                r = fit_stiffness(depths[i], forces[i], **kw)
+            else:
+                r = fit(depths[i], forces[i], float(h0s[i]), **kw)
+        except ValueError as e:
+            nan = math.nan
+            r = FitResult(E=nan, E_stderr=nan, E_ci95=(nan, nan), stiffness=nan, stiffness_stderr=nan,
+                          stiffness_ci95=(nan, nan), depth_offset=nan, depth_offset_stderr=nan,
+                          rms=nan, weighted_rms=nan, n_points=0, n_params=0, dof=0, iterations=0,
+                          success=False, message=f"bad input: {e}", contact=contact,
+                          h0=None if h0s[i] is None else float(h0s[i]), a=math.nan, Re=math.nan,
+                          rho=math.nan, g=math.nan, loss=kwargs.get("loss", "linear"),
+                          weights=np.zeros(0), covariance=np.zeros((0, 0)), depth=np.zeros(0),
+                          force=np.zeros(0), fitted_force=np.zeros(0), residuals=np.zeros(0),
+                          n_segments=0)
+        results.append(r)
+    return FitBatch(
+        E=np.array([r.E for r in results]),
+        E_stderr=np.array([r.E_stderr for r in results]),
+        E_ci95=np.array([r.E_ci95 for r in results]),
+        rms=np.array([r.rms for r in results]),
+        success=np.array([r.success for r in results]),
+        message=[r.message for r in results],
+        results=results,
+    )
+
+
+# --------------------------------------------------------------------------- plot
+
+
+def plot_fit(results: FitResult | dict[str, FitResult], path: str | os.PathLike[str], title: str | None = None) -> None:
+    """Plot the data against the fitted curve(s) and the residuals; write a PNG atomically.
+
+    `results` is one `FitResult` or a mapping contact -> `FitResult` (`fit_contacts`).
+    Needs matplotlib (the `plot` extra): `ImportError` with instructions otherwise.
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise ImportError(
+            "plotting needs matplotlib: pip install 'membrane_jax[plot]' (or pip install matplotlib)"
+        ) from None
+    from ._cli import write_bytes_atomic
+
+    if isinstance(results, FitResult):
+        results = {results.contact: results}
+    fig = Figure(figsize=(6.4, 6.0))
+    ax, axr = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+    first = next(iter(results.values()))
+    ax.plot(first.depth * 1e3, first.force, "o", ms=4, color="k", label="data")
+    for c, r in results.items():
+        order = np.argsort(r.depth)
+        if r.success:
+            if r.h0 is not None:
+                lab = f"{c}: E = {r.E:.4g} Pa"
+            else:
+                lab = f"{c}: E*h0 = {r.stiffness:.4g} N/m"
+            ax.plot(r.depth[order] * 1e3, r.fitted_force[order], "-", label=lab)
+            axr.plot(r.depth[order] * 1e3, r.residuals[order], ".-", label=c)
+        else:
+            ax.plot([], [], " ", label=f"{c}: fit failed")
+    axr.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_ylabel("force [N]")
+    axr.set_ylabel("residual [N]")
+    axr.set_xlabel("depth [mm]")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(title or "membrane-jax fit")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    write_bytes_atomic(path, buf.getvalue())
