@@ -29,6 +29,7 @@ import numpy as np
 
 from ._validate import (
     CONTACT_LAWS,
+    CSV_COLUMNS,
     DEFAULTS,
     NUMERIC_PARAMETERS,
     UNITS,
@@ -45,7 +46,7 @@ _EXTRA_COMMANDS: list[str] = [
     "membrane_jax._fit_cli:add_fit_command",
 ]
 
-INPUT_KEYS: tuple[str, ...] = ("E", "h0", "depth", "contact", "a", "Re", "rho", "g")
+INPUT_KEYS: tuple[str, ...] = CSV_COLUMNS
 RESULT_KEYS: tuple[str, ...] = (
     "force",
     "force_membrane",

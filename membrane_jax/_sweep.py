@@ -24,15 +24,9 @@ import numpy as np
 
 from . import _validate
 
-AXIS_ORDER: tuple[str, ...] = ("E", "h0", "depth", "a", "Re", "rho", "g")
+AXIS_ORDER: tuple[str, ...] = _validate.NUMERIC_PARAMETERS
 UNITS: dict[str, str] = {
-    "E": "Pa",
-    "h0": "m",
-    "depth": "m",
-    "a": "m",
-    "Re": "m",
-    "rho": "kg/m^3",
-    "g": "m/s^2",
+    **_validate.UNITS,
     "force": "N",
     "force_membrane": "N",
     "force_pressure": "N",

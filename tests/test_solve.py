@@ -84,10 +84,14 @@ def _check_against_reference(ours, ref, contact, c):
         f"membrane_jax failed for {contact} {h.label(c)} where the reference succeeds: "
         f"{RESULTS.message(ours['result'])}"
     )
-    for field in ("force", "pressure", "R0"):
-        err = h.rel(ours[field], ref[field])
+    # Every edge output that success=True vouches for, against the independent solver.
+    pairs = {"force": "force", "force_membrane": "force_membrane",
+             "force_pressure": "force_pressure", "pressure": "pressure", "R0": "R0",
+             "edge_angle": "alpha0", "lam_s0": "lam_s0", "lam_phi0": "lam_phi0"}
+    for field, ref_field in pairs.items():
+        err = h.rel(ours[field], ref[ref_field])
         assert err < h.REL_TOL_REFERENCE, (
-            f"{field}: ours {ours[field]!r} vs reference {ref[field]!r} (rel {err:.2e})"
+            f"{field}: ours {ours[field]!r} vs reference {ref[ref_field]!r} (rel {err:.2e})"
         )
 
 
