@@ -249,10 +249,18 @@ def check_data(depth: Any, force: Any, sigma: Any = None, weights: Any = None, *
                allow_zero_depth: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Check a force-depth curve; return `(depth, force, w)` with `w = 1/sigma^2 * weights`.
 
+    `n_params` is the number of fitted parameters (2 with a depth offset), and
+    `allow_zero_depth` admits depth 0 (a depth-offset fit). Only the points with
+    nonzero weight count in the checks over the whole curve.
+
     **Raises:** `ValueError` with a readable message on: shapes that differ or are not
-    1-D, non-numeric or non-finite values, non-positive depths, fewer points than
-    parameters, forces all zero or all negative, a force that is the same at
-    different depths, bad sigmas or weights.
+    1-D, non-numeric or non-finite values, non-positive depths (negative ones with
+    `allow_zero_depth`), fewer points or fewer distinct depths than parameters (a
+    depth offset needs two depths), sigmas <= 0 or so extreme that `1/sigma^2` is not
+    a positive finite number, negative weights, forces all zero or all <= 0 or more
+    than half <= 0, forces outside 1e-100 .. 1e100 N (surely not newtons), a force
+    that is the same at different depths, and a force that does not increase with
+    depth (Spearman rank correlation <= 0: the model's force grows with depth).
     """
 
     def arr(name, v):
@@ -288,15 +296,23 @@ def check_data(depth: Any, force: Any, sigma: Any = None, weights: Any = None, *
         warnings.warn("depth above 50 mm looks like millimetres; depth is in metres", stacklevel=3)
     w = np.ones_like(d)
     if sigma is not None:
-        s = arr("sigma", np.broadcast_to(np.asarray(sigma, dtype=object), d.shape) if np.ndim(sigma) == 0 else sigma)
+        s = arr("sigma", _broadcast_scalar(sigma, d.shape))
         if s.shape != d.shape:
             raise ValueError(f"sigma has {s.size} values for {d.size} points")
         if (s <= 0).any():
             i = int(np.flatnonzero(s <= 0)[0])
             raise ValueError(f"sigma must be > 0 N; point {i} has {s[i]!r}")
-        w = w / s**2
+        with np.errstate(over="ignore", under="ignore", divide="ignore"):
+            w = w / s**2
+        bad = ~(np.isfinite(w) & (w > 0))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"sigma at point {i} ({s[i]!r} N) is too extreme: 1/sigma^2 is not a "
+                "positive finite number; give sigma in N"
+            )
     if weights is not None:
-        u = arr("weights", np.broadcast_to(np.asarray(weights, dtype=object), d.shape) if np.ndim(weights) == 0 else weights)
+        u = arr("weights", _broadcast_scalar(weights, d.shape))
         if u.shape != d.shape:
             raise ValueError(f"weights has {u.size} values for {d.size} points")
         if (u < 0).any():
@@ -307,18 +323,79 @@ def check_data(depth: Any, force: Any, sigma: Any = None, weights: Any = None, *
         raise ValueError(f"fewer points with nonzero weight than parameters ({n_params})")
     used = w > 0
     if np.all(F[used] == 0):
-        raise ValueError("the force is zero at every point: the data carry no stiffness information")
+        raise ValueError(
+            "the force is zero at every point: the data carry no stiffness information"
+        )
     if np.all(F[used] <= 0):
         raise ValueError(
             "every force is <= 0: the model force is positive (N, the punch pushes the "
             "membrane down); check the sign convention of the data"
+        )
+    n_depths = np.unique(d[used]).size
+    if n_depths < n_params:
+        raise ValueError(
+            f"{n_depths} distinct depth(s) for {n_params} parameters: a fit with a depth "
+            f"offset needs at least {n_params} different depths (E and the offset cannot "
+            "be told apart at one depth)"
+        )
+    n_pos = int(np.count_nonzero(F[used] > 0))
+    if 2 * n_pos < np.count_nonzero(used):
+        raise ValueError(
+            f"{np.count_nonzero(used) - n_pos} of {np.count_nonzero(used)} forces are <= 0: "
+            "the model force is positive (N, the punch pushes the membrane down); check "
+            "the sign convention and the zero of the force"
+        )
+    fmax = float(np.max(np.abs(F[used])))
+    if not 1e-100 <= fmax <= 1e100:
+        raise ValueError(
+            f"the largest force is {fmax!r} N: outside 1e-100 .. 1e100 N this cannot be a "
+            "measured force in newtons (wrong units?)"
+        )
+    with np.errstate(over="ignore", under="ignore"):
+        total = float(np.sum(w * F**2))
+    if not (math.isfinite(total) and total > 0):
+        raise ValueError(
+            "the weighted forces sum(F^2/sigma^2) are not a positive finite number: "
+            "sigma and force are too far apart in scale (both must be in N)"
         )
     if np.ptp(F[used]) == 0 and np.ptp(d[used]) > 0:
         raise ValueError(
             "the force is the same at every depth: a membrane's force grows with depth, so "
             "these data cannot be fitted (is the force column right?)"
         )
+    if n_depths >= 2:
+        rho_s = _spearman(d[used], F[used])
+        if not rho_s > 0:
+            raise ValueError(
+                f"the force does not increase with depth (Spearman rank correlation "
+                f"{rho_s:.3g}): the model's force grows monotonically with depth, so "
+                "these data cannot be fitted (are the columns swapped, or the depth "
+                "sign reversed?)"
+            )
     return d, F, w
+
+
+def _broadcast_scalar(v: Any, shape: tuple[int, ...]) -> Any:
+    """A scalar sigma or weight repeated for every point; anything else as it is."""
+    return np.broadcast_to(np.asarray(v, dtype=object), shape) if np.ndim(v) == 0 else v
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of `x`, ties sharing their average rank."""
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(x.size)
+    ranks[order] = np.arange(1, x.size + 1)
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    sums = np.bincount(inverse, weights=ranks)
+    return (sums / counts)[inverse]
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman's rank correlation of `x` and `y` (NaN if either is constant)."""
+    rx, ry = _ranks(x), _ranks(y)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    den = math.sqrt(float(np.sum(rx**2)) * float(np.sum(ry**2)))
+    return float(np.sum(rx * ry)) / den if den > 0 else math.nan
 
 
 def _bucket(n: int) -> int:

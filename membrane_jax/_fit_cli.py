@@ -5,15 +5,14 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import os
 import sys
 from typing import Any
 
 import numpy as np
 
-from ._cli import InputError, _check_writable_target, write_text_atomic
-from ._validate import CONTACT_LAWS, DEFAULTS
+from ._cli import InputError, _check_writable_target
+from ._validate import CONTACT_LAWS, DEFAULTS, _parse_cell, empty_header_error, header_hint
 
 
 def add_fit_command(subparsers: Any) -> argparse.ArgumentParser:
@@ -30,59 +29,143 @@ def add_fit_command(subparsers: Any) -> argparse.ArgumentParser:
         allow_abbrev=False,
     )
     p.add_argument("file", metavar="FILE.csv", help="CSV with columns depth, force[, sigma]")
-    p.add_argument("--h0", type=float, default=None, help="membrane thickness, m (omit to fit E*h0)")
+    p.add_argument("--h0", type=float, default=None,
+                   help="membrane thickness, m (omit to fit E*h0)")
     p.add_argument("--contact", choices=(*CONTACT_LAWS, "both"), default="stick",
                    help="contact law; 'both' fits stick and slip side by side (default stick)")
     for key, text in (("a", "punch radius, m"), ("Re", "membrane radius, m"),
                       ("rho", "liquid density, kg/m^3 (0: no gravity)"), ("g", "gravity, m/s^2")):
-        p.add_argument(f"--{key}", type=float, default=DEFAULTS[key], help=f"{text} (default {DEFAULTS[key]:g})")
-    p.add_argument("--offset", action="store_true", help="also fit a depth offset (unknown contact point)")
+        p.add_argument(f"--{key}", type=float, default=DEFAULTS[key],
+                       help=f"{text} (default {DEFAULTS[key]:g})")
+    p.add_argument("--offset", action="store_true",
+                   help="also fit a depth offset (unknown contact point)")
     p.add_argument("--robust", action="store_true", help="Huber loss (outliers)")
-    p.add_argument("--E0", type=float, default=None, help="starting modulus, Pa (default: scaling-law cold start)")
+    p.add_argument("--E0", type=float, default=None,
+                   help="starting modulus, Pa (default: scaling-law cold start)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a report")
     p.add_argument("--plot", metavar="OUT.png", default=None, help="plot data and fitted curve(s)")
     p.set_defaults(handler=run_fit)
     return p
 
 
-def read_curve_csv(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Read depth, force (and sigma) columns; `InputError` naming row and column."""
+CURVE_COLUMNS: tuple[str, ...] = ("depth", "force", "sigma")
+
+
+def read_curve_csv(
+    path: str | os.PathLike[str], *, allow_zero_depth: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Read a force-depth curve: columns `depth` (m), `force` (N), optionally `sigma` (N).
+
+    Column names are case-insensitive and may come in any order; lines with every cell
+    empty are skipped. Every cell is checked on its own: finite numbers only, depth
+    `> 0` (`>= 0` with `allow_zero_depth`, for a fit with a depth offset), sigma `> 0`.
+    Checks over the whole curve (enough points, force not constant, ...) are
+    `_fit.check_data`'s.
+
+    **Arguments:**
+
+    - `path`: the CSV file.
+    - `allow_zero_depth`: accept depth 0 (a depth-offset fit).
+
+    **Returns:**
+
+    `(depth, force, sigma)`: float64 arrays of equal length >= 1, in file order;
+    `sigma` is None without a sigma column.
+
+    **Raises:**
+
+    `InputError` naming the file and, for a bad cell, the data row (1-based), the line
+    of the file and the column: a missing or unreadable file, not UTF-8 text, malformed
+    CSV, an empty file or one with no data rows, empty, unknown, duplicate or missing
+    column names, a row with the wrong number of cells, an empty, non-numeric,
+    non-finite or out-of-range cell. No other exception escapes.
+    """
+    name = os.fspath(path)
     try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            rows = list(csv.reader(f))
+        handle = open(name, newline="", encoding="utf-8-sig")
     except OSError as e:
-        raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
-    rows = [r for r in rows if any(c.strip() for c in r)]
-    if not rows:
-        raise InputError(f"{path}: empty file; expected a header with depth,force[,sigma]")
-    header = [c.strip().lower() for c in rows[0]]
+        raise InputError(f"{name}: cannot read ({e.strerror or e})") from None
+    with handle:
+        try:
+            return _read_curve(name, handle, allow_zero_depth)
+        except UnicodeDecodeError as e:
+            raise InputError(f"{name}: not a UTF-8 text file ({e.reason})") from None
+        except csv.Error as e:
+            raise InputError(f"{name}: malformed CSV ({e})") from None
+        except OSError as e:
+            raise InputError(f"{name}: cannot read ({e.strerror or e})") from None
+
+
+def _read_curve(
+    name: str, handle: Any, allow_zero_depth: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    reader = csv.reader(handle)
+    raw_header: list[str] | None = None
+    for raw in reader:
+        if any(c.strip() for c in raw):
+            raw_header = raw
+            break
+    if raw_header is None:
+        raise InputError(f"{name}: empty file; expected a header with depth,force[,sigma]")
+    header = [c.strip().lower() for c in raw_header]
+    line = f"{name} line {reader.line_num}"
+    message = empty_header_error(line, header)
+    if message is not None:
+        raise InputError(message)
+    unknown = [c for c in header if c not in CURVE_COLUMNS]
+    if unknown:
+        raise InputError(
+            f"{line}: unknown column(s) {', '.join(repr(c) for c in unknown)}; expected "
+            f"depth, force[, sigma]{header_hint(header)}"
+        )
+    duplicates = sorted({c for c in header if header.count(c) > 1})
+    if duplicates:
+        raise InputError(f"{line}: duplicate column(s) {', '.join(repr(c) for c in duplicates)}")
     for need in ("depth", "force"):
         if need not in header:
-            raise InputError(f"{path}: no '{need}' column in the header {rows[0]!r}")
-    unknown = [c for c in header if c not in ("depth", "force", "sigma")]
-    if unknown:
-        raise InputError(f"{path}: unknown column(s) {unknown}; expected depth, force, sigma")
+            raise InputError(f"{line}: no '{need}' column in the header {raw_header!r}")
+
     cols: dict[str, list[float]] = {c: [] for c in header}
-    for i, row in enumerate(rows[1:], start=2):
-        if len(row) != len(header):
-            raise InputError(f"{path}: row {i} has {len(row)} cells, the header {len(header)}")
-        for name, cell in zip(header, row):
+    row = 0
+    for raw in reader:
+        if not any(c.strip() for c in raw):
+            continue
+        row += 1
+        where = f"{name} row {row} (line {reader.line_num})"
+        if len(raw) != len(header):
+            raise InputError(
+                f"{where}: expected {len(header)} cells (columns {', '.join(header)}), "
+                f"got {len(raw)}"
+            )
+        for column, cell in zip(header, raw, strict=True):
             try:
-                value = float(cell)
-            except ValueError:
-                raise InputError(f"{path}: row {i}, column {name}: not a number: {cell!r}") from None
-            if not math.isfinite(value):
-                raise InputError(f"{path}: row {i}, column {name}: non-finite value {cell!r}")
-            cols[name].append(value)
-    if not cols["depth"]:
-        raise InputError(f"{path}: no data rows")
-    sigma = np.asarray(cols["sigma"]) if "sigma" in cols else None
-    return np.asarray(cols["depth"]), np.asarray(cols["force"]), sigma
+                value = _parse_cell(cell)
+            except ValueError as e:
+                raise InputError(f"{where}, column {column!r}: {e}") from None
+            problem = None
+            if column == "depth" and (value < 0 or (value == 0 and not allow_zero_depth)):
+                rule = ">= 0" if allow_zero_depth else "> 0"
+                problem = f"depth must be {rule} m (the punch pushes down)"
+                if value == 0:
+                    problem += "; depth 0 is allowed only with --offset"
+            elif column == "sigma" and not value > 0:
+                problem = "sigma must be > 0 N (the force's standard deviation)"
+            if problem is not None:
+                raise InputError(f"{where}, column {column!r}: {problem}; got {cell.strip()!r}")
+            cols[column].append(value)
+    if row == 0:
+        raise InputError(f"{name}: no data rows after the header")
+    sigma = np.asarray(cols["sigma"], dtype=np.float64) if "sigma" in cols else None
+    return (
+        np.asarray(cols["depth"], dtype=np.float64),
+        np.asarray(cols["force"], dtype=np.float64),
+        sigma,
+    )
 
 
 def run_fit(args: argparse.Namespace) -> int:
     """Run `membrane-jax fit`; returns the exit code (InputError -> 2 via `main`)."""
-    depth, force, sigma = read_curve_csv(args.file)
+    depth, force, sigma = read_curve_csv(args.file, allow_zero_depth=args.offset)
     if args.plot is not None:
         _check_writable_target("--plot", args.plot)
     from . import _fit

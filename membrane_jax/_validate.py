@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import re
 import warnings
 from collections.abc import Mapping
 from typing import Any
@@ -248,17 +249,56 @@ def check_parameters(
 
 
 def _parse_cell(text: str) -> float:
-    """Parse one numeric CSV cell; raise `ValueError` with a short reason."""
+    """Parse one numeric CSV cell; raise `ValueError` with a short reason.
+
+    Accepts what a spreadsheet writes for a real number (`6e-3`, ` 0.006 `, `1E6`);
+    refuses empty cells, non-finite values (`nan`, `inf`, `1e999`) and two forms that
+    Python's `float` would take but that are surely typos in a data file: digit
+    separators (`1_000`, read by `float` as 1000 and `0_5` as 5) and decimal commas
+    (`0,5` in a quoted cell).
+    """
     stripped = text.strip()
     if stripped == "":
         raise ValueError("empty cell")
+    if "_" in stripped:
+        raise ValueError(f"{text!r} is not a number (no '_' digit separators)")
     try:
         value = float(stripped)
     except ValueError:
-        raise ValueError(f"{text!r} is not a number") from None
+        hint = ""
+        if re.fullmatch(r"[+-]?\d*,\d+([eE][+-]?\d+)?", stripped):
+            hint = " (decimal comma? write the decimal point '.')"
+        raise ValueError(f"{text!r} is not a number{hint}") from None
     if not math.isfinite(value):
         raise ValueError(f"{text!r} is not a finite number")
     return value
+
+
+def header_hint(header: list[str]) -> str:
+    """A hint for a header that is not comma-separated or is a data line; '' if none."""
+    joined = ",".join(header)
+    for sep, name in ((";", "semicolon"), ("\t", "tab"), ("|", "pipe")):
+        if sep in joined:
+            return f" (the file looks {name}-separated; separate the columns with commas)"
+    try:
+        for cell in header:
+            if cell.strip():
+                _parse_cell(cell)
+    except ValueError:
+        return ""
+    return " (the first line holds numbers: is the header row missing?)"
+
+
+def empty_header_error(where: str, header: list[str]) -> str | None:
+    """The message for a header with an empty column name, or None."""
+    empty = [i + 1 for i, c in enumerate(header) if c == ""]
+    if not empty:
+        return None
+    trailing = " (a trailing comma?)" if empty[-1] == len(header) else ""
+    return (
+        f"{where}: empty column name in the header at position(s) "
+        f"{', '.join(map(str, empty))}{trailing}"
+    )
 
 
 def read_cases_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
@@ -281,10 +321,12 @@ def read_cases_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     **Raises:**
 
     `ValueError` naming the file and, for a bad cell, the data row (1-based), the line
-    of the file and the column: a missing file, an empty file or one with no data rows,
-    unknown or duplicate columns, a row with the wrong number of cells, an empty or
-    non-numeric or non-finite cell, a value out of range, an unknown contact law, or
-    `a >= Re`.
+    of the file and the column: a missing file, a file that is not UTF-8 text or not
+    CSV, an empty file or one with no data rows, empty, unknown or duplicate column
+    names (with a hint for semicolon- or tab-separated files and a missing header), a
+    row with the wrong number of cells, an empty or non-numeric or non-finite cell
+    (also `1_000` and decimal commas), a value out of range, an unknown contact law,
+    `a >= Re` or `depth > Re`. Nothing else: no other exception escapes.
     """
     name = os.fspath(path)
     try:
@@ -303,6 +345,8 @@ def read_cases_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
             raise ValueError(f"{name}: not a UTF-8 text file ({e.reason})") from None
         except csv.Error as e:
             raise ValueError(f"{name}: malformed CSV ({e})") from None
+        except OSError as e:
+            raise ValueError(f"{name}: cannot read ({e.strerror or e})") from None
     return rows
 
 
@@ -316,12 +360,16 @@ def _read_rows(name: str, handle: Any) -> list[dict[str, Any]]:
     if header is None:
         raise ValueError(f"{name}: empty file (expected a header row, e.g. 'E,depth')")
 
+    message = empty_header_error(f"{name} line {reader.line_num}", header)
+    if message is not None:
+        raise ValueError(message)
     unknown = [c for c in header if c not in CSV_COLUMNS]
     if unknown:
         allowed = ", ".join(CSV_COLUMNS)
         raise ValueError(
             f"{name} line {reader.line_num}: unknown column(s) "
             f"{', '.join(repr(c) for c in unknown)}; allowed columns: {allowed}"
+            f"{header_hint(header)}"
         )
     duplicates = sorted({c for c in header if header.count(c) > 1})
     if duplicates:

@@ -15,7 +15,6 @@ import math
 
 import numpy as np
 import pytest
-
 from membrane_jax import _cli
 from membrane_jax._fit import (
     IdentifiabilityError,
@@ -197,8 +196,9 @@ def test_plot_written(curves, tmp_path):
 
 def _csv(tmp_path, depth, force, sigma=None, name="curve.csv"):
     lines = ["depth,force" + (",sigma" if sigma is not None else "")]
-    for i, (d, f) in enumerate(zip(depth, force)):
-        lines.append(f"{float(d)!r},{float(f)!r}" + (f",{float(sigma[i])!r}" if sigma is not None else ""))
+    for i, (d, f) in enumerate(zip(depth, force, strict=True)):
+        tail = f",{float(sigma[i])!r}" if sigma is not None else ""
+        lines.append(f"{float(d)!r},{float(f)!r}" + tail)
     path = tmp_path / name
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -235,7 +235,10 @@ def test_cli_without_h0_fits_stiffness(curves, tmp_path, capsys):
 @pytest.mark.parametrize(
     "text, fragment",
     [
-        ("depth,force\n0.001,0.1\n0.002,abc\n", "row 3, column force: not a number"),
+        (
+            "depth,force\n0.001,0.1\n0.002,abc\n",
+            "row 2 (line 3), column 'force': 'abc' is not a number",
+        ),
         ("depth,force\n-0.001,0.1\n0.002,0.2\n", "depth must be > 0"),
         ("depth,force\n0.001,0\n0.002,0\n", "zero at every point"),
         ("depth\n0.001\n", "no 'force' column"),
