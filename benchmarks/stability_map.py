@@ -1,0 +1,864 @@
+"""Stability map: cold-start success of `membrane_jax.solve` over a wide grid (issue 5, item 3).
+
+Grid (log-spaced): E 1e3-1e9 Pa x depth 1 um-20 mm (`--points` each) x h0 0.1-3 mm x
+a/Re 0.02-0.5 (`--minor-points` each) x contact (stick, slip) x gravity (on: rho = 1000
+kg/m^3, g = 9.81 m/s^2; off: rho = 0). **Re is fixed at 50 mm and a varies**
+(a = (a/Re) Re, 1-25 mm), so every depth up to 20 mm stays below Re, the geometric limit
+`solve` checks (with a fixed at 5.5 mm, a/Re = 0.5 would mean Re = 11 mm < 20 mm).
+
+Every case is solved cold (`solve` takes no user guess), in batches with `throw=False` so
+that a failing lane stops nothing. `solve` sees only a/Re, d/Re and G = rho g Re^2 / C (C
+= E h0 / 3), so cases with equal (contact, a/Re, d/Re, G) are one computation (without
+gravity, E and h0 drop out): each is solved once and copied with force and P0 rescaled
+(`--no-dedupe` solves all; `--dedupe-verify K` solves K copies anyway and compares). Each
+(contact law, expected segment count) is one compiled configuration; its cases are solved
+in chunks of `--batch` lanes of one depth each (a batch runs in lockstep, so mixing a tiny
+depth, many ODE steps, with a soft deep case, many Newton iterations, costs their
+product), short chunks padded to the same shape, so each configuration compiles once. (The
+expected segment count comes from `membrane_jax._solve.segments_for`, read-only, for
+grouping only; without it the script still runs, with more compilations.) Chunks run in
+one solver subprocess, easiest (deepest) first; a chunk that runs past `--chunk-timeout`
+is stopped (its lanes are `timed_out`, a numerical failure: too slow) and a fresh
+subprocess takes the rest; after `--budget` minutes the remaining chunks are `not_run`.
+
+Per case (CSV): parameters, success, result code, name and message, class
+(`success`, `model_limit` = code 3 `edge_folded`, the membrane folds over the punch,
+outside the model; `numerical` = every other failure), iterations,
+first_integral_error, force, P0, and for a random subsample of successes (`--check`)
+the relative disagreement of force and P0 with SciPy `solve_bvp`
+(`tests/reference_scipy.py`, tol `--ref-tol`, per-case time limit `--ref-timeout`).
+
+Outputs (under `--out`, default benchmarks/results/): stability_map.csv,
+stability_map.md (counts by code and by contact/gravity, worst errors, failures grouped
+by reason with parameter ranges), stability_map.png (E against depth per contact and
+gravity, colour = most frequent failure reason over h0 x a/Re, text = successes/cases).
+
+Usage:
+  python benchmarks/stability_map.py              # default grid, ~15 min on 2 CPU cores
+  python benchmarks/stability_map.py --quick      # smoke run: 16 cases, 2 cross-checks
+  options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4)
+           --chunk-timeout S (30) --budget MIN (12; 0 = run everything) --check K (30)
+           --ref-tol T (1e-10) --ref-timeout S (30) --ref-budget S (180) --contacts ...
+           --no-dedupe --out DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import datetime
+import itertools
+import math
+import multiprocessing
+import os
+import platform
+import signal
+import subprocess
+import sys
+import time
+from importlib import metadata
+
+import jax
+import membrane_jax as mj
+import numpy as np
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, ROOT)
+
+RE = 0.05  # m, fixed; a = (a/Re) * RE
+RHO, G_ACC = 1000.0, 9.81
+RANGES = dict(E=(1e3, 1e9), depth=(1e-6, 20e-3), h0=(1e-4, 3e-3), ratio=(0.02, 0.5))
+CONTACTS = ("stick", "slip")
+# outcomes of this script, not RESULTS codes (all three count as numerical failures)
+EXCEPTION = -1  # the batched call raised
+TIMEOUT = -2  # the chunk ran past --chunk-timeout (its solver subprocess was stopped)
+NOT_RUN = -3  # not attempted: the --budget ran out first
+COLOURS = {
+    "successful": "#2ca02c",
+    "edge_folded": "#1f77b4",
+    "no_convergence": "#d62728",
+    "no_convergence_steep": "#ff7f0e",
+    "verification_failed": "#9467bd",
+    "boundary_layer_too_thin": "#8c564b",
+    "invalid_input": "#7f7f7f",
+    "timed_out": "#e377c2",
+    "not_run": "#c7c7c7",
+    "exception": "#000000",
+}
+_T0 = time.perf_counter()
+
+
+def log(msg: str) -> None:
+    print(f"[{time.perf_counter() - _T0:7.1f} s] {msg}", flush=True)
+
+
+# --------------------------------------------------------------------------- results codes
+def code_names() -> dict[int, str]:
+    names = {
+        v: k
+        for k, v in vars(mj.RESULTS).items()
+        if isinstance(v, int) and not isinstance(v, bool) and not k.startswith("_")
+    }
+    names[EXCEPTION] = "exception"
+    names[TIMEOUT] = "timed_out"
+    names[NOT_RUN] = "not_run"
+    return names
+
+
+NAMES = code_names()
+
+
+def name_of(code: int) -> str:
+    return NAMES.get(int(code), f"code_{int(code)}")
+
+
+def message_of(code: int) -> str:
+    if code == EXCEPTION:
+        return "the batched call raised (see the log)"
+    if code == TIMEOUT:
+        return (
+            "not finished: the batched solve of its chunk ran past --chunk-timeout (too slow; "
+            "every lane of that chunk is marked)"
+        )
+    if code == NOT_RUN:
+        return "not attempted: the --budget for the solves ran out"
+    try:
+        return mj.RESULTS.message(int(code))
+    except (IndexError, KeyError, ValueError):
+        return ""
+
+
+def class_of(code: int) -> str:
+    if code == mj.RESULTS.successful:
+        return "success"
+    if code == mj.RESULTS.edge_folded:
+        return "model_limit"
+    return "numerical"
+
+
+# --------------------------------------------------------------------------- machine
+def version(pkg: str) -> str:
+    try:
+        return metadata.version(pkg)
+    except metadata.PackageNotFoundError:
+        return "-"
+
+
+def machine_lines() -> list[str]:
+    def git(*args):
+        try:
+            return subprocess.run(
+                ["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    dev = jax.devices()[0]
+    dirty = git("status", "--porcelain", "--", "membrane_jax")
+    vers = ", ".join(
+        f"{p} {version(p)}" for p in ("jax", "jaxlib", "diffrax", "optimistix", "scipy", "numpy")
+    )
+    load = f"{os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else "?"
+    return [
+        f"- machine: {platform.platform()}, {platform.machine()}, {os.cpu_count()} cores, "
+        f"load average at start {load}",
+        f"- device: {dev.platform} ({getattr(dev, 'device_kind', '')})",
+        f"- versions: python {platform.python_version()}, membrane_jax {version('membrane_jax')} "
+        f"(git {git('rev-parse', '--short', 'HEAD')}"
+        f"{', membrane_jax/ has uncommitted changes' if dirty else ''}), {vers}",
+        f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
+    ]
+
+
+# --------------------------------------------------------------------------- grid
+def axis(name: str, n: int) -> np.ndarray:
+    lo, hi = RANGES[name]
+    return np.array([math.sqrt(lo * hi)]) if n == 1 else np.geomspace(lo, hi, n)
+
+
+def build_grid(points: int, minor: int, contacts) -> dict[str, np.ndarray]:
+    axes = dict(
+        E=axis("E", points), depth=axis("depth", points), h0=axis("h0", minor),
+        ratio=axis("ratio", minor),
+    )  # fmt: skip
+    rows = list(
+        itertools.product(
+            contacts, (True, False), axes["E"], axes["depth"], axes["h0"], axes["ratio"]
+        )
+    )
+    cols = list(zip(*rows, strict=True))
+    g = dict(
+        contact=np.array(cols[0]), gravity=np.array(cols[1], dtype=bool),
+        E=np.array(cols[2]), depth=np.array(cols[3]), h0=np.array(cols[4]),
+        ratio=np.array(cols[5]),
+    )  # fmt: skip
+    g["Re"] = np.full(len(rows), RE)
+    g["a"] = g["ratio"] * RE
+    g["rho"] = np.where(g["gravity"], RHO, 0.0)
+    g["g"] = np.full(len(rows), G_ACC)
+    return g
+
+
+def expected_segments(g) -> np.ndarray | None:
+    """Segment count `solve` will pick per case (private helper; grouping only)."""
+    try:
+        from membrane_jax._solve import segments_for
+
+        C = g["E"] * g["h0"] / 3.0
+        G = g["rho"] * g["g"] * g["Re"] ** 2 / C
+        seg = segments_for(g["a"] / g["Re"], g["depth"] / g["Re"], G)
+        return np.asarray(seg, dtype=int).reshape(-1)
+    except Exception as exc:  # noqa: BLE001 - any change in the private helper
+        log(f"warning: cannot group by segment count ({exc!r}); more compilations follow")
+        return None
+
+
+# --------------------------------------------------------------------------- solving
+FIELDS = ("result", "iterations", "first_integral_error", "force", "pressure", "edge_angle")
+
+
+def _worker_main(conn) -> None:
+    """Subprocess: solve chunks sent over `conn` until None arrives."""
+    while True:
+        msg = conn.recv()
+        if msg is None:
+            return
+        contact, kw = msg
+        t0 = time.perf_counter()
+        try:
+            sol = mj.solve(contact=contact, throw=False, **kw)
+            jax.block_until_ready(sol.force)
+            payload = {k: np.asarray(getattr(sol, k)) for k in FIELDS}
+            conn.send(("ok", payload, time.perf_counter() - t0))
+        except Exception as exc:  # noqa: BLE001 - reported per chunk
+            conn.send(("error", f"{type(exc).__name__}: {exc}", time.perf_counter() - t0))
+
+
+class Worker:
+    """One solver subprocess at a time. A chunk that runs past its time limit is stopped by
+    killing the subprocess (a running XLA computation cannot be interrupted otherwise);
+    the next chunk starts a fresh one, which compiles again what it needs."""
+
+    def __init__(self, in_process: bool):
+        self.in_process = in_process
+        self.proc = None
+        self.conn = None
+        self.compiled: set = set()
+        self.restarts = 0
+
+    def _start(self):
+        ctx = multiprocessing.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True)
+        self.proc.start()
+        child.close()
+        self.compiled = set()
+
+    def run(self, key, contact, kw, limit):
+        if self.in_process:
+            t0 = time.perf_counter()
+            try:
+                sol = mj.solve(contact=contact, throw=False, **kw)
+                jax.block_until_ready(sol.force)
+                self.compiled.add(key)
+                return (
+                    "ok",
+                    {k: np.asarray(getattr(sol, k)) for k in FIELDS},
+                    time.perf_counter() - t0,
+                )
+            except Exception as exc:  # noqa: BLE001
+                return "error", f"{type(exc).__name__}: {exc}", time.perf_counter() - t0
+        if self.proc is None or not self.proc.is_alive():
+            self._start()
+        t0 = time.perf_counter()
+        self.conn.send((contact, kw))
+        if self.conn.poll(limit):
+            try:
+                status, payload, dt = self.conn.recv()
+            except EOFError:
+                self.kill()
+                return "error", "the solver subprocess died", time.perf_counter() - t0
+            if status == "ok":
+                self.compiled.add(key)
+            return status, payload, dt
+        self.kill()
+        self.restarts += 1
+        return "timeout", None, time.perf_counter() - t0
+
+    def kill(self):
+        if self.proc is not None:
+            self.proc.kill()
+            self.proc.join()
+        self.proc = None
+
+    def close(self):
+        if self.proc is not None and self.proc.is_alive():
+            self.conn.send(None)
+            self.proc.join(10)
+        self.kill()
+
+
+def nondimensional(g):
+    C = g["E"] * g["h0"] / 3.0
+    return C, g["a"] / g["Re"], g["depth"] / g["Re"], g["rho"] * g["g"] * g["Re"] ** 2 / C
+
+
+def representatives(g, dedupe: bool) -> np.ndarray:
+    """Index of the case whose solve stands for each case. `solve` sees only a/Re, d/Re and
+    G = rho g Re^2 / C (C = E h0 / 3) and scales force by C Re and P0 by C / Re, so cases
+    with equal (contact, a/Re, d/Re, G) are one computation (without gravity, E and h0 drop
+    out entirely)."""
+    n = len(g["E"])
+    if not dedupe:
+        return np.arange(n)
+    _, a_nd, delta, G = nondimensional(g)
+    first: dict = {}
+    rep = np.empty(n, dtype=int)
+    for i in range(n):
+        key = (g["contact"][i], f"{a_nd[i]:.12g}", f"{delta[i]:.12g}", f"{G[i]:.12g}")
+        rep[i] = first.setdefault(key, i)
+    return rep
+
+
+def solve_all(g, args):
+    """Solve every representative case; copy (and rescale) results to its duplicates."""
+    n = len(g["E"])
+    out = dict(
+        result=np.full(n, NOT_RUN, dtype=int), iterations=np.zeros(n, dtype=int),
+        first_integral_error=np.full(n, np.nan), force=np.full(n, np.nan),
+        pressure=np.full(n, np.nan), edge_angle=np.full(n, np.nan),
+        time_per_case_s=np.full(n, np.nan), first_chunk=np.zeros(n, dtype=bool),
+    )  # fmt: skip
+    seg = expected_segments(g)
+    g["segments_expected"] = seg if seg is not None else np.full(n, -1)
+    C, a_nd, delta, G = nondimensional(g)
+    rep = representatives(g, args.dedupe)
+    solve_idx = set(np.unique(rep).tolist())
+    # a few duplicates solved on their own too: checks that copying is exact
+    dups = np.nonzero(rep != np.arange(n))[0]
+    rng = np.random.default_rng(args.seed + 1)
+    verify = (
+        rng.choice(dups, size=min(args.dedupe_verify, dups.size), replace=False)
+        if dups.size
+        else []
+    )
+    solve_idx |= {int(i) for i in verify}
+    g["solved_as"] = np.where(np.isin(np.arange(n), list(solve_idx)), np.arange(n), rep)
+    # groups = compiled configurations; chunks of one shape per group
+    groups = collections.defaultdict(list)
+    for i in sorted(solve_idx):
+        groups[(g["contact"][i], int(g["segments_expected"][i]))].append(i)
+    # A batch runs its lanes in lockstep: its cost is about (most Newton iterations of any
+    # lane) x (most ODE steps of any lane) x width, so one chunk never mixes depths (tiny
+    # depths need many steps, soft deep cases many iterations); within a depth, by G.
+    chunks = []
+    for key, idx in groups.items():
+        size = min(args.batch, len(idx))
+        runs = collections.defaultdict(list)
+        for i in idx:
+            runs[f"{delta[i]:.12g}"].append(i)
+        for run in runs.values():
+            run = sorted(run, key=lambda i: (G[i], a_nd[i]))
+            for start in range(0, len(run), size):
+                chunks.append((key, size, np.array(run[start : start + size])))
+    # easy chunks first across all groups (the worker keeps every compiled configuration),
+    # so that slow chunks, and the restarts their time limit causes, come last
+    chunks.sort(key=lambda c: -np.min(delta[c[2]]))
+    log(
+        f"{n} cases, {len(solve_idx)} distinct solves ({n - len(solve_idx)} copies of an identical "
+        f"nondimensional problem), {len(groups)} (contact, segments) groups, {len(chunks)} chunks "
+        f"of <= {args.batch}"
+    )
+    worker = Worker(in_process=args.chunk_timeout <= 0)
+    group_times = collections.defaultdict(float)
+    first_call_s: dict = {}
+    t_start = time.perf_counter()
+    done = 0
+    try:
+        for k, ((contact, N), size, part) in enumerate(chunks):
+            m = len(part)
+            if args.budget > 0 and time.perf_counter() - t_start > 60.0 * args.budget:
+                done += m
+                continue  # stays NOT_RUN
+            lanes = np.concatenate([part, np.repeat(part[-1:], size - m)])  # pad: one shape
+            kw = {name: g[name][lanes] for name in ("E", "h0", "depth", "a", "Re", "rho", "g")}
+            shape_key = (contact, N, size)
+            fresh = shape_key not in worker.compiled
+            allowance = args.compile_allowance
+            if shape_key in first_call_s:  # recompiling after a restart: known cost
+                allowance = min(allowance, 1.5 * first_call_s[shape_key])
+            limit = args.chunk_timeout + (allowance if fresh else 0.0)
+            status, payload, dt = worker.run(shape_key, contact, kw, limit)
+            if status == "ok" and fresh:
+                first_call_s.setdefault(shape_key, dt)
+            if status == "ok":
+                for key in FIELDS:
+                    out[key][part] = np.asarray(payload[key])[:m]
+            else:
+                out["result"][part] = TIMEOUT if status == "timeout" else EXCEPTION
+                log(f"  chunk {status}: {payload if payload else f'over {limit:.0f} s'}")
+            out["time_per_case_s"][part] = dt / len(lanes)
+            out["first_chunk"][part] = fresh
+            group_times[(contact, N)] += dt
+            done += m
+            ok = (out["result"][part] == mj.RESULTS.successful).mean()
+            log(
+                f"  chunk {k + 1}/{len(chunks)} {contact:5s} N={N:4d} d/Re >= "
+                f"{np.min(delta[part]):.2g}: {m} cases{f' (+{size - m} pad)' if size > m else ''} "
+                f"in {dt:6.1f} s{' (incl. compile)' if fresh else ''}, success {ok:.0%}; "
+                f"{done}/{len(solve_idx)} solved"
+            )
+    finally:
+        worker.close()
+    # copies: same codes and dimensionless numbers; force scales with C Re, P0 with C / Re
+    for i in np.nonzero(g["solved_as"] != np.arange(n))[0]:
+        r = g["solved_as"][i]
+        for key in ("result", "iterations", "first_integral_error", "edge_angle"):
+            out[key][i] = out[key][r]
+        out["force"][i] = out["force"][r] * (C[i] * g["Re"][i]) / (C[r] * g["Re"][r])
+        out["pressure"][i] = out["pressure"][r] * (C[i] / g["Re"][i]) / (C[r] / g["Re"][r])
+        out["time_per_case_s"][i] = 0.0
+    verify_rows = []
+    for i in verify:
+        r = rep[i]
+        scale = (C[i] * g["Re"][i]) / (C[r] * g["Re"][r])
+        same = out["result"][i] == out["result"][r]
+        both = out["result"][i] == mj.RESULTS.successful and same
+        diff = abs(out["force"][i] / (out["force"][r] * scale) - 1.0) if both else float("nan")
+        verify_rows.append((int(i), int(r), bool(same), diff))
+    stats = dict(
+        distinct=len(solve_idx), chunks=len(chunks), restarts=worker.restarts,
+        timed_out=int((out["result"] == TIMEOUT).sum()),
+        not_run=int((out["result"] == NOT_RUN).sum()), verify=verify_rows,
+        group_times=sorted((c, N, len(groups[(c, N)]), t) for (c, N), t in group_times.items()),
+    )  # fmt: skip
+    return out, stats
+
+
+class _Timeout(Exception):
+    pass
+
+
+def _alarm(signum, frame):
+    raise _Timeout
+
+
+def cross_check(g, out, k: int, tol: float, timeout: float, seed: int, budget: float):
+    from tests.reference_scipy import reference_solve  # test-only dependency (scipy)
+
+    n = len(g["E"])
+    res = dict(
+        checked=np.zeros(n, dtype=bool), ref_success=np.zeros(n, dtype=bool),
+        ref_force=np.full(n, np.nan), ref_pressure=np.full(n, np.nan),
+        rel_force_err=np.full(n, np.nan), rel_P0_err=np.full(n, np.nan),
+        ref_time_s=np.full(n, np.nan), ref_note=np.full(n, "", dtype=object),
+    )  # fmt: skip
+    solved = g["solved_as"] == np.arange(n)  # copies would repeat their representative's check
+    ok = np.nonzero((out["result"] == mj.RESULTS.successful) & solved)[0]
+    if not k or not ok.size:
+        return res
+    pick = np.random.default_rng(seed).choice(ok, size=min(k, ok.size), replace=False)
+    use_alarm = hasattr(signal, "SIGALRM") and timeout > 0
+    if use_alarm:
+        old = signal.signal(signal.SIGALRM, _alarm)
+    t_all = time.perf_counter()
+    try:
+        for j, i in enumerate(pick):
+            if budget > 0 and time.perf_counter() - t_all > budget:
+                log(f"  SciPy budget of {budget:g} s spent: {len(pick) - j} checks skipped")
+                break
+            res["checked"][i] = True
+            t0 = time.perf_counter()
+            try:
+                if use_alarm:
+                    signal.setitimer(signal.ITIMER_REAL, timeout)
+                r = reference_solve(
+                    g["E"][i], g["h0"][i], g["depth"][i], g["contact"][i], g["a"][i], g["Re"][i],
+                    g["rho"][i], g["g"][i], tol=tol,
+                )  # fmt: skip
+            except _Timeout:
+                r = None
+                res["ref_note"][i] = f"timeout {timeout:g} s"
+            finally:
+                if use_alarm:
+                    signal.setitimer(signal.ITIMER_REAL, 0)
+            res["ref_time_s"][i] = time.perf_counter() - t0
+            if r is not None:
+                res["ref_success"][i] = bool(r["success"])
+                res["ref_force"][i], res["ref_pressure"][i] = r["force"], r["pressure"]
+                if r["success"]:
+                    res["rel_force_err"][i] = abs(out["force"][i] / r["force"] - 1.0)
+                    res["rel_P0_err"][i] = abs(out["pressure"][i] / r["pressure"] - 1.0)
+                else:
+                    res["ref_note"][i] = (
+                        "reference folded"
+                        if r.get("folded")
+                        else f"reference tol met {r.get('tol_met')}"
+                    )
+            log(
+                f"  check {j + 1}/{len(pick)}: {g['contact'][i]} E={g['E'][i]:.3g} "
+                f"d={g['depth'][i]:.3g} "
+                f"h0={g['h0'][i]:.3g} a/Re={g['ratio'][i]:.3g} rho={g['rho'][i]:g}: "
+                f"force err {res['rel_force_err'][i]:.1e} ({res['ref_time_s'][i]:.1f} s) "
+                f"{res['ref_note'][i]}"
+            )
+    finally:
+        if use_alarm:
+            signal.signal(signal.SIGALRM, old)
+    return res
+
+
+# --------------------------------------------------------------------------- outputs
+def write_csv(path, g, out, chk):
+    def num(v, spec):
+        return format(float(v), spec)
+
+    with open(path, "w", newline="") as fh:
+        w = None
+        for i in range(len(g["E"])):
+            code = int(out["result"][i])
+            c = bool(chk["checked"][i])
+            row = {
+                "contact": g["contact"][i],
+                "gravity": "on" if g["gravity"][i] else "off",
+                "E": num(g["E"][i], ".6g"),
+                "depth": num(g["depth"][i], ".6g"),
+                "h0": num(g["h0"][i], ".6g"),
+                "a": num(g["a"][i], ".6g"),
+                "Re": num(g["Re"][i], ".6g"),
+                "a_over_Re": num(g["ratio"][i], ".6g"),
+                "rho": num(g["rho"][i], "g"),
+                "g": num(g["g"][i], "g"),
+                "segments_expected": int(g["segments_expected"][i]),
+                "solved_as": int(g["solved_as"][i]),
+                "success": code == mj.RESULTS.successful,
+                "result": code,
+                "result_name": name_of(code),
+                "class": class_of(code),
+                "message": message_of(code),
+                "iterations": int(out["iterations"][i]),
+                "first_integral_error": num(out["first_integral_error"][i], ".3e"),
+                "force": num(out["force"][i], ".12g"),
+                "pressure": num(out["pressure"][i], ".12g"),
+                "edge_angle": num(out["edge_angle"][i], ".8g"),
+                "time_per_case_s": num(out["time_per_case_s"][i], ".4g"),
+                "chunk_compiled": bool(out["first_chunk"][i]),
+                "checked": c,
+                "ref_success": bool(chk["ref_success"][i]) if c else "",
+                "ref_force": num(chk["ref_force"][i], ".12g") if c else "",
+                "ref_pressure": num(chk["ref_pressure"][i], ".12g") if c else "",
+                "rel_force_err": num(chk["rel_force_err"][i], ".3e") if c else "",
+                "rel_P0_err": num(chk["rel_P0_err"][i], ".3e") if c else "",
+                "ref_time_s": num(chk["ref_time_s"][i], ".3g") if c else "",
+                "ref_note": chk["ref_note"][i],
+            }
+            if w is None:
+                w = csv.DictWriter(fh, fieldnames=list(row))
+                w.writeheader()
+            w.writerow(row)
+
+
+def rng_str(v) -> str:
+    v = np.asarray(v, dtype=float)
+    lo, hi = v.min(), v.max()
+    return f"{lo:.3g}" if lo == hi else f"{lo:.3g} - {hi:.3g}"
+
+
+def case_str(g, i) -> str:
+    return (
+        f"{g['contact'][i]}, gravity {'on' if g['gravity'][i] else 'off'}, E = {g['E'][i]:.3g} Pa, "
+        f"depth = {g['depth'][i]:.3g} m, h0 = {g['h0'][i]:.3g} m, a/Re = {g['ratio'][i]:.3g}"
+    )
+
+
+def summary(g, out, chk, args, stats, wall, png) -> list[str]:
+    group_times = stats["group_times"]
+    n = len(g["E"])
+    codes = out["result"]
+    ok = codes == mj.RESULTS.successful
+    folded = codes == mj.RESULTS.edge_folded
+    numerical = ~ok & ~folded
+    L = ["# Stability map: cold-start solves over the issue-5 grid", ""]
+    L += machine_lines()
+    L += [
+        f"- command: `python benchmarks/stability_map.py {' '.join(args.argv)}`",
+        f"- wall time: {wall:.0f} s (solves incl. compilation "
+        f"{sum(t for *_, t in group_times):.0f} s)",
+        "",
+        "Grid (log-spaced): E " + ", ".join(f"{x:.3g}" for x in np.unique(g["E"])) + " Pa; depth "
+        + ", ".join(f"{x:.3g}" for x in np.unique(g["depth"])) + " m; h0 "
+        + ", ".join(f"{x:.3g}" for x in np.unique(g["h0"])) + " m; a/Re "
+        + ", ".join(f"{x:.3g}" for x in np.unique(g["ratio"]))
+        + f" with **Re fixed at {RE * 1e3:g} mm and a = (a/Re) Re varied** (every depth <= 20 mm "
+        f"stays below Re); contact {', '.join(dict.fromkeys(g['contact']))}; gravity on (rho = "
+        f"{RHO:g} kg/m^3, g = {G_ACC} m/s^2) and off (rho = 0). {n} cases, every one a cold start "
+        "with the default settings of `solve` (solver, rtol, segment count chosen per case), "
+        f"solved in batches of <= {args.batch} with `throw=False`.",
+        "",
+        f"**Distinct solves: {stats['distinct']}.** `solve` sees only a/Re, d/Re and the gravity "
+        "number G = rho g Re^2 / C (C = E h0 / 3) and scales the force by C Re and P0 by C / Re, "
+        "so cases with equal (contact, a/Re, d/Re, G) are one computation (without gravity E and "
+        "h0 drop out); "
+        + (
+            "each is solved once and its result copied, force and P0 rescaled (column "
+            "`solved_as`). "
+            if args.dedupe
+            else "`--no-dedupe`: every case solved. "
+        )
+        + (
+            f"Copying checked on {len(stats['verify'])} duplicates solved on their own: same "
+            f"code in {sum(v[2] for v in stats['verify'])}, largest relative force difference "
+            f"{np.nanmax([v[3] for v in stats['verify']] + [0.0]):.1e}."
+            if stats["verify"]
+            else ""
+        ),
+        "",
+        f"Chunks: {stats['chunks']} (one solver subprocess; a chunk past {args.chunk_timeout:g} s "
+        f"(+{args.compile_allowance:g} s when it compiles) is stopped and all its lanes are "
+        f"`timed_out`): {stats['timed_out']} cases timed out, {stats['restarts']} subprocess "
+        f"restarts, {stats['not_run']} cases not run (budget {args.budget:g} min).",
+        "",
+        "**Classification.** `edge_folded` (code 3: the meridian angle reaches pi/2, the membrane "
+        "folds over the punch) is the model's own limit. **Every other failure is numerical** (a "
+        "limit of this solver, not of the model) - including `no_convergence_steep` (no "
+        "convergence "
+        "while the edge angle approached pi/2: probably near the fold, but not shown to be outside "
+        "the model) and `boundary_layer_too_thin` (not attempted: the gravity boundary layer is "
+        "too "
+        "thin for 128 shooting segments).",
+        "",
+        f"Overall: **{ok.sum()}/{n} successful ({ok.mean():.1%})**, {folded.sum()} folded (model "
+        f"limit), **{numerical.sum()} numerical failures**; success within the model (folded cases "
+        f"excluded): {ok.sum()}/{n - folded.sum()} ({ok.sum() / max(1, n - folded.sum()):.1%}).",
+        "",
+        "## By result code",
+        "",
+        "| code | name | class | cases | share | message |",
+        "|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for code, cnt in sorted(collections.Counter(codes.tolist()).items()):
+        L.append(
+            f"| {code} | `{name_of(code)}` | {class_of(code).replace('_', ' ')} | {cnt} | "
+            f"{cnt / n:.1%} | {message_of(code)} |"
+        )
+    present = sorted(set(codes.tolist()) - {mj.RESULTS.successful})
+    L += [
+        "",
+        "## By contact law and gravity",
+        "",
+        "| contact | gravity | cases | success | folded (model) | numerical | "
+        + " | ".join(f"`{name_of(c)}`" for c in present if c != mj.RESULTS.edge_folded)
+        + " | worst first-integral error | solve time incl. compile (s) |",
+        "|---" * (8 + len([c for c in present if c != mj.RESULTS.edge_folded])) + "|",
+    ]
+    for contact in dict.fromkeys(g["contact"]):
+        for grav in (True, False):
+            sel = (g["contact"] == contact) & (g["gravity"] == grav)
+            if not sel.any():
+                continue
+            fi = out["first_integral_error"][sel & ok]
+            t = np.nansum(out["time_per_case_s"][sel])
+            L.append(
+                f"| {contact} | {'on' if grav else 'off'} | {sel.sum()} | {(sel & ok).sum()} "
+                f"({(sel & ok).sum() / sel.sum():.0%}) | {(sel & folded).sum()} | "
+                f"{(sel & numerical).sum()} | "
+                + " | ".join(
+                    str((sel & (codes == c)).sum()) for c in present if c != mj.RESULTS.edge_folded
+                )
+                + f" | {np.max(fi) if fi.size else float('nan'):.1e} | {t:.0f} |"
+            )
+    L += ["", "Time per group (first chunk includes compilation):", ""]
+    L += [f"- {c}, {N} segments: {m} cases, {t:.1f} s" for c, N, m, t in group_times]
+    # accuracy among successes
+    L += ["", "## Accuracy where it succeeds", ""]
+    if ok.any():
+        fi = np.where(ok, out["first_integral_error"], -np.inf)
+        i = int(np.argmax(fi))
+        L.append(
+            f"- first integral: worst {fi[i]:.2e} ({case_str(g, i)}), median "
+            f"{np.median(out['first_integral_error'][ok]):.1e}"
+        )
+        L.append(
+            f"- Newton iterations (all continuation steps): median "
+            f"{np.median(out['iterations'][ok]):.0f}, max {out['iterations'][ok].max()}"
+        )
+    checked = chk["checked"]
+    good = checked & chk["ref_success"]
+    if checked.any():
+        L.append(
+            f"- against SciPy solve_bvp (tol {args.ref_tol:g}) on {checked.sum()} random successes "
+            f"(seed {args.seed}): reference converged on {good.sum()}"
+        )
+        if good.any():
+            e = np.where(good, chk["rel_force_err"], -np.inf)
+            i = int(np.argmax(e))
+            L.append(
+                f"- **worst relative force disagreement {e[i]:.2e}** ({case_str(g, i)}); median "
+                f"{np.median(chk['rel_force_err'][good]):.1e}; worst P0 disagreement "
+                f"{np.nanmax(chk['rel_P0_err'][good]):.2e}"
+            )
+        for i in np.nonzero(checked & ~chk["ref_success"])[0]:
+            L.append(f"- reference not converged ({chk['ref_note'][i]}): {case_str(g, i)}")
+    # failures by reason
+    L += ["", "## Failures by reason", ""]
+    if not present:
+        L.append("None.")
+    for code in present:
+        sel = codes == code
+        kind = "model limit" if code == mj.RESULTS.edge_folded else "numerical"
+        per = collections.Counter(
+            f"{c}/{'on' if gr else 'off'}"
+            for c, gr in zip(g["contact"][sel], g["gravity"][sel], strict=True)
+        )
+        L += [
+            f"### `{name_of(code)}` (code {code}, {kind}): {sel.sum()} cases",
+            "",
+            f"- {message_of(code)}",
+            f"- contact/gravity: {', '.join(f'{k} {v}' for k, v in sorted(per.items()))}",
+            f"- E {rng_str(g['E'][sel])} Pa; depth {rng_str(g['depth'][sel])} m; h0 "
+            f"{rng_str(g['h0'][sel])} m; a/Re {rng_str(g['ratio'][sel])}; depth/Re "
+            f"{rng_str(g['depth'][sel] / g['Re'][sel])}",
+        ]
+        cells = collections.Counter(zip(g["E"][sel], g["depth"][sel], strict=True))
+        L.append(
+            "- (E, depth) cells [cases]: "
+            + "; ".join(f"({E:.3g}, {d:.3g}) [{m}]" for (E, d), m in sorted(cells.items()))
+        )
+        L.append("")
+    L += [f"![stability map]({os.path.basename(png)})", ""]
+    return L
+
+
+def plot_map(g, out, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    Es, ds = np.unique(g["E"]), np.unique(g["depth"])
+
+    def edges(v):
+        if len(v) == 1:
+            return np.array([v[0] / 3, v[0] * 3])
+        lv = np.log10(v)
+        mid = (lv[1:] + lv[:-1]) / 2
+        return 10 ** np.concatenate([[2 * lv[0] - mid[0]], mid, [2 * lv[-1] - mid[-1]]])
+
+    cats = list(COLOURS) + ["other"]
+    cmap = ListedColormap([COLOURS.get(c, "#000000") for c in cats])
+    contacts = list(dict.fromkeys(g["contact"]))
+    fig, axes = plt.subplots(
+        len(contacts), 2, figsize=(11, 4.6 * len(contacts)), squeeze=False, sharex=True, sharey=True
+    )
+    annotate = len(Es) * len(ds) <= 225
+    for r, contact in enumerate(contacts):
+        for c, grav in enumerate((True, False)):
+            ax = axes[r][c]
+            Z = np.full((len(ds), len(Es)), np.nan)
+            for iE, E in enumerate(Es):
+                for id_, d in enumerate(ds):
+                    sel = (
+                        (g["contact"] == contact)
+                        & (g["gravity"] == grav)
+                        & (g["E"] == E)
+                        & (g["depth"] == d)
+                    )
+                    codes = out["result"][sel]
+                    if not codes.size:
+                        continue
+                    fails = [name_of(x) for x in codes if x != mj.RESULTS.successful]
+                    top = collections.Counter(fails).most_common(1)[0][0] if fails else "successful"
+                    Z[id_, iE] = cats.index(top) if top in cats else len(cats) - 1
+                    if annotate:
+                        ax.text(
+                            E, d, f"{len(codes) - len(fails)}/{len(codes)}", ha="center",
+                            va="center", fontsize=6, color="white",
+                        )  # fmt: skip
+            ax.pcolormesh(edges(Es), edges(ds), Z, cmap=cmap, vmin=-0.5, vmax=len(cats) - 0.5)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_title(f"{contact}, gravity {'on' if grav else 'off'}")
+            ax.set_xlabel("E (Pa)")
+            ax.set_ylabel("depth (m)")
+    used = {name_of(x) for x in out["result"]}
+    handles = [Patch(color=COLOURS.get(k, "#000000"), label=k) for k in cats if k in used]
+    handles += [Patch(color="#000000", label=k) for k in sorted(used - set(cats))]
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8)
+    fig.suptitle(
+        "Cold-start outcome over h0 x a/Re per (E, depth) cell: colour = most frequent failure "
+        "(green: all succeeded), text = successes/cases;\nedge_folded = model limit, every other "
+        "failure numerical",
+        fontsize=9,
+    )
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- main
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--quick", action="store_true", help="smoke run: 2x2x1x1 grid (16 cases), 2 checks"
+    )
+    parser.add_argument("--points", type=int, default=7, help="grid points for E and for depth")
+    parser.add_argument("--minor-points", type=int, default=3, help="grid points for h0 and a/Re")
+    parser.add_argument("--contacts", nargs="+", default=list(CONTACTS))
+    parser.add_argument("--batch", type=int, default=4, help="lanes per batched solve")
+    parser.add_argument(
+        "--chunk-timeout",
+        type=float,
+        default=30.0,
+        help="s per chunk before its subprocess is stopped (<= 0: solve in this process, no limit)",
+    )
+    parser.add_argument(
+        "--compile-allowance", type=float, default=240.0, help="extra s for a chunk that compiles"
+    )
+    parser.add_argument(
+        "--budget", type=float, default=12.0, help="minutes for the solves (0: none); rest not run"
+    )
+    parser.add_argument(
+        "--no-dedupe", dest="dedupe", action="store_false", help="solve identical problems again"
+    )
+    parser.add_argument("--dedupe-verify", type=int, default=4, help="duplicates solved anyway")
+    parser.add_argument("--check", type=int, default=30, help="random successes checked vs SciPy")
+    parser.add_argument("--ref-tol", type=float, default=1e-10)
+    parser.add_argument("--ref-timeout", type=float, default=30.0, help="s per SciPy check")
+    parser.add_argument("--ref-budget", type=float, default=180.0, help="s for all SciPy checks")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(argv)
+    args.argv = argv
+    if args.quick:
+        args.points, args.minor_points, args.check, args.dedupe_verify = 2, 1, 2, 1
+        args.budget = min(args.budget, 6.0)
+    stem = "stability_map_quick" if args.quick else "stability_map"
+    os.makedirs(args.out, exist_ok=True)
+    paths = {ext: os.path.join(args.out, f"{stem}.{ext}") for ext in ("csv", "md", "png")}
+    for line in machine_lines():
+        print(line)
+    t_start = time.perf_counter()
+    g = build_grid(args.points, args.minor_points, args.contacts)
+    out, stats = solve_all(g, args)
+    log(f"solves done; cross-checking {args.check} random successes against SciPy solve_bvp")
+    chk = cross_check(
+        g, out, args.check, args.ref_tol, args.ref_timeout, args.seed, args.ref_budget
+    )
+    wall = time.perf_counter() - t_start
+    write_csv(paths["csv"], g, out, chk)
+    plot_map(g, out, paths["png"])
+    lines = summary(g, out, chk, args, stats, wall, paths["png"])
+    with open(paths["md"], "w") as fh:
+        fh.write("\n".join(lines))
+    print()
+    print("\n".join(lines))
+    log(f"wrote {', '.join(paths.values())}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
