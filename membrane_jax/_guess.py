@@ -84,6 +84,8 @@ def _basis(R, R0, a, k):
         f2_0, d2_0 = R**2, 2.0 * R
         i1_0 = -0.25 - (R0**2 / 2 * np.log(R0) - R0**2 / 4)
         i2_0 = (1.0 - R0**4) / 4
+        if np.all(small):  # no gravity anywhere: skip the Bessel functions
+            return (f1_0, d1_0, i1_0 + 0.0 * R0), (f2_0, d2_0, i2_0 + 0.0 * R0)
         # G > 0: K0(kR)/K0(ka) and I0(kR)/I0(k), scaled so nothing overflows.
         e1 = np.exp(-k * (R - a))
         f1_g = k0e(k * R) / k0e(k * a) * e1
@@ -149,10 +151,15 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
 
     _, dz, _ = _profile(R_coarse, R0, a, delta, np.zeros_like(G))
     e = mean_strain(dz, R_coarse)
-    for _ in range(n_fixed_point):
+    # Without gravity the tension does not enter the profile: no fixed point needed.
+    for _ in range(n_fixed_point if np.any(G > 0) else 0):
         k = np.sqrt(G / (5.0 * e))
         _, dz, _ = _profile(R_coarse, R0, a, delta, k)
-        e = np.sqrt(e * mean_strain(dz, R_coarse))
+        e_new = np.sqrt(e * mean_strain(dz, R_coarse))
+        converged = np.all(np.abs(e_new - e) <= 1e-3 * np.abs(e))
+        e = e_new
+        if converged:  # a guess needs no more digits
+            break
     T = 5.0 * e
     k = np.sqrt(G / T)
     z, dz, c = _profile(R, R0, a, delta, k)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any
 
 import diffrax
 import equinox as eqx
@@ -28,9 +27,9 @@ import jax.scipy.linalg as jsl
 import numpy as np
 import optimistix as optx
 
-from ._custom_types import Array, Scalar
-from ._material import AbstractMaterial, NeoHookean
+from ._custom_types import Array
 from ._guess import profile_guess
+from ._material import AbstractMaterial, NeoHookean
 from ._ode import mesh_map, rhs_u
 
 CONTACT_LAWS = ("stick", "slip", "rounded")
@@ -59,6 +58,8 @@ class ShootingConfig:
     - `newton_tol`: convergence tolerance on the scaled Newton correction.
     - `newton_max_iter`: Newton iterations per continuation step.
     - `max_continuation_steps`: total Newton solves allowed in the continuation.
+    - `jacobian_substeps`: fixed steps per segment of the cold start's approximate
+      Jacobian (`approximate_sensitivities`).
     - `material`: the strain-energy law.
     """
 
@@ -72,6 +73,7 @@ class ShootingConfig:
     newton_tol: float = 1e-9
     newton_max_iter: int = 12
     max_continuation_steps: int = 10
+    jacobian_substeps: int = 2
     material: AbstractMaterial = NeoHookean()
 
     @property
@@ -198,6 +200,86 @@ def _propagate_jvp(cfg, primals, tangents):
     dq = jnp.stack([jnp.asarray(dP0), jnp.asarray(dR0), jnp.asarray(dG)])
     d_end = jnp.einsum("nij,nj->ni", S[:, :, :5], dY0) + jnp.einsum("nij,j->ni", S[:, :, 5:], dq)
     return end, d_end
+
+
+def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
+    """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply.
+
+    For the Newton iterations of the cold start only: the tangents are integrated with
+    the same solver on a fixed grid of `cfg.jacobian_substeps` steps per segment (no
+    error control), without the `G` column, and the volume column is the exact unit
+    vector (no right-hand side depends on `V`). An approximate Jacobian only slows
+    Newton's convergence from quadratic to fast linear; the residual itself, and every
+    derivative the caller sees (`propagate`'s JVP), come from the accurate pass.
+    """
+    n = Y0.shape[0]
+    u = _node_u(cfg)
+    solver = _SOLVERS[cfg.solver]()
+    tq = jnp.concatenate([jnp.zeros((4, 2)), jnp.eye(2)], axis=0)  # (6, 2): P0, R0
+
+    def f(t, y, q):
+        return rhs_u(t, y, q[0], q[1], G, scales, cfg.mesh_cluster, cfg.material)
+
+    def vf(t, state, args):
+        y, S = state  # S: (5, 6) = 4 state columns (no V), P0, R0
+        q = jnp.stack([P0, R0])
+
+        def push(ty, tq_):
+            return jax.jvp(lambda y_, q_: f(t, y_, q_), (y, q), (ty, tq_))
+
+        fy, dS = jax.vmap(push, out_axes=(None, 1))(S.T, tq)
+        return fy, dS
+
+    S0 = jnp.broadcast_to(jnp.concatenate([jnp.eye(5)[:, :4], jnp.zeros((5, 2))], axis=1), (n, 5, 6))
+
+    def one(u0, u1, y0, s0):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(vf),
+            solver,
+            t0=u0,
+            t1=u1,
+            dt0=(u1 - u0) / cfg.jacobian_substeps,
+            y0=(y0, s0),
+            saveat=diffrax.SaveAt(t1=True),
+            stepsize_controller=diffrax.ConstantStepSize(),
+            max_steps=cfg.jacobian_substeps + 1,
+            throw=False,
+        )
+        return sol.ys[1][-1]
+
+    S = jax.vmap(one)(u[:-1], u[1:], Y0, S0)
+    e_V = jnp.broadcast_to(jnp.eye(5)[:, 4:], (n, 5, 1))
+    return jnp.concatenate([S[:, :, :4], e_V, S[:, :, 4:]], axis=2)
+
+
+def _jacobian_from_sensitivities(cfg, x, args, end, S):
+    """Dense Jacobian of the residual at `x`, given the segments' end states and their
+    sensitivities `S` (n_segments, 5, 7): the residual of the linearised propagation,
+    differentiated exactly (unpacking, boundary conditions and the corner law are)."""
+    _, params, scales = args
+    edge0, Y0 = unpack(cfg, x, params, scales)
+
+    def linear_residual(v):
+        edge, Y = unpack(cfg, v, params, scales)
+        dq = jnp.stack([edge.P0 - edge0.P0, edge.R0 - edge0.R0])
+        lin_end = (
+            end
+            + jnp.einsum("nij,nj->ni", S[:, :, :5], Y - Y0)
+            + jnp.einsum("nij,j->ni", S[:, :, 5:7], dq)
+        )
+        return residual_from_ends(cfg, v, params, scales, lin_end)
+
+    return jax.jacfwd(linear_residual)(x)
+
+
+def residual_and_jacobian(cfg: ShootingConfig, x: Array, args) -> tuple[Array, Array]:
+    """Accurate residual and approximate dense Jacobian (cold-start Newton)."""
+    _, params, scales = args
+    edge, Y = unpack(cfg, x, params, scales)
+    end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    r = residual_from_ends(cfg, x, params, scales, end)
+    return r, _jacobian_from_sensitivities(cfg, x, args, end, S)
 
 
 # ---------------------------------------------------------------------------------
@@ -363,13 +445,6 @@ def initial_guess(cfg: ShootingConfig, params: Params, scales: Scales) -> Array:
 # Damped Newton and continuation.
 
 
-class NewtonResult(eqx.Module):
-    x: Array
-    converged: Array
-    iterations: Array
-    residual_norm: Array
-
-
 def _linearise(cfg, x, args):
     """Residual and dense Jacobian in one variational pass."""
     r, lin = jax.linearize(lambda v: residual(v, args), x)
@@ -377,57 +452,41 @@ def _linearise(cfg, x, args):
     return r, J
 
 
-def damped_newton(cfg: ShootingConfig, x0: Array, args) -> NewtonResult:
-    """Newton's method with Deuflhard's natural monotonicity damping (NLEQ-ERR)."""
-    lam_min = 1e-3
+def _any(flag: Array, axis_name: str | None) -> Array:
+    """`flag` for one lane, or whether any lane of the named vmap axis has it."""
+    if axis_name is None:
+        return flag
+    return jax.lax.psum(flag.astype(jnp.int32), axis_name) > 0
 
-    def cond(carry):
-        x, it, lam, done, failed, dx_norm = carry
-        return ~done & ~failed & (it < cfg.newton_max_iter)
 
-    def body(carry):
-        x, it, lam, done, failed, _ = carry
-        r, J = _linearise(cfg, x, args)
-        lu = jsl.lu_factor(J)
-        dx = -jsl.lu_solve(lu, r)
-        dx_norm = jnp.max(jnp.abs(dx))
-        bad = ~jnp.all(jnp.isfinite(dx))
-        small = dx_norm <= cfg.newton_tol * (1.0 + jnp.max(jnp.abs(x)))
-
-        def trial_cond(tc):
-            lam_t, accepted = tc[0], tc[1]
-            return ~accepted & (lam_t >= lam_min)
-
-        def trial_body(tc):
-            lam_t, _, _ = tc
-            x_t = x + lam_t * dx
-            r_t = residual(x_t, args)
-            dx_bar = -jsl.lu_solve(lu, r_t)
-            ok = jnp.all(jnp.isfinite(dx_bar)) & (
-                jnp.max(jnp.abs(dx_bar)) <= (1.0 - lam_t / 4.0) * dx_norm
-            )
-            lam_next = jnp.where(ok, lam_t, lam_t / 4.0)
-            return lam_next, ok, x_t
-
-        lam0 = jnp.minimum(1.0, 4.0 * lam)
-        lam_t, accepted, x_t = jax.lax.while_loop(
-            trial_cond, trial_body, (lam0, jnp.array(False), x)
-        )
-        # A converged step is taken in full without the trial loop's verdict.
-        x_new = jnp.where(small, x + dx, jnp.where(accepted, x_t, x))
-        failed = bad | (~small & ~accepted)
-        return x_new, it + 1, lam_t, small & ~bad, failed, dx_norm
-
-    init = (x0, jnp.array(0), jnp.array(0.25), jnp.array(False), jnp.array(False), jnp.array(jnp.inf))
-    x, it, _, done, failed, dx_norm = jax.lax.while_loop(cond, body, init)
-    r = residual(x, args)
-    return NewtonResult(x=x, converged=done & ~failed, iterations=it, residual_norm=jnp.max(jnp.abs(r)))
+class _Carry(eqx.Module):
+    # The current Newton solve.
+    x: Array  # last accepted iterate (scaled unknowns)
+    dx: Array  # Newton correction at x, from the factors (lu, piv)
+    lu: Array
+    piv: Array
+    fresh: Array  # the factors were computed at x
+    lam: Array  # damping factor of the next trial
+    start: Array  # the next evaluation is at x itself (new solve or Jacobian refresh)
+    need_jac: Array  # this lane asks for a Jacobian at the next evaluation
+    it: Array  # evaluations in the current solve
+    # The continuation around it.
+    x_base: Array  # last converged solution
+    s: Array
+    ds: Array
+    stage: Array  # 0 direct base problem, 1 easy base problem, 2 continuation
+    gravity_on: Array
+    s_try: Array
+    gravity_try: Array
+    n: Array  # Newton solves finished
+    evals: Array  # residual evaluations in all
+    jacobians: Array  # of which with a Jacobian
 
 
 def continuation_solve(
-    cfg: ShootingConfig, params: Params
+    cfg: ShootingConfig, params: Params, axis_name: str | None = None
 ) -> tuple[Array, Array, Array, Array, Scales]:
-    """Cold-start solve of one case.
+    """Cold-start solve of one case (one lane of a `vmap` named `axis_name`).
 
     The base problem is the target with the rounded edge law in place of stick (the
     rounded law converges from the guess far more often). Stage 0 solves it from the
@@ -436,12 +495,21 @@ def continuation_solve(
     where the last success was to the target (`theta = theta_target s`; gravity and
     depth at the target if stage 0 succeeded, else `G s` and `d_easy + (d - d_easy) s`).
 
-    **Returns:** `(x, converged, total Newton iterations, Newton solves, scales)`; `x`
-    is scaled by `scales`.
+    Every Newton solve is Deuflhard's damped Newton method (NLEQ-ERR: natural
+    monotonicity test on the simplified correction, convergence when the simplified
+    correction of a full step is below tolerance), written as one flat loop in which
+    each iteration is ONE residual evaluation: at the trial point, with the Jacobian
+    there only when it is asked for. An accepted step whose simplified correction
+    contracts fast (ratio <= 1/4, undamped) keeps the old factors (simplified Newton);
+    a step rejected with old factors is retried with a fresh Jacobian first, before any
+    damping. Under `vmap` with `axis_name`, a Jacobian is evaluated for all lanes when
+    any lane asks (a real branch, not a select), and continuation steps of one lane
+    do not wait for the Newton iterations of another: lanes stay in one loop.
+
+    **Returns:** `(x, converged, residual evaluations, Newton solves, scales)`; `x` is
+    scaled by `scales`.
     """
     theta_target = 1.0 if cfg.contact == "stick" else 0.0
-
-    # The easy problem also caps the depth: deep cases continue in depth from there.
     delta_easy = jnp.minimum(params.delta, _EASY_DEPTH)
 
     def params_at(s, gravity_from_start):
@@ -456,42 +524,144 @@ def continuation_solve(
     x_direct = pack_guess(cfg, guess_direct, scales)
     x_easy = initial_guess(cfg, params_at(0.0, False), scales)
     needs_continuation = (params.G > 0.0) | (theta_target > 0.0) | (params.delta > delta_easy)
+    m = x_direct.shape[0]
+    lam_min = 1e-3
+    max_evals = 2 * cfg.newton_max_iter
+    total_evals = cfg.max_continuation_steps * max_evals
 
-    def cond(carry):
-        x, s, ds, stage, gravity_on, n, iters = carry
-        return (s < 1.0) & (n < cfg.max_continuation_steps) & (ds > 1e-3)
+    def finished(c):
+        return (c.s >= 1.0) | (c.n >= cfg.max_continuation_steps) | (c.ds <= 1e-3)
 
-    def body(carry):
-        x, s, ds, stage, gravity_on, n, iters = carry
-        s_try = jnp.where(stage < 2, 0.0, jnp.minimum(1.0, s + ds))
-        x_try = jnp.where(stage == 0, x_direct, jnp.where(stage == 1, x_easy, x))
-        gravity_try = jnp.where(stage == 0, True, jnp.where(stage == 1, False, gravity_on))
-        res = damped_newton(cfg, x_try, (cfg, params_at(s_try, gravity_try), scales))
-        ok = res.converged
-        x = jnp.where(ok, res.x, x)
-        s_new = jnp.where(ok, s_try, s)
-        # Stage 0 solved: the base problem already has the target gravity.
-        gravity_on = jnp.where(stage < 2, jnp.where(ok, gravity_try, gravity_on), gravity_on)
-        done_base = (stage < 2) & ok & ~needs_continuation
-        s_new = jnp.where(done_base, 1.0, s_new)
+    def norm(v):
+        return jnp.max(jnp.abs(v))
+
+    def body(c):
+        active = ~finished(c)
+        args = (cfg, params_at(c.s_try, c.gravity_try), scales)
+        point = jnp.where(c.start, c.x, c.x + c.lam * c.dx)
+        got_jac = _any(c.need_jac & active, axis_name)
+
+        def with_jacobian(_):
+            r, J = residual_and_jacobian(cfg, point, args)
+            lu, piv = jsl.lu_factor(J)
+            return r, lu, piv
+
+        def without_jacobian(_):
+            return residual(point, args), c.lu, c.piv
+
+        r, lu_new, piv_new = jax.lax.cond(got_jac, with_jacobian, without_jacobian, None)
+        # Both corrections (old and new factors) in ONE batched LAPACK call that depends
+        # on the factorisation: XLA's CPU runtime can deadlock when two batched LAPACK
+        # calls run at once and occupy every thread of its pool (seen with 2 cores).
+        both = jax.vmap(lambda lu, piv: jsl.lu_solve((lu, piv), r))(
+            jnp.stack([c.lu, lu_new]), jnp.stack([c.piv, piv_new])
+        )
+        dx_bar, dx_new = -both[0], -both[1]
+        finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(dx_new))
+        n_dx, n_bar, n_new = norm(c.dx), norm(dx_bar), norm(dx_new)
+        tol = cfg.newton_tol * (1.0 + norm(point))
+        monotone = jnp.isfinite(n_bar) & (n_bar <= (1.0 - c.lam / 4.0) * n_dx)
+        accepted = finite & (c.start | monotone)
+        conv_new = accepted & (n_new <= tol)
+        conv_bar = accepted & ~c.start & (c.lam == 1.0) & (n_bar <= tol)
+        converged = conv_new | conv_bar
+        x_conv = point + jnp.where(conv_new, dx_new, dx_bar)
+        # Rejections: with old factors, refresh the Jacobian at x and retry; with
+        # fresh ones, damp. A start point without finite correction: refresh, or fail.
+        refresh = (~accepted & ~c.fresh & ~c.start) | (c.start & ~finite & ~got_jac)
+        damp = ~accepted & ~refresh & ~c.start
+        # Deuflhard's a posteriori damping estimate after a rejected trial, and his a
+        # priori prediction for the next step (NLEQ-ERR), both from the same norms.
+        mu_post = 0.5 * n_dx * c.lam**2 / jnp.maximum(norm(dx_bar - (1.0 - c.lam) * c.dx), 1e-300)
+        lam_damped = jnp.clip(jnp.nan_to_num(mu_post, nan=0.0), c.lam / 10.0, c.lam / 2.0)
+        mu_prior = n_dx * n_bar * c.lam / jnp.maximum(norm(dx_bar - dx_new) * n_new, 1e-300)
+        lam_up = jnp.minimum(1.0, jnp.nan_to_num(mu_prior, nan=1.0))
+        failed = (c.start & ~finite & got_jac) | (damp & (lam_damped < lam_min))
+        failed = failed | (~converged & (c.it + 1 >= max_evals))
+        contraction = n_bar / jnp.maximum(n_dx, 1e-300)
+
+        x = jnp.where(accepted, point, c.x)
+        dx = jnp.where(accepted, dx_new, c.dx)
+        keep = accepted & got_jac
+        lu = jnp.where(keep, lu_new, c.lu)
+        piv = jnp.where(keep, piv_new, c.piv)
+        fresh = jnp.where(accepted, got_jac, c.fresh)
+        lam = jnp.where(accepted & ~c.start, lam_up, jnp.where(damp, lam_damped, c.lam))
+        start = refresh
+        need_jac = refresh | damp | (accepted & ~c.start & ((contraction > 0.25) | (lam_up < 1.0)))
+        need_jac = need_jac | (accepted & c.start & ~got_jac & (c.lam < 1.0))
+        it = c.it + 1
+
+        # A finished Newton solve moves the continuation on.
+        done = converged | failed
+        ok = converged
+        stage = c.stage
+        x_base = jnp.where(ok, x_conv, c.x_base)
+        s_new = jnp.where(ok, c.s_try, c.s)
+        gravity_on = jnp.where(stage < 2, jnp.where(ok, c.gravity_try, c.gravity_on), c.gravity_on)
+        s_new = jnp.where((stage < 2) & ok & ~needs_continuation, 1.0, s_new)
         # Both base attempts failed: give up (s = 2 ends the loop as a failure).
         s_new = jnp.where((stage == 1) & ~ok, 2.0, s_new)
-        ds = jnp.where(stage == 2, jnp.where(ok, 2.0 * ds, ds / 4.0), ds)
-        stage = jnp.where((stage == 0) & ok, 2, jnp.minimum(stage + 1, 2))
-        return x, s_new, ds, stage, gravity_on, n + 1, iters + res.iterations
+        ds = jnp.where(stage == 2, jnp.where(ok, 2.0 * c.ds, c.ds / 4.0), c.ds)
+        stage_new = jnp.where((stage == 0) & ok, 2, jnp.minimum(stage + 1, 2))
+        s_try = jnp.where(stage_new < 2, 0.0, jnp.minimum(1.0, s_new + ds))
+        x_next = jnp.where(stage_new == 1, x_easy, x_base)
+        gravity_try = jnp.where(stage_new == 1, False, gravity_on)
 
-    init = (
-        x_direct,
-        jnp.array(-1.0),
-        jnp.array(1.0),
-        jnp.array(0),
-        jnp.array(True),
-        jnp.array(0),
-        jnp.array(0),
+        def pick(after_solve, during):
+            return jnp.where(done, after_solve, during)
+
+        new = _Carry(
+            x=pick(x_next, x),
+            dx=dx,
+            lu=lu,
+            piv=piv,
+            fresh=pick(jnp.array(False), fresh),
+            lam=pick(jnp.array(1.0), lam),
+            start=pick(jnp.array(True), start),
+            # Old factors serve a continuation step; a new guess or a retry after a
+            # failed step gets a fresh Jacobian.
+            need_jac=pick((stage_new == 1) | ~ok, need_jac),
+            it=pick(jnp.array(0), it),
+            x_base=x_base,
+            s=pick(s_new, c.s),
+            ds=pick(ds, c.ds),
+            stage=pick(stage_new, c.stage),
+            gravity_on=pick(gravity_on, c.gravity_on),
+            s_try=pick(s_try, c.s_try),
+            gravity_try=pick(gravity_try, c.gravity_try),
+            n=c.n + done.astype(c.n.dtype),
+            evals=c.evals + 1,
+            jacobians=c.jacobians + got_jac.astype(c.jacobians.dtype),
+        )
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, c)
+
+    def cond(c):
+        return ~finished(c) & (c.evals < total_evals)
+
+    init = _Carry(
+        x=x_direct,
+        dx=jnp.zeros(m),
+        lu=jnp.eye(m),
+        piv=jnp.arange(m, dtype=jnp.int32),
+        fresh=jnp.array(False),
+        lam=jnp.array(1.0),
+        start=jnp.array(True),
+        need_jac=jnp.array(True),
+        it=jnp.array(0),
+        x_base=x_direct,
+        s=jnp.array(-1.0),
+        ds=jnp.array(1.0),
+        stage=jnp.array(0),
+        gravity_on=jnp.array(True),
+        s_try=jnp.array(0.0),
+        gravity_try=jnp.array(True),
+        n=jnp.array(0),
+        evals=jnp.array(0),
+        jacobians=jnp.array(0),
     )
-    x, s, ds, stage, gravity_on, n, iters = jax.lax.while_loop(cond, body, init)
-    converged = s == 1.0
-    return x, converged, iters, n, scales
+    c = jax.lax.while_loop(cond, body, init)
+    return c.x_base, c.s == 1.0, c.evals, c.n, scales
 
 
 # ---------------------------------------------------------------------------------

@@ -79,7 +79,8 @@ class Solution(eqx.Module):
     - `first_integral_error`: largest relative violation of the global vertical
       balance `Q(R) + int pi rho g r^2 dz = F` along the membrane (-).
     - `success`, `result` (code, see `RESULTS`), `message` (property),
-      `iterations` (Newton iterations, all continuation steps together).
+      `iterations` (cold-start Newton iterations, i.e. residual evaluations, all
+      continuation steps together).
     - `contact`: the edge law used ("stick", "slip" (A4) or "rounded").
     - `profiles`: `Profiles` when requested, else None.
 

@@ -49,6 +49,9 @@ def _is_concrete(*values: Any) -> bool:
     return not any(isinstance(v, jax.core.Tracer) for v in values)
 
 
+# The vmap axis of a batch: lanes share the decision to evaluate a Jacobian.
+_LANES = "lanes"
+
 # Beyond this many boundary-layer widths in Re - a, 128 segments are not enough.
 MAX_DECAY_NUMBER = 100.0
 
@@ -86,7 +89,7 @@ class _LaneOutput(eqx.Module):
 def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
     theta = 1.0 if cfg.contact == "stick" else 0.0
     params = Params(a, delta, G, jnp.asarray(theta))
-    x_cold, converged, iterations, _, scales = continuation_solve(cfg, jax.lax.stop_gradient(params))
+    x_cold, converged, iterations, _, scales = continuation_solve(cfg, jax.lax.stop_gradient(params), axis_name=_LANES)
     x_cold = jax.lax.stop_gradient(x_cold)
 
     if differentiable:
@@ -154,7 +157,40 @@ def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differen
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
     lane = functools.partial(_solve_lane, cfg, polish_tol, n_profile, differentiable)
-    return jax.vmap(lane)(a, delta, G)
+    return jax.vmap(lane, axis_name=_LANES)(a, delta, G)
+
+
+# Lanes per compiled batch: larger batches are solved in chunks of this size (a batch
+# runs in lockstep, so the slowest lane sets the pace of its chunk; measured here, the
+# cost per case is flat from 32 to 128 lanes and doubles at 400). Smaller batches are
+# padded to the next power of two, so that few batch shapes are ever compiled.
+CHUNK = 128
+
+
+def _padded_size(n: int) -> int:
+    return min(CHUNK, 1 << max(0, math.ceil(math.log2(max(n, 1)))))
+
+
+def _solve_chunked(cfg, polish_tol, n_profile, differentiable, a, delta, G):
+    """`_solve_batch` over chunks of at most `CHUNK` lanes (padding repeats the last
+    lane; padded lanes are dropped), concatenated."""
+    n = a.shape[0]
+    size = _padded_size(n)
+    parts = []
+    for start in range(0, n, size):
+        stop = min(start + size, n)
+
+        def padded(v, start=start, stop=stop):
+            chunk = v[start:stop]
+            if stop - start < size:
+                chunk = jnp.concatenate([chunk, jnp.repeat(chunk[-1:], size - (stop - start))])
+            return chunk
+
+        out = _solve_batch(cfg, polish_tol, n_profile, differentiable, padded(a), padded(delta), padded(G))
+        parts.append(jax.tree_util.tree_map(lambda leaf, m=stop - start: leaf[:m], out))
+    if len(parts) == 1:
+        return parts[0]
+    return jax.tree_util.tree_map(lambda *leaves: jnp.concatenate(leaves), *parts)
 
 
 def _profiles_si(cfg, out: _LaneOutput, a, Re, C, n_under: int = 16) -> Profiles:
@@ -273,8 +309,9 @@ def solve(
             material=material,
         )
         idx = np.nonzero(seg == N)[0]
-        take = (lambda v: v) if len(idx) == n else (lambda v: v[idx])
-        outputs.append((idx, _solve_batch(cfg, polish_tol, n_profile, not concrete, take(a_nd), take(delta), take(G)), cfg))
+        lanes = (a_nd, delta, G) if len(idx) == n else (a_nd[idx], delta[idx], G[idx])
+        out = _solve_chunked(cfg, polish_tol, n_profile, not concrete, *lanes)
+        outputs.append((idx, out, cfg))
 
     def gather(field):
         if len(outputs) == 1 and not skipped.size:
