@@ -214,11 +214,13 @@ def test_vmap_matches_loop():
     """Batch lanes (stick) equal a Python loop of scalar solves, the failing lane too.
 
     The batch carries profiles and the scalar solves do not, so this also shows that the
-    force-only path gives the same force as the profile solve. Outputs to 1e-12; the
-    dense diagnostics (sampled minimum hoop tension; the first-integral residual, itself
-    roundoff-sized, ~1e-10) to 1e-9 relative / 1e-9 absolute: they come from a dense
-    re-integration that the two programs round differently (measured: 2.8e-12 relative
-    on min_hoop_tension, first_integral_error 3.9e-10 vs 4.9e-10).
+    force-only path gives the same force as the profile solve. A batch shares the
+    decision to evaluate a Jacobian (a lane gets a fresh one whenever any lane asks),
+    so its lanes take other Newton paths than the scalar solves and stop at other
+    points inside the Newton / ODE tolerance (rtol 1e-10): outputs agree to 1e-9
+    relative (measured: at most 3.5e-11), not bitwise. The dense diagnostics (sampled
+    minimum hoop tension; the first-integral residual, itself ~1e-10) to 1e-9 relative /
+    1e-9 absolute.
     """
     assert h.BATCH_PROFILES["stick"]
     sol = h.default_batch("stick")
@@ -230,7 +232,7 @@ def test_vmap_matches_loop():
         one = {f: np.asarray(getattr(single, f)) for f in h.SOLVE_FIELDS}
         lane = _lane(sol, i)
         for f in h.SOLVE_FIELDS:
-            rtol, atol = diagnostics.get(f, (1e-12, 0.0))
+            rtol, atol = diagnostics.get(f, (1e-9, 0.0))
             x, y = float(one[f]), float(lane[f])
             same = (np.isnan(x) and np.isnan(y)) or abs(x - y) <= atol + rtol * abs(y)
             if not same:
@@ -250,8 +252,9 @@ def test_broadcast_shape():
     assert sol.success.shape == (2, 8) and np.all(np.asarray(sol.success))
     assert sol.message.shape == (2, 8)
     assert sol.profiles.z.shape[:2] == (2, 8)
-    # the paper's case sits at [0, 4]; it equals lane 0 of the default batch
-    assert h.rel(sol.force[0, 4], h.default_batch("stick").force[0]) < 1e-12
+    # the paper's case sits at [0, 4]; it equals lane 0 of the default batch to the
+    # solver tolerance (another batch takes another Newton path: see test_vmap_matches_loop)
+    assert h.rel(sol.force[0, 4], h.default_batch("stick").force[0]) < 1e-9
     # deeper is harder, stiffer is harder
     F = np.asarray(sol.force)
     assert np.all(np.diff(F, axis=1) > 0) and np.all(F[1] > F[0])
