@@ -573,11 +573,19 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
         Jp[:, 1] = J[:, 1] / float(np.max(d))
     A = Jp.T @ (w[:, None] * Jp)
     message = raw.get("note", "")
+    determined = True
     try:
         cov = np.linalg.inv(A)
     except np.linalg.LinAlgError:
         cov = np.full((p, p), nan)
+        determined = False
         message = "singular Jacobian: the parameters are not determined by these data"
+    order = np.argsort(d[used], kind="stable")
+    drops = int(np.count_nonzero(np.diff(F[used][order]) < 0))
+    if drops:
+        message = (message + "; " if message else "") + (
+            f"warning: the force decreases with depth at {drops} of {max(n - 1, 1)} steps "
+            "(non-monotone data; the model's force always increases with depth)")
     if absolute_sigma:
         s2 = 1.0
     else:
@@ -600,7 +608,7 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
         depth_offset=delta if depth_offset else 0.0,
         depth_offset_stderr=math.sqrt(cov[1, 1]) if depth_offset and cov[1, 1] >= 0 else nan,
         rms=rms, weighted_rms=math.sqrt(wrss / n), n_points=n, n_params=p, dof=dof,
-        iterations=int(raw["iterations"]) + iterations_extra, success=True,
+        iterations=int(raw["iterations"]) + iterations_extra, success=determined,
         message=message or "converged", contact=contact, h0=h0 if h0_known else None, a=a, Re=Re,
         rho=rho, g=g, loss=loss, weights=w,
         covariance=cov, depth=d, force=F, fitted_force=Ff, residuals=r, n_segments=int(raw["n_segments"]))

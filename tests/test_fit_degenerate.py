@@ -304,3 +304,15 @@ def test_depth_too_small_for_the_solver_is_flagged():
     r = fit([1e-9], [0.1], H0, rho=0.0)
     assert not r.success and "forward solve failed" in r.message
     assert math.isnan(r.rms)
+
+
+def test_non_monotone_curve_is_flagged():
+    """A V-shaped curve (overall increasing, so it is fitted) carries a warning that
+    names the decreasing steps; a monotone curve carries none (rho = 0: closed form)."""
+    depth = np.linspace(1e-3, 8e-3, 8)
+    clean = fit(depth, 0.05 * depth / 1e-3, h0=1e-3, contact="stick", rho=0.0)
+    assert clean.success and "non-monotone" not in clean.message
+    force = 0.05 * depth / 1e-3
+    force[2] = force[0] * 0.5  # a dip: one decreasing step (index 1 -> 2)
+    res = fit(depth, force, h0=1e-3, contact="stick", rho=0.0)
+    assert "non-monotone" in res.message and "1 of 7 steps" in res.message
