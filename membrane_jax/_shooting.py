@@ -214,7 +214,8 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     """
     n = Y0.shape[0]
     u = _node_u(cfg)
-    solver = _SOLVERS[cfg.solver]()
+    # Always an explicit method: implicit ones (kvaerno5) refuse constant steps.
+    solver = diffrax.Dopri8()
     tq = jnp.concatenate([jnp.zeros((4, 2)), jnp.eye(2)], axis=0)  # (6, 2): P0, R0
 
     def f(t, y, q):
