@@ -446,13 +446,6 @@ def initial_guess(cfg: ShootingConfig, params: Params, scales: Scales) -> Array:
 # Damped Newton and continuation.
 
 
-def _linearise(cfg, x, args):
-    """Residual and dense Jacobian in one variational pass."""
-    r, lin = jax.linearize(lambda v: residual(v, args), x)
-    J = jax.vmap(lin, out_axes=1)(jnp.eye(x.shape[0]))
-    return r, J
-
-
 def _any(flag: Array, axis_name: str | None) -> Array:
     """`flag` for one lane, or whether any lane of the named vmap axis has it."""
     if axis_name is None:
@@ -481,7 +474,6 @@ class _Carry(eqx.Module):
     gravity_try: Array
     n: Array  # Newton solves finished
     evals: Array  # residual evaluations in all
-    jacobians: Array  # of which with a Jacobian
 
 
 def continuation_solve(
@@ -633,7 +625,6 @@ def continuation_solve(
             gravity_try=pick(gravity_try, c.gravity_try),
             n=c.n + done.astype(c.n.dtype),
             evals=c.evals + 1,
-            jacobians=c.jacobians + got_jac.astype(c.jacobians.dtype),
         )
         return jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, c)
 
@@ -659,7 +650,6 @@ def continuation_solve(
         gravity_try=jnp.array(True),
         n=jnp.array(0),
         evals=jnp.array(0),
-        jacobians=jnp.array(0),
     )
     c = jax.lax.while_loop(cond, body, init)
     return c.x_base, c.s == 1.0, c.evals, c.n, scales

@@ -1,0 +1,51 @@
+"""The cold-start Newton machinery: its approximate Jacobian and the chunked batches.
+
+- The Newton Jacobian (`residual_and_jacobian`: variational equations on a fixed grid
+  of `jacobian_substeps` steps) is compared with the exact Jacobian of the residual
+  (`jax.jacfwd` through `propagate`'s accurate custom JVP) at a converged state: a
+  wrong column order or a missing sensitivity would show as an O(1) difference. The
+  residual it returns must be the accurate one, bit for bit.
+- `solve` splits batches into chunks of `CHUNK` lanes (padding the last one); with a
+  chunk of 2, a 3-case batch must give the single solves' results (to the solver
+  tolerance: a batch takes its own Newton path) and keep the lanes in order.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import membrane_jax
+import numpy as np
+import pytest
+from membrane_jax import _shooting as sh
+from membrane_jax import _solve
+
+
+@pytest.mark.parametrize("contact", ["stick", "slip"])
+def test_newton_jacobian_matches_exact(contact):
+    cfg = sh.ShootingConfig(contact=contact)
+    C = 1e6 * 1e-3 / 3.0
+    params = sh.Params(jnp.asarray(0.11), jnp.asarray(0.12), jnp.asarray(1000 * 9.81 * 0.05**2 / C),
+                       jnp.asarray(1.0 if contact == "stick" else 0.0))
+    x, converged, _, _, scales = jax.jit(lambda p: sh.continuation_solve(cfg, p))(params)
+    assert bool(converged)
+    args = (cfg, params, scales)
+    r_approx, J_approx = jax.jit(lambda v: sh.residual_and_jacobian(cfg, v, args))(x)
+    r_exact = jax.jit(lambda v: sh.residual(v, args))(x)
+    J_exact = jax.jit(jax.jacfwd(lambda v: sh.residual(v, args)))(x)
+    np.testing.assert_array_equal(np.asarray(r_approx), np.asarray(r_exact))
+    err = float(jnp.max(jnp.abs(J_approx - J_exact)) / jnp.max(jnp.abs(J_exact)))
+    assert err < 1e-6, err  # measured 4.3e-11 (stick)
+
+
+def test_chunked_batch_matches_single_solves(monkeypatch):
+    monkeypatch.setattr(_solve, "CHUNK", 2)
+    E = np.array([1e6, 3e6, 1e7])
+    depth = np.array([2e-3, 6e-3, 4e-3])
+    batch = membrane_jax.solve(E, 1e-3, depth, throw=False, n_segments=16)
+    assert batch.force.shape == (3,) and np.all(np.asarray(batch.success))
+    for i in range(3):
+        one = membrane_jax.solve(E[i], 1e-3, depth[i], throw=False, n_segments=16)
+        for f in ("force", "pressure", "R0", "edge_angle"):
+            a, b = float(getattr(one, f)), float(getattr(batch, f)[i])
+            assert abs(a - b) <= 1e-9 * abs(a), (i, f, a, b)
