@@ -56,7 +56,8 @@ class ShootingConfig:
     - `rtol`, `atol`: ODE tolerances on the scaled state.
     - `max_steps`: ODE step cap per segment.
     - `newton_tol`: convergence tolerance on the scaled Newton correction.
-    - `newton_max_iter`: Newton iterations per continuation step.
+    - `newton_max_iter`: Newton iterations per continuation step; each Newton solve may
+      take twice as many residual evaluations (trials included).
     - `max_continuation_steps`: total Newton solves allowed in the continuation.
     - `jacobian_substeps`: fixed steps per segment of the cold start's approximate
       Jacobian (`approximate_sensitivities`).
