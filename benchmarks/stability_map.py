@@ -207,7 +207,11 @@ def expected_segments(g) -> np.ndarray | None:
 
         C = g["E"] * g["h0"] / 3.0
         G = g["rho"] * g["g"] * g["Re"] ** 2 / C
-        seg = segments_for(g["a"] / g["Re"], g["depth"] / g["Re"], G)
+        seg = np.concatenate([
+            segments_for(g["a"][m] / g["Re"][m], g["depth"][m] / g["Re"][m], G[m], law)
+            for law in np.unique(g["contact"]) for m in [g["contact"] == law]])
+        order = np.concatenate([np.nonzero(g["contact"] == law)[0] for law in np.unique(g["contact"])])
+        seg = seg[np.argsort(order)]
         return np.asarray(seg, dtype=int).reshape(-1)
     except Exception as exc:  # noqa: BLE001 - any change in the private helper
         log(f"warning: cannot group by segment count ({exc!r}); more compilations follow")

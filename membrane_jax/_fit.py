@@ -454,7 +454,8 @@ def _lm_program(theta0, logE_ref, depth, force, sw, h0, a, Re, rho, g, dscale, *
 
 def _reference_force(d, h0, contact, a, Re):
     """Force at `E_ref` without gravity: the scaling-law basis (F ~ E exactly)."""
-    sol = solve(_E_REF, h0, d, contact, a, Re, 0.0, 0.0, throw=False, n_segments=SEGMENT_LADDER[0])
+    seg = _segments(a, Re, d, h0, _E_REF, 0.0, 0.0, contact)
+    sol = solve(_E_REF, h0, d, contact, a, Re, 0.0, 0.0, throw=False, n_segments=seg)
     return np.asarray(sol.force), np.asarray(sol.result)
 
 
@@ -467,11 +468,11 @@ def _failure_text(codes: np.ndarray, depth: np.ndarray) -> str:
     )
 
 
-def _segments(a, Re, depth, h0, E, rho, g) -> int:
+def _segments(a, Re, depth, h0, E, rho, g, contact) -> int:
     C = E * h0 / 3.0
     G = rho * g * Re**2 / C
     n = depth.size
-    seg = segments_for(np.full(n, a / Re), depth / Re, np.full(n, G))
+    seg = segments_for(np.full(n, a / Re), depth / Re, np.full(n, G), contact)
     return int(np.max(seg))
 
 
@@ -505,7 +506,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
             # Closed form, exact: F(E) = F_ref E / E_ref, J = dF/dlog E = F.
             Ff = Fr * scale
             return dict(E=E_guess, delta=0.0, F=Ff, J=Ff[:, None], iterations=0, converged=True, ref=ref,
-                        n_segments=SEGMENT_LADDER[0], note="closed form: F is proportional to E*h0 without gravity")
+                        n_segments=_segments(a, Re, d, h0, _E_REF, 0.0, 0.0, contact), note="closed form: F is proportional to E*h0 without gravity")
     else:
         E_guess = float(E0)
 
@@ -513,7 +514,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     dscale = float(np.max(d))
     iterations = 0
     E_cur = E_guess
-    seg = _segments(a, Re, d, h0, E_cur, rho, g)
+    seg = _segments(a, Re, d, h0, E_cur, rho, g, contact)
     for _ in range(4):
         theta0 = jnp.asarray([0.0, delta / dscale] if depth_offset else [0.0])
         theta, Fm, J, codes, conv, steps = _lm_program(
@@ -527,7 +528,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
         codes = np.asarray(codes)[:n]
         ok_lanes = bool(np.all(codes[used] == RESULTS.successful))
         finite = np.all(np.isfinite(theta))
-        need = _segments(a, Re, d + delta_new, h0, E_new, rho, g) if finite and E_new > 0 else seg
+        need = _segments(a, Re, d + delta_new, h0, E_new, rho, g, contact) if finite and E_new > 0 else seg
         if ok_lanes and bool(conv) and need <= seg:
             J = np.asarray(J)[:n, :p]
             return dict(E=E_new, delta=delta_new, F=np.asarray(Fm)[:n], J=J, iterations=iterations,

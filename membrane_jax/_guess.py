@@ -9,13 +9,16 @@ stretch that the profile's slope implies, by a short fixed-point iteration. This
 reproduces the boundary layers of width `1/k` that soft membranes form near the punch
 and the clamp, where a parabola (paper eq. 9) is far off.
 
-The guess is never differentiated, so it is plain vectorised NumPy, called from the
-traced solver through `jax.pure_callback`: it costs no compile time.
+The guess is never differentiated (inputs pass through `stop_gradient`). It is
+written in `jax.numpy`, so it runs inside the compiled solve (no host callback);
+`decay_number` runs it jitted on concrete NumPy inputs.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import jax
+import jax.numpy as np
+import numpy as onp
 
 # Abramowitz & Stegun 9.8.1–9.8.8 (relative error < 2e-7): good enough for a guess.
 _I0_SMALL = (1.0, 3.5156229, 3.0899424, 1.2067492, 0.2659732, 0.0360768, 0.0045813)
@@ -78,25 +81,22 @@ def _basis(R, R0, a, k):
     """
     small = k * (1.0 - a) < 1e-2
     k = np.where(small, 1.0, k)
-    with np.errstate(all="ignore"):
-        # G -> 0: log R and R^2.
-        f1_0, d1_0 = np.log(R), 1.0 / R
-        f2_0, d2_0 = R**2, 2.0 * R
-        i1_0 = -0.25 - (R0**2 / 2 * np.log(R0) - R0**2 / 4)
-        i2_0 = (1.0 - R0**4) / 4
-        if np.all(small):  # no gravity anywhere: skip the Bessel functions
-            return (f1_0, d1_0, i1_0 + 0.0 * R0), (f2_0, d2_0, i2_0 + 0.0 * R0)
-        # G > 0: K0(kR)/K0(ka) and I0(kR)/I0(k), scaled so nothing overflows.
-        e1 = np.exp(-k * (R - a))
-        f1_g = k0e(k * R) / k0e(k * a) * e1
-        d1_g = -k * k1e(k * R) / k0e(k * a) * e1
-        e2 = np.exp(k * (R - 1.0))
-        f2_g = i0e(k * R) / i0e(k) * e2
-        d2_g = k * i1e(k * R) / i0e(k) * e2
-        i1_g = (R0 * k1e(k * R0) * np.exp(-k * (R0 - a)) - k1e(k) * np.exp(-k * (1.0 - a))) / (
-            k * k0e(k * a)
-        )
-        i2_g = (i1e(k) - R0 * i1e(k * R0) * np.exp(k * (R0 - 1.0))) / (k * i0e(k))
+    # G -> 0: log R and R^2.
+    f1_0, d1_0 = np.log(R), 1.0 / R
+    f2_0, d2_0 = R**2, 2.0 * R
+    i1_0 = -0.25 - (R0**2 / 2 * np.log(R0) - R0**2 / 4)
+    i2_0 = (1.0 - R0**4) / 4
+    # G > 0: K0(kR)/K0(ka) and I0(kR)/I0(k), scaled so nothing overflows.
+    e1 = np.exp(-k * (R - a))
+    f1_g = k0e(k * R) / k0e(k * a) * e1
+    d1_g = -k * k1e(k * R) / k0e(k * a) * e1
+    e2 = np.exp(k * (R - 1.0))
+    f2_g = i0e(k * R) / i0e(k) * e2
+    d2_g = k * i1e(k * R) / i0e(k) * e2
+    i1_g = (R0 * k1e(k * R0) * np.exp(-k * (R0 - a)) - k1e(k) * np.exp(-k * (1.0 - a))) / (
+        k * k0e(k * a)
+    )
+    i2_g = (i1e(k) - R0 * i1e(k * R0) * np.exp(k * (R0 - 1.0))) / (k * i0e(k))
     pick = lambda x0, xg: np.where(small, x0, xg)
     return (
         (pick(f1_0, f1_g), pick(d1_0, d1_g), pick(i1_0, i1_g)),
@@ -136,6 +136,7 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
     (/ C) and the pressure constant `P0` (/ (C/Re)), each (B,).
     """
     a, delta, G = (np.asarray(v, dtype=np.float64).reshape(-1, 1) for v in (a, delta, G))
+    a, delta, G = jax.lax.stop_gradient((a, delta, G))
     R0 = a
 
     # The fixed point only needs the mean strain: a coarse grid (clustered at both
@@ -151,15 +152,22 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
 
     _, dz, _ = _profile(R_coarse, R0, a, delta, np.zeros_like(G))
     e = mean_strain(dz, R_coarse)
+
     # Without gravity the tension does not enter the profile: no fixed point needed.
-    for _ in range(n_fixed_point if np.any(G > 0) else 0):
+    # Under `vmap` the loop runs until every lane has converged (a guess needs no
+    # more than three digits of the mean strain).
+    def cond(c):
+        i, _, done = c
+        return (i < n_fixed_point) & ~np.all(done)
+
+    def body(c):
+        i, e, done = c
         k = np.sqrt(G / (5.0 * e))
         _, dz, _ = _profile(R_coarse, R0, a, delta, k)
-        e_new = np.sqrt(e * mean_strain(dz, R_coarse))
-        converged = np.all(np.abs(e_new - e) <= 1e-3 * np.abs(e))
-        e = e_new
-        if converged:  # a guess needs no more digits
-            break
+        e_new = np.where(done, e, np.sqrt(e * mean_strain(dz, R_coarse)))
+        return i + 1, e_new, done | (np.abs(e_new - e) <= 1e-3 * np.abs(e))
+
+    _, e, _ = jax.lax.while_loop(cond, body, (0, e, ~(G > 0)))
     T = 5.0 * e
     k = np.sqrt(G / T)
     z, dz, c = _profile(R, R0, a, delta, k)
@@ -169,10 +177,24 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
     return z, dz, e[:, 0], T[:, 0], P0[:, 0]
 
 
-def decay_number(a, delta, G):
-    """`k (1 - a)` of the guess: how many boundary-layer widths fit in `Re - a`."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1)
+@jax.jit
+def _decay_number(a, delta, G):
     R = a[:, None] + (1.0 - a[:, None]) * np.linspace(0.0, 1.0, 2)[None, :]
     _, _, _, T, _ = profile_guess(R, a, delta, G)
-    with np.errstate(all="ignore"):
-        return np.sqrt(np.asarray(G, dtype=np.float64).reshape(-1) / T) * (1.0 - a)
+    return np.sqrt(G / T) * (1.0 - a)
+
+
+def decay_number(a, delta, G) -> onp.ndarray:
+    """`k (1 - a)` of the guess: how many boundary-layer widths fit in `Re - a`.
+
+    Concrete (NumPy) inputs of one shape, flattened; computed jitted, padded to a
+    power-of-two length so that few shapes are compiled.
+    """
+    a, delta, G = (onp.asarray(v, dtype=onp.float64).reshape(-1) for v in onp.broadcast_arrays(a, delta, G))
+    n = a.size
+    size = 1 << max(0, (n - 1).bit_length())
+
+    def pad(v):
+        return onp.concatenate([v, onp.full(size - n, v[-1] if n else 0.5)])
+
+    return onp.asarray(_decay_number(pad(a), pad(delta), pad(G)))[:n]

@@ -74,7 +74,7 @@ class ShootingConfig:
     newton_tol: float = 1e-9
     newton_max_iter: int = 12
     max_continuation_steps: int = 10
-    jacobian_substeps: int = 2
+    jacobian_substeps: int = 1
     material: AbstractMaterial = NeoHookean()
 
     @property
@@ -356,59 +356,41 @@ def forces(cfg: ShootingConfig, edge: EdgeState, params: Params):
 # Initial guess.
 
 
-def _guess_nodes_numpy(contact, n_segments, beta, points_per_segment, a, delta, G, theta):
-    """NumPy body of `guess_nodes`; inputs of any common shape, batched over it."""
-    lead = np.shape(a)
-    a, delta, G, theta = (np.asarray(v, dtype=np.float64).reshape(-1, 1) for v in (a, delta, G, theta))
-    n_fine = n_segments * points_per_segment + 1
-    u = np.linspace(0.0, 1.0, n_fine)[None, :]
-    g = u - beta * np.sin(2 * np.pi * u) / (2 * np.pi)
-    R = a + (1.0 - a) * g
-    z, dz, e_mean, _, P0 = profile_guess(R, a, delta, G)
-    cos_a = 1.0 / np.sqrt(1.0 + dz**2)
-    alpha = np.arctan(dz)
-    e_phi0 = e_mean[:, None] * (1.0 if contact == "slip" else (1.0 - theta))
-    # Material points moved vertically only (u = 0) is kinematically consistent with
-    # e_phi = 0 and lam_s = 1/cos(alpha); e_phi(R0+) is then relaxed linearly to 0.
-    e_s = 1.0 / cos_a - 1.0
-    e_phi = e_phi0 * (1.0 - g)
-    r = R * (1.0 + e_phi)
-    dr = np.gradient(r, axis=1) / np.gradient(R, axis=1)
-    f = 2.0 * np.pi * r * z * dr
-    V = np.concatenate(
-        [np.zeros_like(a), np.cumsum(0.5 * (f[:, 1:] + f[:, :-1]) * np.diff(R, axis=1), axis=1)],
-        axis=1,
-    )
-    nodes = np.stack([e_s, e_phi, alpha, z, V], axis=2)[:, ::points_per_segment]
-    if contact != "slip":
-        nodes[:, 0, 0] = np.where(theta[:, 0] < 1.0, e_phi0[:, 0], nodes[:, 0, 0])
-    return (
-        nodes.reshape(lead + nodes.shape[1:]),
-        P0.reshape(lead),
-        e_phi0.reshape(lead),
-    )
-
-
 def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 32):
     """Physical node states `(n_segments + 1, 5)`, `P0` and `e_phi(R0+)` of the guess.
 
     The profile comes from `profile_guess` (the Bessel-function membrane solution);
     material points are taken to move vertically (`lam_s = 1/cos(alpha)`), which is
     consistent with `e_phi = 0`; slip and rounded edges start from a mean hoop strain
-    at R0+ relaxed linearly to 0 at the clamp. Not differentiated (NumPy callback).
+    at R0+ relaxed linearly to 0 at the clamp. One lane (scalar parameters); not
+    differentiated.
     """
     p = jax.lax.stop_gradient(params)
-    shapes = (
-        jax.ShapeDtypeStruct((cfg.n_segments + 1, 5), jnp.float64),
-        jax.ShapeDtypeStruct((), jnp.float64),
-        jax.ShapeDtypeStruct((), jnp.float64),
+    a, delta, G, theta = (jnp.reshape(jnp.asarray(v, jnp.float64), (1, 1)) for v in (p.a, p.delta, p.G, p.theta))
+    n_fine = cfg.n_segments * points_per_segment + 1
+    u = jnp.linspace(0.0, 1.0, n_fine)[None, :]
+    beta = cfg.mesh_cluster
+    g = u - beta * jnp.sin(2 * jnp.pi * u) / (2 * jnp.pi)
+    R = a + (1.0 - a) * g
+    z, dz, e_mean, _, P0 = profile_guess(R, a, delta, G)
+    cos_a = 1.0 / jnp.sqrt(1.0 + dz**2)
+    alpha = jnp.arctan(dz)
+    e_phi0 = e_mean[:, None] * (1.0 if cfg.contact == "slip" else (1.0 - theta))
+    # Material points moved vertically only (u = 0) is kinematically consistent with
+    # e_phi = 0 and lam_s = 1/cos(alpha); e_phi(R0+) is then relaxed linearly to 0.
+    e_s = 1.0 / cos_a - 1.0
+    e_phi = e_phi0 * (1.0 - g)
+    r = R * (1.0 + e_phi)
+    dr = jnp.gradient(r, axis=1) / jnp.gradient(R, axis=1)
+    f = 2.0 * jnp.pi * r * z * dr
+    V = jnp.concatenate(
+        [jnp.zeros_like(a), jnp.cumsum(0.5 * (f[:, 1:] + f[:, :-1]) * jnp.diff(R, axis=1), axis=1)],
+        axis=1,
     )
-    fn = functools.partial(
-        _guess_nodes_numpy, cfg.contact, cfg.n_segments, cfg.mesh_cluster, points_per_segment
-    )
-    theta = jnp.broadcast_to(jnp.asarray(p.theta, jnp.float64), jnp.shape(p.a))
-    G = jnp.broadcast_to(jnp.asarray(p.G, jnp.float64), jnp.shape(p.a))
-    return jax.pure_callback(fn, shapes, p.a, p.delta, G, theta, vmap_method="broadcast_all")
+    nodes = jnp.stack([e_s, e_phi, alpha, z, V], axis=2)[0, ::points_per_segment]
+    if cfg.contact != "slip":
+        nodes = nodes.at[0, 0].set(jnp.where(theta[0, 0] < 1.0, e_phi0[0, 0], nodes[0, 0]))
+    return nodes, P0[0], e_phi0[0, 0]
 
 
 def scales_from_guess(params: Params, nodes: Array, P0: Array) -> Scales:

@@ -39,6 +39,11 @@ SEGMENT_LADDER = (16, 32, 64, 128)
 # Segments per unit of k (Re - a), k = sqrt(rho g / T) the inverse boundary-layer
 # width of the guess: measured, 16 segments fail beyond k (Re - a) ~ 15.
 _SEGMENTS_PER_DECAY = 1.3
+# Small punches (stick and rounded edges): the first segment must not be much longer
+# than the punch radius, where the profile varies like log R. Measured (issue 5 map):
+# 16 segments fail at a/Re = 0.03-0.05, 32 at 0.02-0.03 and 64 in some cases at 0.02
+# (128 succeed); 16 succeed at 0.1. So a/Re = 0.02 gets 128, 0.03 64, 0.05 32, 0.08 16.
+_SEGMENTS_PER_INVERSE_RADIUS = 1.35
 
 
 class SolverError(RuntimeError):
@@ -56,17 +61,23 @@ _LANES = "lanes"
 MAX_DECAY_NUMBER = 100.0
 
 
-def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray) -> np.ndarray:
+def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray, contact: str = "stick") -> np.ndarray:
     """Number of shooting segments per case, from the ladder (nondimensional inputs).
 
-    0 marks a case whose boundary layer is too thin to attempt (see `RESULTS`).
+    Two needs, the larger wins: the boundary-layer width (all contact laws) and, for
+    the stick and rounded edges, the punch radius. 0 marks a case whose boundary
+    layer is too thin to attempt (see `RESULTS`).
     """
-    k = decay_number(a, delta, G)
+    a = np.asarray(a, dtype=np.float64)
+    k = decay_number(a, delta, G).reshape(np.shape(a))
+    thin = np.isfinite(k) & (k > MAX_DECAY_NUMBER)
     need = _SEGMENTS_PER_DECAY * np.where(np.isfinite(k), k, 0.0)
+    if contact != "slip":
+        need = np.maximum(need, _SEGMENTS_PER_INVERSE_RADIUS * (1.0 - a) / a)
     ladder = np.asarray(SEGMENT_LADDER)
     index = np.searchsorted(ladder, need)
     seg = ladder[np.minimum(index, len(ladder) - 1)]
-    return np.where(need > _SEGMENTS_PER_DECAY * MAX_DECAY_NUMBER, 0, seg)
+    return np.where(thin, 0, seg)
 
 
 class _LaneOutput(eqx.Module):
@@ -290,7 +301,7 @@ def solve(
     if n_segments is not None:
         seg = np.full(n, int(n_segments))
     elif concrete:
-        seg = segments_for(np.asarray(a_nd), np.asarray(delta), np.asarray(G))
+        seg = segments_for(np.asarray(a_nd), np.asarray(delta), np.asarray(G), contact)
     else:
         seg = np.full(n, SEGMENT_LADDER[1])
 

@@ -314,32 +314,37 @@ def sweep(
     n_total = n_grid * len(laws)
 
     # Shooting segments per case, so chunks of one configuration share one program.
+    # (The count depends on the contact law: one array per law.)
     if "n_segments" in solve_kwargs and solve_kwargs["n_segments"] is not None:
-        seg = np.full(n_grid, int(solve_kwargs["n_segments"]))
+        segs = [np.full(n_grid, int(solve_kwargs["n_segments"])) for _ in laws]
     else:
         from ._solve import segments_for
 
         C = flat["E"] * flat["h0"] / 3.0
-        seg = segments_for(
-            flat["a"] / flat["Re"],
-            flat["depth"] / flat["Re"],
-            flat["rho"] * flat["g"] * flat["Re"] ** 2 / C,
-        )
+        segs = [
+            segments_for(
+                flat["a"] / flat["Re"],
+                flat["depth"] / flat["Re"],
+                flat["rho"] * flat["g"] * flat["Re"] ** 2 / C,
+                law,
+            )
+            for law in laws
+        ]
     kwargs = {k: v for k, v in solve_kwargs.items() if k != "n_segments"}
 
     outputs = {name: np.full((len(laws), n_grid), np.nan) for name in _OUTPUTS}
     result = np.full((len(laws), n_grid), RESULTS.no_convergence, dtype=np.int64)
     wrinkled = np.zeros((len(laws), n_grid), dtype=bool)
 
-    groups = [np.nonzero(seg == N)[0] for N in np.unique(seg)]
-    n_chunks = sum(math.ceil(len(idx) / min(chunk_size, len(idx))) for idx in groups) * len(laws)
+    groups = [[(N, np.nonzero(seg == N)[0]) for N in np.unique(seg)] for seg in segs]
+    n_chunks = sum(math.ceil(len(idx) / min(chunk_size, len(idx))) for law in groups for _, idx in law)
     show = (n_chunks > 1) if progress is None else bool(progress)
     bar = _ProgressBar(n_total, stream if stream is not None else sys.stderr) if show else None
 
     start = time.perf_counter()
     done = 0
     for j, law in enumerate(laws):
-        for N, idx in zip(np.unique(seg), groups, strict=True):
+        for N, idx in groups[j]:
             size = min(chunk_size, len(idx))
             for lo in range(0, len(idx), size):
                 part = idx[lo : lo + size]

@@ -96,7 +96,7 @@ def test_progress_bar_goes_to_the_stream(fake):
 
 
 def test_segments_grouping_and_solve_kwargs(fake, monkeypatch):
-    monkeypatch.setattr(_solve, "segments_for", lambda a, d, G: np.where(d > 0.1, 32, 16))
+    monkeypatch.setattr(_solve, "segments_for", lambda a, d, G, contact="stick": np.where(d > 0.1, 32, 16))
     sweep(E=1e6, depth=[1e-3, 2e-3, 6e-3, 7e-3], Re=0.05, rtol=1e-8, progress=False)
     # depth/Re > 0.1 for the last two: two configurations, two calls.
     assert sorted((c["n_segments"], c["n"]) for c in fake.calls) == [(16, 2), (32, 2)]
