@@ -422,7 +422,7 @@ def _lm_program(theta0, logE_ref, depth, force, sw, h0, a, Re, rho, g, dscale, *
     def model(theta):
         d = depth + theta[1] * dscale if use_offset else depth
         sol = solve(jnp.exp(logE_ref + theta[0]), h0, d, contact, a, Re, rho, g,
-                    throw=False, n_segments=n_segments, rtol=solve_rtol)
+                    throw=False, n_segments=n_segments, rtol=solve_rtol, sequential=True)
         return sol.force, sol.result
 
     def model_jac(theta):
@@ -455,7 +455,7 @@ def _lm_program(theta0, logE_ref, depth, force, sw, h0, a, Re, rho, g, dscale, *
 def _reference_force(d, h0, contact, a, Re):
     """Force at `E_ref` without gravity: the scaling-law basis (F ~ E exactly)."""
     seg = _segments(a, Re, d, h0, _E_REF, 0.0, 0.0, contact)
-    sol = solve(_E_REF, h0, d, contact, a, Re, 0.0, 0.0, throw=False, n_segments=seg)
+    sol = solve(_E_REF, h0, d, contact, a, Re, 0.0, 0.0, throw=False, n_segments=seg, sequential=True)
     return np.asarray(sol.force), np.asarray(sol.result)
 
 

@@ -459,9 +459,33 @@ class _Carry(eqx.Module):
     evals: Array  # residual evaluations in all
 
 
+def unknown_scales(cfg: ShootingConfig, scales: Scales) -> Array:
+    """Per-unknown scale: physical unknowns are `x * unknown_scales(cfg, scales)`."""
+    sc = scales.state
+    head = jnp.stack([sc[0], sc[2], sc[1]])[: cfg.n_head]
+    body = jnp.tile(sc, cfg.n_segments - 1)
+    return jnp.concatenate([head, body, scales.P0[None]])
+
+
+class Warm(eqx.Module):
+    """A warm start: physical unknowns and LU factors (scaled Jacobian) of a nearby
+    solved case; `use` (traced bool) switches it on."""
+
+    x: Array
+    lu: Array
+    piv: Array
+    use: Array
+    physical: bool = eqx.field(static=True, default=True)  # else x is scaled already
+
+
+# Evaluations a warm start may take before the cold start takes over.
+_WARM_EVALS = 12
+
+
 def continuation_solve(
-    cfg: ShootingConfig, params: Params, axis_name: str | None = None
-) -> tuple[Array, Array, Array, Array, Scales]:
+    cfg: ShootingConfig, params: Params, axis_name: str | None = None, warm: Warm | None = None,
+    *, return_factors: bool = False,
+):
     """Cold-start solve of one case (one lane of a `vmap` named `axis_name`).
 
     The base problem is the target with the rounded edge law in place of stick (the
@@ -482,8 +506,12 @@ def continuation_solve(
     any lane asks (a real branch, not a select), and continuation steps of one lane
     do not wait for the Newton iterations of another: lanes stay in one loop.
 
+    With `warm`, a first Newton solve of the target itself starts from `warm.x` with
+    the old factors (simplified Newton until a step is rejected); if it fails within
+    `_WARM_EVALS` evaluations, the cold start above follows.
+
     **Returns:** `(x, converged, residual evaluations, Newton solves, scales)`; `x` is
-    scaled by `scales`.
+    scaled by `scales`. With `return_factors`, also the last LU factors `(lu, piv)`.
     """
     theta_target = 1.0 if cfg.contact == "stick" else 0.0
     delta_easy = jnp.minimum(params.delta, _EASY_DEPTH)
@@ -553,7 +581,8 @@ def continuation_solve(
         mu_prior = n_dx * n_bar * c.lam / jnp.maximum(norm(dx_bar - dx_new) * n_new, 1e-300)
         lam_up = jnp.minimum(1.0, jnp.nan_to_num(mu_prior, nan=1.0))
         failed = (c.start & ~finite & got_jac) | (damp & (lam_damped < lam_min))
-        failed = failed | (~converged & (c.it + 1 >= max_evals))
+        budget = jnp.where(c.stage < 0, _WARM_EVALS, max_evals)
+        failed = failed | (~converged & (c.it + 1 >= budget))
         contraction = n_bar / jnp.maximum(n_dx, 1e-300)
 
         x = jnp.where(accepted, point, c.x)
@@ -579,10 +608,11 @@ def continuation_solve(
         # Both base attempts failed: give up (s = 2 ends the loop as a failure).
         s_new = jnp.where((stage == 1) & ~ok, 2.0, s_new)
         ds = jnp.where(stage == 2, jnp.where(ok, 2.0 * c.ds, c.ds / 4.0), c.ds)
-        stage_new = jnp.where((stage == 0) & ok, 2, jnp.minimum(stage + 1, 2))
+        # Stage -1 (warm start of the target): success ends, failure goes to stage 0.
+        stage_new = jnp.where(ok & (stage <= 0), 2, jnp.minimum(stage + 1, 2))
         s_try = jnp.where(stage_new < 2, 0.0, jnp.minimum(1.0, s_new + ds))
-        x_next = jnp.where(stage_new == 1, x_easy, x_base)
-        gravity_try = jnp.where(stage_new == 1, False, gravity_on)
+        x_next = jnp.where(stage_new == 1, x_easy, jnp.where(stage_new == 0, x_direct, x_base))
+        gravity_try = jnp.where(stage_new == 1, False, jnp.where(stage_new == 0, True, gravity_on))
 
         def pick(after_solve, during):
             return jnp.where(done, after_solve, during)
@@ -612,30 +642,40 @@ def continuation_solve(
         return jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, c)
 
     def cond(c):
-        return ~finished(c) & (c.evals < total_evals)
+        return ~finished(c) & (c.evals < total_evals + jnp.where(use_warm, _WARM_EVALS, 0))
 
+    if warm is None:
+        use_warm = jnp.array(False)
+        x0, lu0, piv0 = x_direct, jnp.eye(m), jnp.arange(m, dtype=jnp.int32)
+    else:
+        use_warm = jnp.asarray(warm.use)
+        x_w = jax.lax.stop_gradient(warm.x) / (unknown_scales(cfg, scales) if warm.physical else 1.0)
+        x0 = jnp.where(use_warm, x_w, x_direct)
+        lu0 = jnp.where(use_warm, warm.lu, jnp.eye(m))
+        piv0 = jnp.where(use_warm, warm.piv, jnp.arange(m, dtype=jnp.int32))
     init = _Carry(
-        x=x_direct,
+        x=x0,
         dx=jnp.zeros(m),
-        lu=jnp.eye(m),
-        piv=jnp.arange(m, dtype=jnp.int32),
+        lu=lu0,
+        piv=piv0,
         fresh=jnp.array(False),
         lam=jnp.array(1.0),
         start=jnp.array(True),
         need_jac=jnp.array(True),
         it=jnp.array(0),
-        x_base=x_direct,
+        x_base=x0,
         s=jnp.array(-1.0),
         ds=jnp.array(1.0),
-        stage=jnp.array(0),
+        stage=jnp.where(use_warm, -1, 0),
         gravity_on=jnp.array(True),
-        s_try=jnp.array(0.0),
+        s_try=jnp.where(use_warm, 1.0, 0.0),
         gravity_try=jnp.array(True),
         n=jnp.array(0),
         evals=jnp.array(0),
     )
     c = jax.lax.while_loop(cond, body, init)
-    return c.x_base, c.s == 1.0, c.evals, c.n, scales
+    out = (c.x_base, c.s == 1.0, c.evals, c.n, scales)
+    return out + ((c.lu, c.piv),) if return_factors else out
 
 
 # ---------------------------------------------------------------------------------

@@ -27,10 +27,12 @@ from ._shooting import (
     Params,
     ShootingConfig,
     check_state,
+    Warm,
     continuation_solve,
     dense_states,
     forces,
     residual,
+    unknown_scales,
     unpack,
 )
 from ._solution import RESULTS, Profiles, Solution
@@ -97,10 +99,46 @@ class _LaneOutput(eqx.Module):
     profile: Any
 
 
-def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
+def _params(cfg: ShootingConfig, a, delta, G) -> Params:
     theta = 1.0 if cfg.contact == "stick" else 0.0
-    params = Params(a, delta, G, jnp.asarray(theta))
+    return Params(a, delta, G, jnp.asarray(theta))
+
+
+def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
+    params = _params(cfg, a, delta, G)
     x_cold, converged, iterations, _, scales = continuation_solve(cfg, jax.lax.stop_gradient(params), axis_name=_LANES)
+    return _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, converged, iterations, scales)
+
+
+_PHYSICAL = False
+
+
+def _solve_sequence(cfg: ShootingConfig, a, delta, G):
+    """Cold-start unknowns of the lanes, solved one after another (`lax.scan`): each
+    Newton solve starts from the last solution, extrapolated linearly in depth from
+    the last two, with its LU factors; where that fails, the cold start follows."""
+    m = cfg.n_unknowns
+
+    def step(carry, lane):
+        x1, x0, d1, d0, have, lu, piv = carry
+        params = jax.lax.stop_gradient(_params(cfg, *lane))
+        slope = (have >= 2) & (d1 != d0)
+        w = jnp.clip(jnp.where(slope, (params.delta - d1) / jnp.where(slope, d1 - d0, 1.0), 0.0), -3.0, 3.0)
+        warm = Warm(x=x1 + w * (x1 - x0), lu=lu, piv=piv, use=have >= 1, physical=_PHYSICAL)
+        x, conv, evals, _, scales, (lu_n, piv_n) = continuation_solve(cfg, params, None, warm, return_factors=True)
+        x_phys = x * unknown_scales(cfg, scales) if _PHYSICAL else x
+        new = (x_phys, x1, params.delta, d1, have + 1, lu_n, piv_n)
+        carry = jax.tree_util.tree_map(lambda n, o: jnp.where(conv, n, o), new, carry)
+        return carry, (x, conv, evals, scales)
+
+    init = (jnp.zeros(m), jnp.zeros(m), jnp.array(0.0), jnp.array(0.0), jnp.array(0),
+            jnp.eye(m), jnp.arange(m, dtype=jnp.int32))
+    _, out = jax.lax.scan(step, init, (a, delta, G))
+    return out
+
+
+def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, converged, iterations, scales):
+    """Polish (when differentiated), check and convert one lane's cold-start root."""
     x_cold = jax.lax.stop_gradient(x_cold)
 
     if differentiable:
@@ -165,10 +203,19 @@ def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differen
     )
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
-    lane = functools.partial(_solve_lane, cfg, polish_tol, n_profile, differentiable)
-    return jax.vmap(lane, axis_name=_LANES)(a, delta, G)
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool,
+                 sequential: bool, a, delta, G):
+    if not sequential:
+        lane = functools.partial(_solve_lane, cfg, polish_tol, n_profile, differentiable)
+        return jax.vmap(lane, axis_name=_LANES)(a, delta, G)
+    x, conv, evals, scales = _solve_sequence(cfg, *jax.lax.stop_gradient((a, delta, G)))
+
+    def finish(a, delta, G, x, conv, evals, scales):
+        params = _params(cfg, a, delta, G)
+        return _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x, conv, evals, scales)
+
+    return jax.vmap(finish)(a, delta, G, x, conv, evals, scales)
 
 
 # Lanes per compiled batch: larger batches are solved in chunks of this size (a batch
@@ -182,11 +229,12 @@ def _padded_size(n: int) -> int:
     return min(CHUNK, 1 << max(0, math.ceil(math.log2(max(n, 1)))))
 
 
-def _solve_chunked(cfg, polish_tol, n_profile, differentiable, a, delta, G):
+def _solve_chunked(cfg, polish_tol, n_profile, differentiable, sequential, a, delta, G):
     """`_solve_batch` over chunks of at most `CHUNK` lanes (padding repeats the last
     lane; padded lanes are dropped), concatenated."""
     n = a.shape[0]
-    size = _padded_size(n)
+    # A sequence gains nothing from a power of two: pad it to a multiple of 8 only.
+    size = min(CHUNK, 8 * math.ceil(n / 8)) if sequential else _padded_size(n)
     parts = []
     for start in range(0, n, size):
         stop = min(start + size, n)
@@ -197,7 +245,7 @@ def _solve_chunked(cfg, polish_tol, n_profile, differentiable, a, delta, G):
                 chunk = jnp.concatenate([chunk, jnp.repeat(chunk[-1:], size - (stop - start))])
             return chunk
 
-        out = _solve_batch(cfg, polish_tol, n_profile, differentiable, padded(a), padded(delta), padded(G))
+        out = _solve_batch(cfg, polish_tol, n_profile, differentiable, sequential, padded(a), padded(delta), padded(G))
         parts.append(jax.tree_util.tree_map(lambda leaf, m=stop - start: leaf[:m], out))
     if len(parts) == 1:
         return parts[0]
@@ -249,6 +297,7 @@ def solve(
     rtol: float = 1e-10,
     solver: str = "dopri8",
     material: AbstractMaterial = NeoHookean(),
+    sequential: bool = False,
 ) -> Solution:
     """Solve the indentation of a membrane on an incompressible liquid.
 
@@ -277,6 +326,11 @@ def solve(
       about this, relative); the Newton tolerance follows it.
     - `solver`: diffrax solver: "dopri8" (default), "tsit5", "dopri5" or "kvaerno5".
     - `material`: strain-energy law, `NeoHookean()` by default.
+    - `sequential`: solve the cases one after another in order of `(a/Re, G, depth)`,
+      each Newton solve started from its neighbour's solution (extrapolated in depth),
+      falling back to the cold start where that fails. Much faster for a force-depth
+      curve (one geometry and material, many depths) than the default, where every
+      case is cold-started in a parallel batch; the results agree to the tolerance.
 
     **Returns:** a `Solution` (SI units; see its docstring).
     """
@@ -321,7 +375,14 @@ def solve(
         )
         idx = np.nonzero(seg == N)[0]
         lanes = (a_nd, delta, G) if len(idx) == n else (a_nd[idx], delta[idx], G[idx])
-        out = _solve_chunked(cfg, polish_tol, n_profile, not concrete, *lanes)
+        if sequential:
+            # Neighbours in (a, G, depth) order warm-start each other.
+            order = jnp.lexsort(jax.lax.stop_gradient(lanes[::-1]))
+            lanes = tuple(v[order] for v in lanes)
+        out = _solve_chunked(cfg, polish_tol, n_profile, not concrete, bool(sequential), *lanes)
+        if sequential:
+            inverse = jnp.argsort(order)
+            out = jax.tree_util.tree_map(lambda leaf: leaf[inverse], out)
         outputs.append((idx, out, cfg))
 
     def gather(field):

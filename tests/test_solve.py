@@ -336,20 +336,7 @@ def test_profiles_min_hoop_tension(contact):
 
 
 # --------------------------------------------------------------------------- failures
-@pytest.mark.parametrize(
-    "contact",
-    [
-        pytest.param("stick", marks=pytest.mark.xfail(strict=True, reason=(
-            "measured on 3cfeb7a (edge_folded (3) on f33cae2): stick, E=300 Pa, h0=1 mm, "
-            "d=10 mm, a=5.5 mm, Re=50 mm, rho=1000, n_segments=16 gives "
-            "RESULTS.no_convergence (1), not edge_folded / no_convergence_steep"))),
-        "slip",
-        pytest.param("rounded", marks=pytest.mark.xfail(strict=True, reason=(
-            "measured: rounded, E=300 Pa, h0=1 mm, d=10 mm, a=5.5 mm, Re=50 mm, rho=1000, "
-            "n_segments=16 gives RESULTS.no_convergence (1), the generic numerical failure, "
-            "not edge_folded / no_convergence_steep"))),
-    ],
-)
+@pytest.mark.parametrize("contact", ["stick", "slip", "rounded"])
 def test_fold_lane_fails_with_reason(contact):
     """E = 300 Pa, h0 = 1 mm, d = 10 mm: the membrane folds over the punch."""
     lane = _lane(h.default_batch(contact), h.I_FOLD)
