@@ -382,7 +382,7 @@ def solve(
         out = _solve_chunked(cfg, polish_tol, n_profile, not concrete, bool(sequential), *lanes)
         if sequential:
             inverse = jnp.argsort(order)
-            out = jax.tree_util.tree_map(lambda leaf: leaf[inverse], out)
+            out = jax.tree_util.tree_map(lambda leaf, inv=inverse: leaf[inv], out)
         outputs.append((idx, out, cfg))
 
     def gather(field):
