@@ -167,7 +167,9 @@ def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, con
     checks = check_state(cfg, jax.lax.stop_gradient(x), jax.lax.stop_gradient(params), scales)
 
     folded = checks.max_alpha >= 0.5 * jnp.pi
-    verified = checks.finite & (checks.first_integral_error < 1e-6) & polished
+    # The first integral holds to about the integration accuracy on a true root (an
+    # O(1) miss on a wrong one): 1e-6, or 100 rtol for loose tolerances.
+    verified = checks.finite & (checks.first_integral_error < max(1e-6, 100.0 * cfg.rtol)) & polished
     steep = jnp.abs(edge.alpha) > 1.3
     result = jnp.where(
         ~converged,
