@@ -458,23 +458,13 @@ class _Carry(eqx.Module):
     evals: Array  # residual evaluations in all
 
 
-def unknown_scales(cfg: ShootingConfig, scales: Scales) -> Array:
-    """Per-unknown scale: physical unknowns are `x * unknown_scales(cfg, scales)`."""
-    sc = scales.state
-    head = jnp.stack([sc[0], sc[2], sc[1]])[: cfg.n_head]
-    body = jnp.tile(sc, cfg.n_segments - 1)
-    return jnp.concatenate([head, body, scales.P0[None]])
-
-
 class Warm(eqx.Module):
-    """A warm start: physical unknowns and LU factors (scaled Jacobian) of a nearby
-    solved case; `use` (traced bool) switches it on."""
+    """A warm start: the scaled unknowns of a nearby solved case (read in the target's
+    scales, which follow the guess and make the unknowns nearly depth-invariant);
+    `use` (traced bool) switches it on."""
 
     x: Array
-    lu: Array
-    piv: Array
     use: Array
-    physical: bool = eqx.field(static=True, default=True)  # else x is scaled already
 
 
 # Evaluations a warm start may take before the cold start takes over.
@@ -482,9 +472,8 @@ _WARM_EVALS = 12
 
 
 def continuation_solve(
-    cfg: ShootingConfig, params: Params, axis_name: str | None = None, warm: Warm | None = None,
-    *, return_factors: bool = False,
-):
+    cfg: ShootingConfig, params: Params, axis_name: str | None = None, warm: Warm | None = None
+) -> tuple[Array, Array, Array, Array, Scales]:
     """Cold-start solve of one case (one lane of a `vmap` named `axis_name`).
 
     The base problem is the target with the rounded edge law in place of stick (the
@@ -505,12 +494,12 @@ def continuation_solve(
     any lane asks (a real branch, not a select), and continuation steps of one lane
     do not wait for the Newton iterations of another: lanes stay in one loop.
 
-    With `warm`, a first Newton solve of the target itself starts from `warm.x` with
-    the old factors (simplified Newton until a step is rejected); if it fails within
-    `_WARM_EVALS` evaluations, the cold start above follows.
+    With `warm`, a first Newton solve of the target itself (stage -1) starts from
+    `warm.x` with a fresh Jacobian; if it fails within `_WARM_EVALS` evaluations, the
+    cold start above follows.
 
     **Returns:** `(x, converged, residual evaluations, Newton solves, scales)`; `x` is
-    scaled by `scales`. With `return_factors`, also the last LU factors `(lu, piv)`.
+    scaled by `scales`.
     """
     theta_target = 1.0 if cfg.contact == "stick" else 0.0
     delta_easy = jnp.minimum(params.delta, _EASY_DEPTH)
@@ -645,18 +634,15 @@ def continuation_solve(
 
     if warm is None:
         use_warm = jnp.array(False)
-        x0, lu0, piv0 = x_direct, jnp.eye(m), jnp.arange(m, dtype=jnp.int32)
+        x0 = x_direct
     else:
         use_warm = jnp.asarray(warm.use)
-        x_w = jax.lax.stop_gradient(warm.x) / (unknown_scales(cfg, scales) if warm.physical else 1.0)
-        x0 = jnp.where(use_warm, x_w, x_direct)
-        lu0 = jnp.where(use_warm, warm.lu, jnp.eye(m))
-        piv0 = jnp.where(use_warm, warm.piv, jnp.arange(m, dtype=jnp.int32))
+        x0 = jnp.where(use_warm, jax.lax.stop_gradient(warm.x), x_direct)
     init = _Carry(
         x=x0,
         dx=jnp.zeros(m),
-        lu=lu0,
-        piv=piv0,
+        lu=jnp.eye(m),
+        piv=jnp.arange(m, dtype=jnp.int32),
         fresh=jnp.array(False),
         lam=jnp.array(1.0),
         start=jnp.array(True),
@@ -673,8 +659,7 @@ def continuation_solve(
         evals=jnp.array(0),
     )
     c = jax.lax.while_loop(cond, body, init)
-    out = (c.x_base, c.s == 1.0, c.evals, c.n, scales)
-    return out + ((c.lu, c.piv),) if return_factors else out
+    return c.x_base, c.s == 1.0, c.evals, c.n, scales
 
 
 # ---------------------------------------------------------------------------------

@@ -32,7 +32,6 @@ from ._shooting import (
     dense_states,
     forces,
     residual,
-    unknown_scales,
     unpack,
 )
 from ._solution import RESULTS, Profiles, Solution
@@ -110,29 +109,24 @@ def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differen
     return _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, converged, iterations, scales)
 
 
-_PHYSICAL = False
-
-
 def _solve_sequence(cfg: ShootingConfig, a, delta, G):
     """Cold-start unknowns of the lanes, solved one after another (`lax.scan`): each
     Newton solve starts from the last solution, extrapolated linearly in depth from
-    the last two, with its LU factors; where that fails, the cold start follows."""
+    the last two (in scaled unknowns); where that fails, the cold start follows."""
     m = cfg.n_unknowns
 
     def step(carry, lane):
-        x1, x0, d1, d0, have, lu, piv = carry
+        x1, x0, d1, d0, have = carry
         params = jax.lax.stop_gradient(_params(cfg, *lane))
         slope = (have >= 2) & (d1 != d0)
         w = jnp.clip(jnp.where(slope, (params.delta - d1) / jnp.where(slope, d1 - d0, 1.0), 0.0), -3.0, 3.0)
-        warm = Warm(x=x1 + w * (x1 - x0), lu=lu, piv=piv, use=have >= 1, physical=_PHYSICAL)
-        x, conv, evals, _, scales, (lu_n, piv_n) = continuation_solve(cfg, params, None, warm, return_factors=True)
-        x_phys = x * unknown_scales(cfg, scales) if _PHYSICAL else x
-        new = (x_phys, x1, params.delta, d1, have + 1, lu_n, piv_n)
+        warm = Warm(x=x1 + w * (x1 - x0), use=have >= 1)
+        x, conv, evals, _, scales = continuation_solve(cfg, params, None, warm)
+        new = (x, x1, params.delta, d1, have + 1)
         carry = jax.tree_util.tree_map(lambda n, o: jnp.where(conv, n, o), new, carry)
         return carry, (x, conv, evals, scales)
 
-    init = (jnp.zeros(m), jnp.zeros(m), jnp.array(0.0), jnp.array(0.0), jnp.array(0),
-            jnp.eye(m), jnp.arange(m, dtype=jnp.int32))
+    init = (jnp.zeros(m), jnp.zeros(m), jnp.array(0.0), jnp.array(0.0), jnp.array(0))
     _, out = jax.lax.scan(step, init, (a, delta, G))
     return out
 

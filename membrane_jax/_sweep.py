@@ -246,9 +246,9 @@ def sweep(
     Speed: each distinct configuration (contact law, number of shooting segments,
     chunk size, `solve_kwargs`) compiles one XLA program, once per process (tens of
     seconds); chunks are padded to the chunk size so all chunks of a configuration
-    share it. Warm starts along depth are not used: `solve` always starts cold (its
-    own continuation makes cold starts robust) and has no initial-guess argument, so
-    the cases of a chunk are independent and may come in any order.
+    share it. By default every case starts cold, so the cases of a chunk are
+    independent; `sequential=True` (passed on to `solve`) solves each chunk as one
+    warm-started sequence in `(a/Re, G, depth)` order, faster along depth curves.
 
     **Arguments:**
 
