@@ -482,7 +482,9 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     n = d.size
     nb = _bucket(n)
     p = 2 if depth_offset else 1
-    fscale = float(np.sqrt(np.sum(w * F**2) / np.sum(w)))  # residuals O(1)
+    # Residuals O(1): sqrt(w) F / fscale ~ 1, so that the solver's relative noise (~1e-10)
+    # stays below the termination test on f (tol * residual + tol).
+    fscale = float(np.sqrt(np.mean(w * F**2)))
     sw = np.sqrt(w) / fscale
     d_pad = _pad(d, nb, float(np.max(d)))
     F_pad = _pad(F, nb, 0.0)
