@@ -393,3 +393,32 @@ def test_invalid_input(kwargs, name):
     with pytest.raises(ValueError, match=rf"\b{name}\b") as info:
         membrane_jax.solve(**args)
     assert str(info.value).startswith(name), str(info.value)
+
+
+# --------------------------------------------------------------------------- small punch
+def test_small_punch_segment_rule():
+    """Stick and rounded edges of a small punch get more segments (measured need, see
+    `_SEGMENTS_PER_INVERSE_RADIUS`); slip and the default geometry keep 16."""
+    from membrane_jax._solve import segments_for
+
+    a = np.array([0.02, 0.03, 0.05, 0.08, 0.11, 0.3])
+    zero = np.zeros_like(a)
+    for contact in ("stick", "rounded"):
+        np.testing.assert_array_equal(segments_for(a, zero + 0.1, zero, contact), [128, 64, 32, 16, 16, 16])
+    np.testing.assert_array_equal(segments_for(a, zero + 0.1, zero, "slip"), [16] * 6)
+
+
+@pytest.mark.slow
+def test_small_punch_stick_matches_reference():
+    """a/Re = 0.02 (1 mm punch on Re = 50 mm), stick, with and without gravity: the
+    cases that failed before the small-punch rule, against SciPy solve_bvp."""
+    cases = [h.case(1e8, 3.8e-3, a=1e-3), h.case(1e6, 0.74e-3, a=1e-3, rho=0.0)]
+    x = h.arrays(cases)
+    sol = membrane_jax.solve(x["E"], x["h0"], x["depth"], "stick", x["a"], x["Re"], x["rho"],
+                             x["g"], throw=False)
+    for i, c in enumerate(cases):
+        ref = h.reference_case("stick", c)
+        assert bool(np.asarray(sol.success)[i]), membrane_jax.RESULTS.message(np.asarray(sol.result)[i])
+        assert ref["success"]
+        assert h.rel(np.asarray(sol.force)[i], ref["force"]) < h.REL_TOL_REFERENCE
+        assert h.rel(np.asarray(sol.pressure)[i], ref["pressure"]) < h.REL_TOL_REFERENCE
