@@ -257,7 +257,9 @@ def _parse_cell(text: str) -> float:
     separators (`1_000`, read by `float` as 1000 and `0_5` as 5) and decimal commas
     (`0,5` in a quoted cell).
     """
-    stripped = text.strip()
+    # ASCII whitespace only: `str.strip` also removes control characters such as
+    # '\x1c' that `float` refuses (found by the CSV fuzzer: 'E\n\x1c1' read as E = 1).
+    stripped = text.strip(" \t\r\n\f\v")
     if stripped == "":
         raise ValueError("empty cell")
     if "_" in stripped:
