@@ -26,9 +26,9 @@ from ._solution import RESULTS as RESULTS  # noqa: E402
 from ._solution import Profiles as Profiles  # noqa: E402
 from ._solution import Solution as Solution  # noqa: E402
 from ._solve import SolverError as SolverError  # noqa: E402
+from ._solve import solve as solve  # noqa: E402
 from ._sweep import SweepResult as SweepResult  # noqa: E402
 from ._sweep import sweep as sweep  # noqa: E402
-from ._solve import solve as solve  # noqa: E402
 from ._validate import CONTACT_LAWS as CONTACT_LAWS  # noqa: E402
 
 __version__ = importlib.metadata.version("membrane_jax")

@@ -10,8 +10,11 @@ Jacobian; it is exposed to JAX through a `custom_jvp`, so `jax.linearize`,
 optimistix's Newton and its implicit differentiation all use it.
 
 Robust cold start: a damped Newton method (Deuflhard's natural monotonicity test)
-from a parabolic profile whose amplitudes scale with the depth, inside an adaptive
-continuation in the gravity number `G` (each lane takes its own steps).
+from a guess whose amplitudes scale with the depth and gravity, inside an adaptive
+continuation (each lane takes its own steps). It runs in two phases
+(`two_phase_solve`): first on a coarse discrete problem (one fixed Dopri8 step per
+segment, `coarse_propagate`), whose root warm-starts the accurate problem (adaptive
+diffrax integration, `propagate`); the accurate cold start is the fallback.
 """
 
 from __future__ import annotations
@@ -58,8 +61,10 @@ class ShootingConfig:
     - `newton_max_iter`: Newton iterations per continuation step; each Newton solve may
       take twice as many residual evaluations (trials included).
     - `max_continuation_steps`: total Newton solves allowed in the continuation.
-    - `jacobian_substeps`: fixed steps per segment of the cold start's approximate
-      Jacobian (`approximate_sensitivities`).
+    - `jacobian_substeps`: fixed steps per segment of the approximate Jacobians
+      (`approximate_sensitivities`, `coarse_sensitivities`).
+    - `tangent_solver`: the explicit method of the coarse phase's Jacobian ("tsit5"
+      or "dopri8"; `coarse_sensitivities`).
     - `material`: the strain-energy law.
     """
 
@@ -74,6 +79,7 @@ class ShootingConfig:
     newton_max_iter: int = 12
     max_continuation_steps: int = 10
     jacobian_substeps: int = 1
+    tangent_solver: str = "tsit5"
     material: AbstractMaterial = NeoHookean()
 
     @property
@@ -202,12 +208,63 @@ def _propagate_jvp(cfg, primals, tangents):
     return end, d_end
 
 
+def _explicit_rk_step(tableau, f, t0, h, y0):
+    """One step of the explicit Runge–Kutta method of a diffrax `ButcherTableau`.
+
+    The stages are unrolled: straight-line code that XLA fuses, and that forward-mode
+    autodiff goes through at about the cost of the step (diffrax's own `step` runs its
+    stages in a loop built for error-controlled integration: measured 3-6x slower for
+    one fixed step here, 30 vs 110 us for 16 segments). The stage that only serves
+    FSAL (zero weight) is skipped.
+    """
+    n_stages = len(tableau.b_sol)
+    if tableau.fsal and float(tableau.b_sol[-1]) == 0.0:
+        n_stages -= 1
+    ks = [f(t0, y0)]
+    for i in range(1, n_stages):
+        a = [float(v) for v in tableau.a_lower[i - 1]]
+        incr = sum(a[j] * ks[j] for j in range(i) if a[j] != 0.0)
+        ks.append(f(t0 + float(tableau.c[i - 1]) * h, y0 + h * incr))
+    b = [float(v) for v in tableau.b_sol[:n_stages]]
+    return y0 + h * sum(b[j] * ks[j] for j in range(n_stages) if b[j] != 0.0)
+
+
+def _fixed_steps(cfg: ShootingConfig, tableau, n_steps: int, u0, u1, y0, P0, R0, G, scales):
+    """End state of one segment after `n_steps` fixed steps of `tableau`."""
+    vf = _primal_vf(cfg)
+    args = (P0, R0, G, scales)
+    h = (u1 - u0) / n_steps
+    y = y0
+    for i in range(n_steps):
+        y = _explicit_rk_step(tableau, lambda t, v: vf(t, v, args), u0 + i * h, h, y)
+    return y
+
+
+# The coarse phase's discrete problem: one fixed Dopri8 step per segment. Measured at
+# the segment counts `segments_for` picks: end states within 1e-9 to 1e-8 (scaled) of
+# the adaptive rtol = 1e-10 integration, at 1/4 to 1/15 of its cost.
+_COARSE_TABLEAU = diffrax.Dopri8.tableau
+_COARSE_STEPS = 1
+_TANGENT_SOLVERS = {"tsit5": diffrax.Tsit5, "dopri8": diffrax.Dopri8}
+
+
+def coarse_propagate(cfg: ShootingConfig, Y0, P0, R0, G, scales):
+    """End states of all segments (n_segments, 5) after one fixed Dopri8 step each:
+    the discrete problem of the coarse phase (no error control)."""
+    u = _node_u(cfg)
+
+    def one(u0, u1, y0):
+        return _fixed_steps(cfg, _COARSE_TABLEAU, _COARSE_STEPS, u0, u1, y0, P0, R0, G, scales)
+
+    return jax.vmap(one)(u[:-1], u[1:], Y0)
+
+
 def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply.
 
-    For the Newton iterations of the cold start only: the tangents are integrated with
-    the same solver on a fixed grid of `cfg.jacobian_substeps` steps per segment (no
-    error control), without the `G` column, and the volume column is the exact unit
+    The Jacobian of the accurate phase (and of its cold-start fallback): the tangents
+    are integrated with Dopri8 on a fixed grid of `cfg.jacobian_substeps` steps per
+    segment (no error control), without the `G` column, and the volume column is the exact unit
     vector (no right-hand side depends on `V`). An approximate Jacobian only slows
     Newton's convergence from quadratic to fast linear; the residual itself, and every
     derivative the caller sees (`propagate`'s JVP), come from the accurate pass.
@@ -253,6 +310,33 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     return jnp.concatenate([S[:, :, :4], e_V, S[:, :, 4:]], axis=2)
 
 
+def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
+    """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply.
+
+    The Jacobian of the coarse phase: the tangents of `cfg.jacobian_substeps`
+    fixed steps of `cfg.tangent_solver` per segment, stages unrolled (the
+    derivative of an explicit Runge–Kutta step is the same step applied to the
+    variational equations). Measured against the exact sensitivities: Tsit5, one
+    step, 3.5e-4 relative (a Newton contraction of about that per iteration); Dopri8
+    5e-8. The volume column is the exact unit vector (no right-hand side depends on
+    `V`); `G` is not an unknown and gets no column. The residual itself, and every
+    derivative the caller sees (`propagate`'s JVP), come from the accurate pass.
+    """
+    u = _node_u(cfg)
+    tableau = _TANGENT_SOLVERS[cfg.tangent_solver].tableau
+    tangents = jnp.concatenate([jnp.eye(6)[:, :4], jnp.zeros((6, 1)), jnp.eye(6)[:, 4:]], axis=1)
+
+    def one(u0, u1, y0):
+        def f(v):
+            P, R = P0 + v[5], R0 + v[6]
+            return _fixed_steps(cfg, tableau, cfg.jacobian_substeps, u0, u1, y0 + v[:5], P, R, G, scales)
+
+        _, dS = jax.vmap(lambda t: jax.jvp(f, (jnp.zeros(7),), (t,)), out_axes=(None, 1))(tangents)
+        return jnp.concatenate([dS[:, :4], jnp.eye(5)[:, 4:], dS[:, 4:]], axis=1)
+
+    return jax.vmap(one)(u[:-1], u[1:], Y0)
+
+
 def _jacobian_from_sensitivities(cfg, x, args, end, S):
     """Dense Jacobian of the residual at `x`, given the segments' end states and their
     sensitivities `S` (n_segments, 5, 7): the residual of the linearised propagation,
@@ -273,14 +357,30 @@ def _jacobian_from_sensitivities(cfg, x, args, end, S):
     return jax.jacfwd(linear_residual)(x)
 
 
-def residual_and_jacobian(cfg: ShootingConfig, x: Array, args) -> tuple[Array, Array]:
-    """Accurate residual and approximate dense Jacobian (cold-start Newton)."""
+def residual_and_jacobian(
+    cfg: ShootingConfig, x: Array, args, coarse: bool = False
+) -> tuple[Array, Array]:
+    """Accurate residual and approximate dense Jacobian (`approximate_sensitivities`)
+    of the cold start; with `coarse`, the coarse phase's residual and Jacobian
+    (`coarse_propagate`, `coarse_sensitivities`)."""
     _, params, scales = args
     edge, Y = unpack(cfg, x, params, scales)
-    end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-    S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    if coarse:
+        end = coarse_propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+        S = coarse_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    else:
+        end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+        S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
     r = residual_from_ends(cfg, x, params, scales, end)
     return r, _jacobian_from_sensitivities(cfg, x, args, end, S)
+
+
+def coarse_residual(x: Array, args) -> Array:
+    """Shooting residual of the fixed-step discrete problem (`coarse_propagate`)."""
+    cfg, params, scales = args
+    edge, Y = unpack(cfg, x, params, scales)
+    end = coarse_propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    return residual_from_ends(cfg, x, params, scales, end)
 
 
 # ---------------------------------------------------------------------------------
@@ -465,15 +565,44 @@ class Warm(eqx.Module):
 
     x: Array
     use: Array
+    # LU factors of an approximate Jacobian near `x` (`jax.scipy.linalg.lu_factor`):
+    # with them, the first evaluation needs no Jacobian.
+    lu: Array | None = None
+    piv: Array | None = None
 
 
 # Evaluations a warm start may take before the cold start takes over.
 _WARM_EVALS = 12
 
 
+def _params_at(cfg: ShootingConfig, params: Params, s, gravity_from_start):
+    """The problem at continuation parameter `s` (see `continuation_solve`)."""
+    theta_target = 1.0 if cfg.contact == "stick" else 0.0
+    delta_easy = jnp.minimum(params.delta, _EASY_DEPTH)
+    G = jnp.where(gravity_from_start, params.G, params.G * s)
+    delta = jnp.where(gravity_from_start, params.delta, delta_easy + (params.delta - delta_easy) * s)
+    return Params(params.a, delta, G, theta_target * s)
+
+
+def cold_start_points(cfg: ShootingConfig, params: Params) -> tuple[Scales, Array, Array]:
+    """`(scales, x_direct, x_easy)`: the scales and the two base guesses (scaled) of
+    `continuation_solve` (computed once, shared by its coarse and accurate phases)."""
+    guess_direct = guess_nodes(cfg, _params_at(cfg, params, 0.0, True))
+    scales = scales_from_guess(params, guess_direct[0], guess_direct[1])
+    x_direct = pack_guess(cfg, guess_direct, scales)
+    x_easy = initial_guess(cfg, _params_at(cfg, params, 0.0, False), scales)
+    return scales, x_direct, x_easy
+
+
 def continuation_solve(
-    cfg: ShootingConfig, params: Params, axis_name: str | None = None, warm: Warm | None = None
-) -> tuple[Array, Array, Array, Array, Scales]:
+    cfg: ShootingConfig,
+    params: Params,
+    axis_name: str | None = None,
+    warm: Warm | None = None,
+    coarse: bool = False,
+    points: tuple[Scales, Array, Array] | None = None,
+    return_factors: bool = False,
+):
     """Cold-start solve of one case (one lane of a `vmap` named `axis_name`).
 
     The base problem is the target with the rounded edge law in place of stick (the
@@ -498,6 +627,14 @@ def continuation_solve(
     `warm.x` with a fresh Jacobian; if it fails within `_WARM_EVALS` evaluations, the
     cold start above follows.
 
+    With `coarse`, every residual is that of the fixed-step discrete problem
+    (`coarse_propagate`, about 1e-9 from the accurate one at the segment counts that
+    `segments_for` picks, for a fraction of the cost) and the Jacobian is its exact
+    one: a cheap first phase whose root warm-starts the accurate solve. `points`
+    passes `cold_start_points(cfg, params)` in when the caller has them; with
+    `return_factors`, the last LU factors of the Jacobian come back too (a sixth
+    element), for a `Warm` start of the next phase.
+
     **Returns:** `(x, converged, residual evaluations, Newton solves, scales)`; `x` is
     scaled by `scales`.
     """
@@ -505,16 +642,9 @@ def continuation_solve(
     delta_easy = jnp.minimum(params.delta, _EASY_DEPTH)
 
     def params_at(s, gravity_from_start):
-        G = jnp.where(gravity_from_start, params.G, params.G * s)
-        delta = jnp.where(
-            gravity_from_start, params.delta, delta_easy + (params.delta - delta_easy) * s
-        )
-        return Params(params.a, delta, G, theta_target * s)
+        return _params_at(cfg, params, s, gravity_from_start)
 
-    guess_direct = guess_nodes(cfg, params_at(0.0, True))
-    scales = scales_from_guess(params, guess_direct[0], guess_direct[1])
-    x_direct = pack_guess(cfg, guess_direct, scales)
-    x_easy = initial_guess(cfg, params_at(0.0, False), scales)
+    scales, x_direct, x_easy = cold_start_points(cfg, params) if points is None else points
     needs_continuation = (params.G > 0.0) | (theta_target > 0.0) | (params.delta > delta_easy)
     m = x_direct.shape[0]
     lam_min = 1e-3
@@ -534,12 +664,12 @@ def continuation_solve(
         got_jac = _any(c.need_jac & active, axis_name)
 
         def with_jacobian(_):
-            r, J = residual_and_jacobian(cfg, point, args)
+            r, J = residual_and_jacobian(cfg, point, args, coarse)
             lu, piv = jsl.lu_factor(J)
             return r, lu, piv
 
         def without_jacobian(_):
-            return residual(point, args), c.lu, c.piv
+            return (coarse_residual if coarse else residual)(point, args), c.lu, c.piv
 
         r, lu_new, piv_new = jax.lax.cond(got_jac, with_jacobian, without_jacobian, None)
         # Both corrections (old and new factors) in ONE batched LAPACK call that depends
@@ -632,21 +762,26 @@ def continuation_solve(
     def cond(c):
         return ~finished(c) & (c.evals < total_evals + jnp.where(use_warm, _WARM_EVALS, 0))
 
+    lu0, piv0, have_factors = jnp.eye(m), jnp.arange(m, dtype=jnp.int32), jnp.array(False)
     if warm is None:
         use_warm = jnp.array(False)
         x0 = x_direct
     else:
         use_warm = jnp.asarray(warm.use)
         x0 = jnp.where(use_warm, jax.lax.stop_gradient(warm.x), x_direct)
+        if warm.lu is not None:
+            have_factors = use_warm
+            lu0 = jnp.where(use_warm, jax.lax.stop_gradient(warm.lu), lu0)
+            piv0 = jnp.where(use_warm, warm.piv, piv0)
     init = _Carry(
         x=x0,
         dx=jnp.zeros(m),
-        lu=jnp.eye(m),
-        piv=jnp.arange(m, dtype=jnp.int32),
+        lu=lu0,
+        piv=piv0,
         fresh=jnp.array(False),
         lam=jnp.array(1.0),
         start=jnp.array(True),
-        need_jac=jnp.array(True),
+        need_jac=~have_factors,
         it=jnp.array(0),
         x_base=x0,
         s=jnp.array(-1.0),
@@ -659,7 +794,30 @@ def continuation_solve(
         evals=jnp.array(0),
     )
     c = jax.lax.while_loop(cond, body, init)
+    if return_factors:
+        return c.x_base, c.s == 1.0, c.evals, c.n, scales, (c.lu, c.piv)
     return c.x_base, c.s == 1.0, c.evals, c.n, scales
+
+
+def two_phase_solve(
+    cfg: ShootingConfig, params: Params, axis_name: str | None = None, warm: Warm | None = None
+) -> tuple[Array, Array, Array, Array, Scales]:
+    """`continuation_solve` in two phases: the whole cold start (or the warm start
+    `warm`) on the coarse fixed-step problem, then the accurate problem warm-started
+    from the coarse root (usually one or two evaluations). Where the coarse phase
+    fails, or its root does not lead to an accurate one within `_WARM_EVALS`
+    evaluations, the accurate cold start runs as if there had been no coarse phase.
+
+    **Returns:** as `continuation_solve`; the evaluation and Newton-solve counts are
+    those of both phases together.
+    """
+    points = cold_start_points(cfg, params)
+    x_c, conv_c, evals_c, n_c, _, (lu, piv) = continuation_solve(
+        cfg, params, axis_name, warm, coarse=True, points=points, return_factors=True
+    )
+    accurate_warm = Warm(x=x_c, use=conv_c, lu=lu, piv=piv)
+    x, conv, evals, n, scales = continuation_solve(cfg, params, axis_name, accurate_warm, points=points)
+    return x, conv, evals + evals_c, n + n_c, scales
 
 
 # ---------------------------------------------------------------------------------

@@ -26,12 +26,12 @@ from ._material import AbstractMaterial, NeoHookean
 from ._shooting import (
     Params,
     ShootingConfig,
-    check_state,
     Warm,
-    continuation_solve,
+    check_state,
     dense_states,
     forces,
     residual,
+    two_phase_solve,
     unpack,
 )
 from ._solution import RESULTS, Profiles, Solution
@@ -105,7 +105,7 @@ def _params(cfg: ShootingConfig, a, delta, G) -> Params:
 
 def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
     params = _params(cfg, a, delta, G)
-    x_cold, converged, iterations, _, scales = continuation_solve(cfg, jax.lax.stop_gradient(params), axis_name=_LANES)
+    x_cold, converged, iterations, _, scales = two_phase_solve(cfg, jax.lax.stop_gradient(params), axis_name=_LANES)
     return _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, converged, iterations, scales)
 
 
@@ -121,7 +121,7 @@ def _solve_sequence(cfg: ShootingConfig, a, delta, G):
         slope = (have >= 2) & (d1 != d0)
         w = jnp.clip(jnp.where(slope, (params.delta - d1) / jnp.where(slope, d1 - d0, 1.0), 0.0), -3.0, 3.0)
         warm = Warm(x=x1 + w * (x1 - x0), use=have >= 1)
-        x, conv, evals, _, scales = continuation_solve(cfg, params, None, warm)
+        x, conv, evals, _, scales = two_phase_solve(cfg, params, None, warm)
         new = (x, x1, params.delta, d1, have + 1)
         carry = jax.tree_util.tree_map(lambda n, o: jnp.where(conv, n, o), new, carry)
         return carry, (x, conv, evals, scales)
@@ -144,7 +144,7 @@ def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, con
 
         root = optx.root_find(
             fn,
-            optx.Newton(rtol=polish_tol, atol=polish_tol),
+            optx.Chord(rtol=polish_tol, atol=polish_tol),
             x_cold,
             args=params,
             max_steps=8,
@@ -229,6 +229,7 @@ def _solve_chunked(cfg, polish_tol, n_profile, differentiable, sequential, a, de
     """`_solve_batch` over chunks of at most `CHUNK` lanes (padding repeats the last
     lane; padded lanes are dropped), concatenated."""
     n = a.shape[0]
+    xp = np if isinstance(a, np.ndarray) else jnp
     # A sequence gains nothing from a power of two: pad it to a multiple of 8 only.
     size = min(CHUNK, 8 * math.ceil(n / 8)) if sequential else _padded_size(n)
     parts = []
@@ -238,14 +239,16 @@ def _solve_chunked(cfg, polish_tol, n_profile, differentiable, sequential, a, de
         def padded(v, start=start, stop=stop):
             chunk = v[start:stop]
             if stop - start < size:
-                chunk = jnp.concatenate([chunk, jnp.repeat(chunk[-1:], size - (stop - start))])
+                chunk = xp.concatenate([chunk, xp.repeat(chunk[-1:], size - (stop - start))])
             return chunk
 
         out = _solve_batch(cfg, polish_tol, n_profile, differentiable, sequential, padded(a), padded(delta), padded(G))
+        if xp is np:
+            out = jax.device_get(out)  # one transfer; the rest is NumPy
         parts.append(jax.tree_util.tree_map(lambda leaf, m=stop - start: leaf[:m], out))
     if len(parts) == 1:
         return parts[0]
-    return jax.tree_util.tree_map(lambda *leaves: jnp.concatenate(leaves), *parts)
+    return jax.tree_util.tree_map(lambda *leaves: xp.concatenate(leaves), *parts)
 
 
 def _profiles_si(cfg, out: _LaneOutput, a, Re, C, n_under: int = 16) -> Profiles:
@@ -336,13 +339,16 @@ def solve(
         checked = _validate.check_parameters(contact=contact, **numeric)
         contact = checked.pop("contact")
         shape = np.shape(checked["E"])
-        values = {k: jnp.asarray(np.reshape(v, -1)) for k, v in checked.items()}
+        # Concrete inputs: the bookkeeping around the compiled solve runs in NumPy
+        # (eager jax.numpy calls cost ~10 us each, a good part of a single solve).
+        values = {k: np.reshape(np.asarray(v, dtype=np.float64), -1) for k, v in checked.items()}
     else:
         contact = _validate.check_contact(contact)
         arrays = jnp.broadcast_arrays(*[jnp.asarray(v, dtype=jnp.float64) for v in numeric.values()])
         shape = arrays[0].shape
         values = {k: jnp.reshape(v, -1) for k, v in zip(numeric, arrays)}
 
+    xp = np if concrete else jnp
     E_, h0_, d_, a_, Re_, rho_, g_ = (values[k] for k in ("E", "h0", "depth", "a", "Re", "rho", "g"))
     C = E_ * h0_ / 3.0
     a_nd, delta, G = a_ / Re_, d_ / Re_, rho_ * g_ * Re_**2 / C
@@ -373,11 +379,11 @@ def solve(
         lanes = (a_nd, delta, G) if len(idx) == n else (a_nd[idx], delta[idx], G[idx])
         if sequential:
             # Neighbours in (a, G, depth) order warm-start each other.
-            order = jnp.lexsort(jax.lax.stop_gradient(lanes[::-1]))
+            order = xp.lexsort(lanes[::-1] if concrete else jax.lax.stop_gradient(lanes[::-1]))
             lanes = tuple(v[order] for v in lanes)
         out = _solve_chunked(cfg, polish_tol, n_profile, not concrete, bool(sequential), *lanes)
         if sequential:
-            inverse = jnp.argsort(order)
+            inverse = xp.argsort(order)
             out = jax.tree_util.tree_map(lambda leaf, inv=inverse: leaf[inv], out)
         outputs.append((idx, out, cfg))
 
@@ -385,13 +391,16 @@ def solve(
         if len(outputs) == 1 and not skipped.size:
             return getattr(outputs[0][1], field)
         if field == "result":
-            full = jnp.full((n,), RESULTS.boundary_layer_too_thin)
+            full = xp.full((n,), RESULTS.boundary_layer_too_thin)
         elif field == "iterations":
-            full = jnp.zeros((n,), int)
+            full = xp.zeros((n,), int)
         else:
-            full = jnp.full((n,), jnp.nan)
+            full = xp.full((n,), np.nan)
         for idx, out, _ in outputs:
-            full = full.at[idx].set(getattr(out, field))
+            if xp is np:
+                full[idx] = getattr(out, field)
+            else:
+                full = full.at[idx].set(getattr(out, field))
         return full
 
     scale_F = C * Re_
@@ -401,7 +410,7 @@ def solve(
     min_T_phi = gather("min_T_phi") * C
 
     def shaped(v):
-        return jnp.reshape(v, shape)
+        return jnp.asarray(xp.reshape(v, shape))
 
     profs = None
     if profiles and not outputs:

@@ -1,7 +1,7 @@
 """The cold-start Newton machinery: its approximate Jacobian and the chunked batches.
 
-- The Newton Jacobian (`residual_and_jacobian`: variational equations on a fixed grid
-  of `jacobian_substeps` steps) is compared with the exact Jacobian of the residual
+- The Newton Jacobians (`residual_and_jacobian`: tangents of fixed explicit
+  Runge-Kutta steps per segment, for the accurate and the coarse phase) are compared with the exact Jacobian of the residual
   (`jax.jacfwd` through `propagate`'s accurate custom JVP) at a converged state: a
   wrong column order or a missing sensitivity would show as an O(1) difference. The
   residual it returns must be the accurate one, bit for bit.
@@ -22,7 +22,11 @@ from membrane_jax import _solve
 
 
 @pytest.mark.parametrize("contact", ["stick", "slip"])
-def test_newton_jacobian_matches_exact(contact):
+@pytest.mark.parametrize("coarse, bound", [(False, 1e-6), (True, 1e-2)])
+def test_newton_jacobian_matches_exact(contact, coarse, bound):
+    # Accurate phase (Dopri8 tangents): only a structural error (column order, a missing
+    # sensitivity) could exceed 1e-6. Coarse phase (one unrolled Tsit5 step per
+    # segment, cheaper): ~1e-4 accurate; 1e-2 still keeps Newton's contraction fast.
     cfg = sh.ShootingConfig(contact=contact)
     C = 1e6 * 1e-3 / 3.0
     params = sh.Params(jnp.asarray(0.11), jnp.asarray(0.12), jnp.asarray(1000 * 9.81 * 0.05**2 / C),
@@ -30,12 +34,18 @@ def test_newton_jacobian_matches_exact(contact):
     x, converged, _, _, scales = jax.jit(lambda p: sh.continuation_solve(cfg, p))(params)
     assert bool(converged)
     args = (cfg, params, scales)
-    r_approx, J_approx = jax.jit(lambda v: sh.residual_and_jacobian(cfg, v, args))(x)
+    r_approx, J_approx = jax.jit(lambda v: sh.residual_and_jacobian(cfg, v, args, coarse))(x)
     r_exact = jax.jit(lambda v: sh.residual(v, args))(x)
     J_exact = jax.jit(jax.jacfwd(lambda v: sh.residual(v, args)))(x)
-    np.testing.assert_array_equal(np.asarray(r_approx), np.asarray(r_exact))
+    if coarse:
+        # The coarse residual is another discretisation: near the accurate one only.
+        r_coarse = jax.jit(lambda v: sh.coarse_residual(v, args))(x)
+        np.testing.assert_array_equal(np.asarray(r_approx), np.asarray(r_coarse))
+        assert float(jnp.max(jnp.abs(r_coarse - r_exact))) < 1e-7
+    else:
+        np.testing.assert_array_equal(np.asarray(r_approx), np.asarray(r_exact))
     err = float(jnp.max(jnp.abs(J_approx - J_exact)) / jnp.max(jnp.abs(J_exact)))
-    assert err < 1e-6, err  # measured 4.3e-11 (stick)
+    assert err < bound, err  # measured: accurate 4.3e-11 (stick), coarse 1.1e-5 (stick)
 
 
 def test_chunked_batch_matches_single_solves(monkeypatch):

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
+import membrane_jax as mj  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
-
-import membrane_jax as mj  # noqa: E402
 
 # One shooting configuration for every example, so one compiled program serves all;
 # cases that need a finer mesh then fail with a named reason, which is allowed here.

@@ -7,11 +7,11 @@ not depend on the order or on the neighbours, only the work does.
 
 from __future__ import annotations
 
-import helpers as h
+import membrane_jax
 import numpy as np
 import pytest
 
-import membrane_jax
+import helpers as h
 
 
 def _sequential(contact, cases, order):
