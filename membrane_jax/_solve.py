@@ -28,6 +28,7 @@ from ._shooting import (
     ShootingConfig,
     Warm,
     check_state,
+    continuation_solve,
     dense_states,
     forces,
     residual,
@@ -121,7 +122,9 @@ def _solve_sequence(cfg: ShootingConfig, a, delta, G):
         slope = (have >= 2) & (d1 != d0)
         w = jnp.clip(jnp.where(slope, (params.delta - d1) / jnp.where(slope, d1 - d0, 1.0), 0.0), -3.0, 3.0)
         warm = Warm(x=x1 + w * (x1 - x0), use=have >= 1)
-        x, conv, evals, _, scales = two_phase_solve(cfg, params, None, warm)
+        # Warm starts go straight to the accurate problem (measured: the coarse phase
+        # made a 20-point gravity fit 2x slower here; its gain is in cold batches).
+        x, conv, evals, _, scales = continuation_solve(cfg, params, None, warm)
         new = (x, x1, params.delta, d1, have + 1)
         carry = jax.tree_util.tree_map(lambda n, o: jnp.where(conv, n, o), new, carry)
         return carry, (x, conv, evals, scales)
@@ -144,7 +147,7 @@ def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, con
 
         root = optx.root_find(
             fn,
-            optx.Chord(rtol=polish_tol, atol=polish_tol),
+            optx.Newton(rtol=polish_tol, atol=polish_tol),
             x_cold,
             args=params,
             max_steps=8,
