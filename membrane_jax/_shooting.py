@@ -317,10 +317,11 @@ def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     fixed steps of `cfg.tangent_solver` per segment, stages unrolled (the
     derivative of an explicit Runge–Kutta step is the same step applied to the
     variational equations). Measured against the exact sensitivities: Tsit5, one
-    step, 3.5e-4 relative (a Newton contraction of about that per iteration); Dopri8
-    5e-8. The volume column is the exact unit vector (no right-hand side depends on
-    `V`); `G` is not an unknown and gets no column. The residual itself, and every
-    derivative the caller sees (`propagate`'s JVP), come from the accurate pass.
+    step, 1.1e-5 (tested) to 3.5e-4 relative, a Newton contraction of about that per
+    iteration; Dopri8 5e-8. The volume column is the exact unit vector (no right-hand
+    side depends on `V`); `G` is not an unknown and gets no column. Nothing returned
+    to the caller depends on these: the accurate phase that follows re-solves on
+    `propagate`, whose JVP gives every derivative the caller sees.
     """
     u = _node_u(cfg)
     tableau = _TANGENT_SOLVERS[cfg.tangent_solver].tableau
@@ -629,8 +630,9 @@ def continuation_solve(
 
     With `coarse`, every residual is that of the fixed-step discrete problem
     (`coarse_propagate`, about 1e-9 from the accurate one at the segment counts that
-    `segments_for` picks, for a fraction of the cost) and the Jacobian is its exact
-    one: a cheap first phase whose root warm-starts the accurate solve. `points`
+    `segments_for` picks, for a fraction of the cost) and the Jacobian comes from
+    `coarse_sensitivities` (one Tsit5 step's tangents, ~1e-5..4e-4 from exact): a
+    cheap first phase whose root warm-starts the accurate solve. `points`
     passes `cold_start_points(cfg, params)` in when the caller has them; with
     `return_factors`, the last LU factors of the Jacobian come back too (a sixth
     element), for a `Warm` start of the next phase.

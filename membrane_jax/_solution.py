@@ -80,7 +80,8 @@ class Solution(eqx.Module):
       balance `Q(R) + int pi rho g r^2 dz = F` along the membrane (-).
     - `success`, `result` (code, see `RESULTS`), `message` (property),
       `iterations` (cold-start Newton iterations, i.e. residual evaluations, all
-      continuation steps together).
+      continuation steps together; for a cold start, the coarse and the accurate
+      phase's evaluations added, though a coarse one costs several times less).
     - `contact`: the edge law used ("stick", "slip" (A4) or "rounded").
     - `profiles`: `Profiles` when requested, else None.
 
