@@ -8,12 +8,21 @@ Data flow:
    gives `E_guess = E_ref * argmin_s |F_data - s F_ref|` in closed form. With
    `rho g = 0` and no depth offset this *is* the least-squares optimum and no further
    solve is needed; with gravity it is a guess within a factor of a few.
-3. Otherwise an optimistix Levenberg-Marquardt least-squares fit of `log E` (and
-   optionally a depth offset) runs as one jitted program: every residual evaluation
-   is one batched `solve` over the whole (padded) depth vector, and its Jacobian comes
-   from `jax.jacfwd`/`jax.linearize` through the solver (implicit differentiation of
-   the shooting root). The number of shooting segments is chosen once from concrete
-   values and re-checked after convergence (a softer fitted modulus may need more).
+3. Otherwise (gravity, or a depth offset) an optimistix Levenberg-Marquardt fit of
+   `log E` (and optionally the offset) in one jitted program. With gravity the start
+   point comes from a gravity-free reference at `_GUESS_POINTS` depths and its
+   derivative in `G`: to first order `F = E A + B` with `B` independent of `E`, a
+   linear least-squares guess (measured 0.7 % from the optimum on the paper's case).
+   A cold-start sequence at the start point (`curve_batch`, sequential) is the
+   *anchor*: every later evaluation solves all points as one batch, each Newton solve
+   started from the anchor's root moved along its tangent `dx/d(delta, G)` and using
+   the anchor's LU factors (one to three residual evaluations, no Jacobian), the
+   cold start as fallback. The Jacobian `dF/dtheta` comes from implicit
+   differentiation at each root (`root_sensitivities`: fixed-step variational
+   equations, within 1e-8 of the exact ones), never from unrolled iterations. The
+   point where the fit stops is re-verified with `solve`'s dense checks. The number
+   of shooting segments is chosen once from concrete values and re-checked after
+   convergence (a softer fitted modulus may need more).
 4. Uncertainty: `cov = s^2 (J^T W J)^-1` at the optimum (`s^2` the weighted residual
    variance, or 1 with `absolute_sigma=True`), the 95 % interval from the Student t
    quantile on `n - p` degrees of freedom, taken on `log E` (so it stays positive).
@@ -34,6 +43,7 @@ import warnings
 from collections.abc import Sequence
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,7 +51,7 @@ import optimistix as optx
 
 from . import _validate
 from ._solution import RESULTS
-from ._solve import SEGMENT_LADDER, segments_for, solve
+from ._solve import SEGMENT_LADDER, curve_batch, curve_check, make_config, segments_for
 
 __all__ = [
     "FitResult",
@@ -72,6 +82,17 @@ _E_REF = 1e6
 # Padded lengths of the depth vector: one compiled program serves every curve of up to
 # that many points (padded lanes get weight 0).
 _BUCKETS = (24, 48, 96, 192, 384, 768)
+
+# How far (|log G / G_a|, relative depth) an evaluation may be from its anchor and
+# still start from the anchor's tangent; the fit re-anchors when it moves further.
+_NEAR_LOG_G = 0.2
+_NEAR_DEPTH = 0.1
+# Levenberg-Marquardt steps per anchor: a fit that has not converged by then
+# re-anchors where it got to.
+_STEPS_PER_ANCHOR = 8
+
+# Depths of the gravity-free reference solve that gives a gravity fit its start point.
+_GUESS_POINTS = 4
 
 HUBER_DELTA = 1.345  # 95 % efficiency at the normal distribution
 _VERBOSE = bool(os.environ.get("MEMBRANE_JAX_FIT_VERBOSE"))
@@ -412,51 +433,108 @@ def _pad(x: np.ndarray, n: int, fill: float) -> np.ndarray:
 # --------------------------------------------------------------------------- core
 
 
-@functools.partial(
-    jax.jit, static_argnames=("contact", "n_segments", "use_offset", "max_steps", "solve_rtol", "tol")
-)
-def _lm_program(theta0, logE_ref, depth, force, sw, h0, a, Re, rho, g, dscale, *,
-                contact, n_segments, use_offset, max_steps, solve_rtol, tol):
-    """Levenberg-Marquardt on `theta = (log(E/E_ref), delta/dscale)`; one XLA program."""
+def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_offset, theta_a=None):
+    """Forces (N) at `theta = (log(E/E_a), delta/dscale)` and their Jacobian (n, p),
+    every point's Newton solve warm-started from the anchor's root by its tangent.
+    At `theta == theta_a`, the anchor's own point, its values are returned as they are.
 
-    def model(theta):
-        d = depth + theta[1] * dscale if use_offset else depth
-        sol = solve(jnp.exp(logE_ref + theta[0]), h0, d, contact, a, Re, rho, g,
-                    throw=False, n_segments=n_segments, rtol=solve_rtol, sequential=True)
-        return sol.force, sol.result
+    **Returns:** `(F, J, (CurveOutput, delta, G))`; the last is the anchor of a
+    later evaluation (unverified: `curve_check` verifies it)."""
+    out_a, delta_a, G_a = anchor
+    E = jnp.exp(logE + theta[0])
+    C = E * h0 / 3.0
+    G = rho * g * Re**2 / C
+    d = depth + theta[1] * dscale if use_offset else depth
+    delta = d / Re
+    ones = jnp.ones_like(delta)
 
-    def model_jac(theta):
-        # Jacobian by forward-mode implicit differentiation through the solver.
-        return jax.jacfwd(lambda t: (lambda o: (o[0], o))(model(t)), has_aux=True)(theta)
+    def warm_batch(_):
+        dp = jnp.stack([delta - delta_a, jnp.broadcast_to(G - G_a, delta.shape)], axis=-1)
+        x_w = out_a.x + jnp.einsum("nmk,nk->nm", out_a.dx, dp)
+        warm = (x_w, out_a.scales, out_a.lu, out_a.piv, out_a.result == RESULTS.successful)
+        return curve_batch(cfg, False, False, a / Re * ones, delta, G * ones, warm)
 
-    # The residual carries its materialised Jacobian as a custom JVP: the linear map
-    # Levenberg-Marquardt builds (and transposes, for J^T r) is then the plain matrix J.
-    @jax.custom_jvp
-    def force_of(theta):
-        return model(theta)[0]
+    def sequence(_):
+        return curve_batch(cfg, False, True, a / Re * ones, delta, G * ones)
 
-    @force_of.defjvp
-    def _force_jvp(primals, tangents):
-        (theta,), (t,) = primals, tangents
-        J, (F, _res) = model_jac(theta)
-        return F, J @ t
+    def evaluate(_):
+        # The tangent predictor only near the anchor. Far from it a warm start wanders
+        # through wild trial states (measured: minutes per evaluation in lockstep at
+        # G ~ 7) and a batched cold start can fail where the sequence succeeds: there
+        # the whole curve is solved as a cold-start sequence instead.
+        log_G = jnp.log(jnp.maximum(G, 1e-300) / jnp.maximum(G_a, 1e-300))
+        near_G = (jnp.abs(log_G) <= _NEAR_LOG_G) | ((G == 0.0) & (G_a == 0.0))
+        near = near_G & jnp.all(jnp.abs(delta - delta_a) <= _NEAR_DEPTH * delta_a)
+        near = near & jnp.all(out_a.result == RESULTS.successful)
+        return jax.lax.cond(near, warm_batch, sequence, None)
 
-    def fn(theta, _):
-        return sw * (force_of(theta) - force)
+    if theta_a is None:
+        out = evaluate(None)
+    else:
+        out = jax.lax.cond(jnp.all(theta == theta_a), lambda _: out_a, evaluate, None)
+    scale = C * Re
+    F = scale * out.F
+    # F = C Re f(delta, G) with C ~ E, G ~ 1/E: dF/dlog E = F - C Re G df/dG.
+    cols = [F - scale * G * out.dF[:, 1]]
+    if use_offset:
+        cols.append(scale * out.dF[:, 0] * dscale / Re)
+    return F, jnp.stack(cols, axis=-1), (out, delta, G)
 
-    out = optx.least_squares(
-        fn, optx.LevenbergMarquardt(rtol=tol, atol=tol, verbose=_VERBOSE), theta0, max_steps=max_steps, throw=False
-    )
-    theta = out.value
-    J, (F, res) = model_jac(theta)
-    return theta, F, J, res, out.result == optx.RESULTS.successful, out.stats["num_steps"]
+
+class _LevenbergMarquardt(optx.LevenbergMarquardt):
+    """optimistix's Levenberg-Marquardt with MINPACK's `xtol` stop added: it also
+    terminates when the next trial step (the trust-region radius) is below the
+    tolerance on `theta`. optimistix tests convergence only on accepted steps; at the
+    noise floor of the forward solves (~1e-11 relative) the predicted reduction of a
+    tiny step is below the loss's noise, trial steps are rejected without end, and
+    the fit ran to `max_steps` (measured: 21 evaluations where 5 had converged)."""
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = super().terminate(fn, y, args, options, state, tags)
+        trial = jax.tree_util.tree_map(
+            lambda t, v: jnp.abs(t - v) / (self.atol + self.rtol * jnp.abs(v)), state.y_eval, y
+        )
+        small = self.norm(trial) < 1.0
+        return done | ((state.num_steps > 0) & small), result
 
 
-def _reference_force(d, h0, contact, a, Re):
-    """Force at `E_ref` without gravity: the scaling-law basis (F ~ E exactly)."""
-    seg = _segments(a, Re, d, h0, _E_REF, 0.0, 0.0, contact)
-    sol = solve(_E_REF, h0, d, contact, a, Re, 0.0, 0.0, throw=False, n_segments=seg, sequential=True)
-    return np.asarray(sol.force), np.asarray(sol.result)
+@functools.partial(jax.jit, static_argnames=("cfg", "use_offset", "max_steps", "tol"))
+def _lm_program(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, *,
+                cfg, use_offset, max_steps, tol):
+    """Levenberg-Marquardt on `theta = (log(E/E_a), delta/dscale)`; one XLA program.
+    The anchor must be the solution at `theta0` (its first evaluation is free)."""
+
+    def fn(y, _):
+        theta = y["theta"]
+        # Value F, derivative J (implicit differentiation inside `curve_batch`): the
+        # linear map Levenberg-Marquardt builds is the plain matrix J, and the roots
+        # come back as aux (the anchor of the next call, the point to verify).
+        F, J, aux = _model(logE, jax.lax.stop_gradient(theta), anchor, depth, h0, a, Re, rho, g, dscale,
+                           cfg=cfg, use_offset=use_offset, theta_a=theta0)
+        F_lin = F + J @ (theta - jax.lax.stop_gradient(theta))
+        return sw * (F_lin - force), (F, J, aux)
+
+    solver = _LevenbergMarquardt(rtol=tol, atol=tol, verbose=_VERBOSE)
+    out = optx.least_squares(fn, solver, {"theta": theta0}, has_aux=True, max_steps=max_steps, throw=False)
+    F, J, (curve, delta, G) = out.aux
+    codes = curve_check(cfg, a / Re * jnp.ones_like(delta), delta, G * jnp.ones_like(delta), curve)
+    curve = eqx.tree_at(lambda c: c.result, curve, codes)
+    return out.value["theta"], F, J, (curve, delta, G), out.result == optx.RESULTS.successful, out.stats["num_steps"]
+
+
+def _curve_config(contact: str, n_segments: int, rtol: float):
+    return make_config(contact, int(n_segments), rtol)
+
+
+def _sequential_curve(cfg, d, E, h0, a, Re, rho, g, *, verify):
+    """Cold-start sequence (`d` sorted ascending) at modulus `E`: the anchor
+    `(CurveOutput, delta, G)` of the warm-started evaluations."""
+    C = E * h0 / 3.0
+    G = rho * g * Re**2 / C
+    delta = d / Re
+    ones = np.ones_like(delta)
+    out = curve_batch(cfg, verify, True, a / Re * ones, delta, G * ones)
+    return out, jnp.asarray(delta), jnp.asarray(G)
 
 
 def _failure_text(codes: np.ndarray, depth: np.ndarray) -> str:
@@ -480,26 +558,55 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
              max_steps, solve_rtol, tol, ref=None):
     """A weighted least-squares fit (no robust loss); returns a dict of raw results."""
     n = d.size
+    # Sorted by depth: the cold-start sequence warm-starts each point from the last.
+    order = np.argsort(d, kind="stable")
+    inverse = np.argsort(order)
+    d, F, w = d[order], F[order], w[order]
     nb = _bucket(n)
     p = 2 if depth_offset else 1
-    # Residuals O(1): sqrt(w) F / fscale ~ 1, so that the solver's relative noise (~1e-10)
-    # stays below the termination test on f (tol * residual + tol).
+    # Residuals sqrt(w) F / fscale ~ 1 (times 10: Levenberg-Marquardt's initial
+    # damping, 1, is then small against J^T J ~ 100 n, and its first step nearly a
+    # Gauss-Newton step).
     fscale = float(np.sqrt(np.mean(w * F**2)))
-    sw = np.sqrt(w) / fscale
+    sw = 10.0 * np.sqrt(w) / fscale
     d_pad = _pad(d, nb, float(np.max(d)))
     F_pad = _pad(F, nb, 0.0)
     sw_pad = _pad(sw, nb, 0.0)
     used = w > 0
     gravity = rho * g > 0
 
+    def unsorted(raw):
+        for key in ("F", "J"):
+            if key in raw:
+                raw[key] = raw[key][inverse]
+        return raw
+
+    anchor = None
+    anchor_seg = 0
+    refresh = False
     if E0 is None:
+        seg_ref = _segments(a, Re, d_pad, h0, _E_REF, 0.0, 0.0, contact)
         if ref is None:
-            Fr, codes = _reference_force(d_pad, h0, contact, a, Re)
-            ref = (Fr[:n], codes[:n])
-        Fr, codes = ref
-        if np.any(codes[used] != RESULTS.successful):
-            return dict(fail=_failure_text(np.where(used, codes, 0), d))
-        scale = float(np.sum(w * F * Fr) / np.sum(w * Fr**2))
+            if gravity:
+                # The reference only gives the start point: a few depths suffice.
+                idx = np.flatnonzero(used)
+                pick = idx[np.unique(np.round(np.linspace(0, idx.size - 1, min(idx.size, _GUESS_POINTS))).astype(int))]
+            else:
+                pick = np.arange(n)
+            # (Padded to _GUESS_POINTS lanes, not the bucket: padded lanes cost ~0.6 ms each.)
+            d_ref = _pad(d[pick], _GUESS_POINTS if gravity else nb, float(np.max(d[pick])))
+            out_ref, _, _ = _sequential_curve(_curve_config(contact, seg_ref, solve_rtol), d_ref, _E_REF, h0,
+                                              a, Re, 0.0, 0.0, verify=not gravity)
+            ref = (pick, jax.device_get(out_ref))
+        pick, out_ref = ref
+        k = pick.size
+        codes = np.asarray(out_ref.result)[:k]
+        if np.any(codes[used[pick]] != RESULTS.successful):
+            return dict(fail=_failure_text(np.where(used[pick], codes, 0), d[pick]))
+        C_ref = _E_REF * h0 / 3.0
+        Fr = C_ref * Re * np.asarray(out_ref.F)[:k]
+        wk, Fk = w[pick], F[pick]
+        scale = float(np.sum(wk * Fk * Fr) / np.sum(wk * Fr**2))
         if not scale > 0:
             return dict(fail="the data do not increase the force with depth as the model does "
                         "(least-squares stiffness <= 0)")
@@ -507,8 +614,23 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
         if not gravity and not depth_offset:
             # Closed form, exact: F(E) = F_ref E / E_ref, J = dF/dlog E = F.
             Ff = Fr * scale
-            return dict(E=E_guess, delta=0.0, F=Ff, J=Ff[:, None], iterations=0, converged=True, ref=ref,
-                        n_segments=_segments(a, Re, d, h0, _E_REF, 0.0, 0.0, contact), note="closed form: F is proportional to E*h0 without gravity")
+            return unsorted(dict(E=E_guess, delta=0.0, F=Ff, J=Ff[:, None], iterations=0, converged=True,
+                                 ref=ref, n_segments=seg_ref,
+                                 note="closed form: F is proportional to E*h0 without gravity"))
+        if gravity:
+            # First order in gravity: F = C Re (f + G df/dG) = E A + B, with
+            # A = h0 Re f / 3 and B = rho g Re^3 df/dG independent of E.
+            A = Fr / _E_REF
+            B = rho * g * Re**3 * np.asarray(out_ref.dF)[:k, 1]
+            E_lin = float(np.sum(wk * (Fk - B) * A) / np.sum(wk * A**2))
+            if math.isfinite(E_lin) and E_lin > 0.1 * E_guess:
+                E_guess = E_lin
+            # The gravity-free reference is no anchor with gravity (its tangent in G
+            # misses the small depths): a cold-start sequence at E_guess follows.
+            refresh = True
+        else:
+            anchor = (jax.tree_util.tree_map(jnp.asarray, out_ref), jnp.asarray(d_pad / Re), jnp.asarray(0.0))
+            anchor_seg = seg_ref
     else:
         E_guess = float(E0)
 
@@ -517,32 +639,44 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     iterations = 0
     E_cur = E_guess
     seg = _segments(a, Re, d, h0, E_cur, rho, g, contact)
-    for _ in range(4):
+    args = (jnp.asarray(d_pad), h0, a, Re, rho, g, dscale)
+    budget = max_steps
+    for _ in range(math.ceil(max_steps / _STEPS_PER_ANCHOR) + 3):
+        cfg = _curve_config(contact, seg, solve_rtol)
+        logE = jnp.asarray(math.log(E_cur))
+        if anchor is None or anchor_seg != seg or refresh:
+            # A cold-start sequence at the start point (the LM program verifies
+            # whatever point it ends on).
+            anchor = _sequential_curve(cfg, d_pad + delta, E_cur, h0, a, Re, rho, g, verify=False)
+            anchor_seg = seg
+        refresh = False
         theta0 = jnp.asarray([0.0, delta / dscale] if depth_offset else [0.0])
-        theta, Fm, J, codes, conv, steps = _lm_program(
-            theta0, jnp.asarray(math.log(E_cur)), jnp.asarray(d_pad), jnp.asarray(F_pad),
-            jnp.asarray(sw_pad), h0, a, Re, rho, g, dscale, contact=contact, n_segments=seg,
-            use_offset=bool(depth_offset), max_steps=max_steps, solve_rtol=solve_rtol, tol=tol)
+        theta, Fm, J, new_anchor, conv, steps = _lm_program(
+            theta0, logE, anchor, args[0], jnp.asarray(F_pad), jnp.asarray(sw_pad), *args[1:],
+            cfg=cfg, use_offset=bool(depth_offset), max_steps=min(_STEPS_PER_ANCHOR, max_steps), tol=tol)
         iterations += int(steps)
+        budget -= int(steps)
         theta = np.asarray(theta)
         E_new = E_cur * math.exp(float(theta[0]))
         delta_new = float(theta[1]) * dscale if depth_offset else 0.0
-        codes = np.asarray(codes)[:n]
+        codes = np.asarray(new_anchor[0].result)[:n]
         ok_lanes = bool(np.all(codes[used] == RESULTS.successful))
         finite = np.all(np.isfinite(theta))
         need = _segments(a, Re, d + delta_new, h0, E_new, rho, g, contact) if finite and E_new > 0 else seg
         if ok_lanes and bool(conv) and need <= seg:
             J = np.asarray(J)[:n, :p]
-            return dict(E=E_new, delta=delta_new, F=np.asarray(Fm)[:n], J=J, iterations=iterations,
-                        converged=True, n_segments=seg, note="")
+            return unsorted(dict(E=E_new, delta=delta_new, F=np.asarray(Fm)[:n], J=J, iterations=iterations,
+                                 converged=True, n_segments=seg, note="", ref=ref))
         if finite and ok_lanes:
             E_cur, delta = E_new, delta_new
+            anchor = new_anchor
         if need > seg or not ok_lanes:
             if seg >= SEGMENT_LADDER[-1] and need <= seg:
                 break
             seg = max(need, min(2 * seg, SEGMENT_LADDER[-1]))
-        elif not bool(conv):
+        elif not bool(conv) and (budget <= 0 or not (finite and ok_lanes)):
             break  # LM stalled with a valid model: report it
+        # else: not converged within _STEPS_PER_ANCHOR steps; go on from the new anchor.
     if not ok_lanes:
         return dict(fail=_failure_text(np.where(used, codes, 0), d + delta_new), iterations=iterations)
     return dict(fail=f"Levenberg-Marquardt did not converge in {max_steps} steps", iterations=iterations,
@@ -687,7 +821,7 @@ def fit(
     fit_h0: bool = False,
     max_steps: int = 64,
     solve_rtol: float = 1e-10,
-    tol: float = 1e-9,
+    tol: float = 1e-8,
     max_reweight: int = 20,
 ) -> FitResult:
     """Fit Young's modulus `E` to a force-depth curve (weighted least squares in `log E`).
@@ -710,8 +844,10 @@ def fit(
     - `E0`: start Levenberg-Marquardt from this modulus; default (None) is the
       scaling-law cold start, which is the exact answer without gravity.
     - `fit_h0`: asking for `h0` too raises `IdentifiabilityError` (see its message).
-    - `max_steps`, `tol`: Levenberg-Marquardt limits (tolerance on `log E`);
-      `solve_rtol`: accuracy of the forward solves.
+    - `max_steps`, `tol`: Levenberg-Marquardt limits (tolerance on `log E`, i.e. the
+      relative change of `E`; the default 1e-8 sits above the ~1e-9 noise of the
+      forward forces, which no smaller step can resolve); `solve_rtol`: accuracy of
+      the forward solves.
 
     **Returns:** a `FitResult`; `success` is False (with `message`) when the fit failed.
 
@@ -757,7 +893,7 @@ def fit_stiffness(
 
 def _fit_defaults(kwargs: dict[str, Any]) -> dict[str, Any]:
     out = dict(sigma=None, weights=None, absolute_sigma=False, depth_offset=False, loss="linear",
-               huber_delta=HUBER_DELTA, max_steps=64, solve_rtol=1e-10, tol=1e-9, max_reweight=20)
+               huber_delta=HUBER_DELTA, max_steps=64, solve_rtol=1e-10, tol=1e-8, max_reweight=20)
     unknown = set(kwargs) - set(out)
     if unknown:
         raise TypeError(f"unexpected keyword argument(s): {', '.join(sorted(unknown))}")

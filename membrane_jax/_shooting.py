@@ -259,8 +259,9 @@ def coarse_propagate(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     return jax.vmap(one)(u[:-1], u[1:], Y0)
 
 
-def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
-    """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply.
+def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, with_G: bool = False):
+    """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply
+    (with `with_G`, a `G` column too: shape (n_segments, 5, 8)).
 
     The Jacobian of the accurate phase (and of its cold-start fallback): the tangents
     are integrated with Dopri8 on a fixed grid of `cfg.jacobian_substeps` steps per
@@ -273,14 +274,15 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     u = _node_u(cfg)
     # Always an explicit method: implicit ones (kvaerno5) refuse constant steps.
     solver = diffrax.Dopri8()
-    tq = jnp.concatenate([jnp.zeros((4, 2)), jnp.eye(2)], axis=0)  # (6, 2): P0, R0
+    nq = 3 if with_G else 2
+    tq = jnp.concatenate([jnp.zeros((4, nq)), jnp.eye(nq)], axis=0)  # (4 + nq, nq): P0, R0[, G]
 
     def f(t, y, q):
-        return rhs_u(t, y, q[0], q[1], G, scales, cfg.mesh_cluster, cfg.material)
+        return rhs_u(t, y, q[0], q[1], q[2] if with_G else G, scales, cfg.mesh_cluster, cfg.material)
 
     def vf(t, state, args):
-        y, S = state  # S: (5, 6) = 4 state columns (no V), P0, R0
-        q = jnp.stack([P0, R0])
+        y, S = state  # S: (5, 4 + nq) = 4 state columns (no V), P0, R0[, G]
+        q = jnp.stack([P0, R0, G] if with_G else [P0, R0])
 
         def push(ty, tq_):
             return jax.jvp(lambda y_, q_: f(t, y_, q_), (y, q), (ty, tq_))
@@ -288,7 +290,7 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
         fy, dS = jax.vmap(push, out_axes=(None, 1))(S.T, tq)
         return fy, dS
 
-    S0 = jnp.broadcast_to(jnp.concatenate([jnp.eye(5)[:, :4], jnp.zeros((5, 2))], axis=1), (n, 5, 6))
+    S0 = jnp.broadcast_to(jnp.concatenate([jnp.eye(5)[:, :4], jnp.zeros((5, nq))], axis=1), (n, 5, 4 + nq))
 
     def one(u0, u1, y0, s0):
         sol = diffrax.diffeqsolve(
@@ -310,7 +312,8 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     return jnp.concatenate([S[:, :, :4], e_V, S[:, :, 4:]], axis=2)
 
 
-def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
+def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, solver: str | None = None,
+                         with_G: bool = False):
     """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply.
 
     The Jacobian of the coarse phase: the tangents of `cfg.jacobian_substeps`
@@ -322,17 +325,22 @@ def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     side depends on `V`); `G` is not an unknown and gets no column. Nothing returned
     to the caller depends on these: the accurate phase that follows re-solves on
     `propagate`, whose JVP gives every derivative the caller sees.
+
+    `solver` overrides `cfg.tangent_solver`; `with_G` adds the `G` column (shape
+    (n_segments, 5, 8)).
     """
     u = _node_u(cfg)
-    tableau = _TANGENT_SOLVERS[cfg.tangent_solver].tableau
-    tangents = jnp.concatenate([jnp.eye(6)[:, :4], jnp.zeros((6, 1)), jnp.eye(6)[:, 4:]], axis=1)
+    tableau = _TANGENT_SOLVERS[solver or cfg.tangent_solver].tableau
+    k = 7 if with_G else 6
+    tangents = jnp.concatenate([jnp.eye(k)[:, :4], jnp.zeros((k, 1)), jnp.eye(k)[:, 4:]], axis=1)
 
     def one(u0, u1, y0):
         def f(v):
             P, R = P0 + v[5], R0 + v[6]
-            return _fixed_steps(cfg, tableau, cfg.jacobian_substeps, u0, u1, y0 + v[:5], P, R, G, scales)
+            GG = G + v[7] if with_G else G
+            return _fixed_steps(cfg, tableau, cfg.jacobian_substeps, u0, u1, y0 + v[:5], P, R, GG, scales)
 
-        _, dS = jax.vmap(lambda t: jax.jvp(f, (jnp.zeros(7),), (t,)), out_axes=(None, 1))(tangents)
+        _, dS = jax.vmap(lambda t: jax.jvp(f, (jnp.zeros(k + 1),), (t,)), out_axes=(None, 1))(tangents)
         return jnp.concatenate([dS[:, :4], jnp.eye(5)[:, 4:], dS[:, 4:]], axis=1)
 
     return jax.vmap(one)(u[:-1], u[1:], Y0)
@@ -450,6 +458,43 @@ def forces(cfg: ShootingConfig, edge: EdgeState, params: Params):
     Fm = 2.0 * jnp.pi * params.a * T_s * jnp.sin(edge.alpha)
     Fp = jnp.pi * params.a**2 * (edge.P0 + params.G * params.delta)
     return Fm + Fp, Fm, Fp
+
+
+def scale_vector(cfg: ShootingConfig, scales: Scales) -> Array:
+    """Magnitude of every unknown: the physical unknowns are `x * scale_vector`."""
+    sc = scales.state
+    head = jnp.stack([sc[0], sc[2], sc[1]])[: cfg.n_head]
+    return jnp.concatenate([head, jnp.tile(sc, cfg.n_segments - 1), scales.P0[None]])
+
+
+def root_sensitivities(cfg: ShootingConfig, x: Array, params: Params, scales: Scales, exact: bool = True):
+    """Derivatives of a root with respect to the depth and gravity numbers, by the
+    implicit function theorem: `dx/d(delta, G) = -J_x^-1 J_(delta, G)`, both Jacobians
+    from ONE pass of the variational equations, the scales held fixed. `exact`: the
+    adaptive integration of the residual (`propagate_with_sensitivities`); otherwise
+    `approximate_sensitivities` (fixed steps, ~4x cheaper; see `curve_batch`).
+
+    **Returns:** `(dx, lu, piv)`: `dx`, shape `(n_unknowns, 2)` (scaled unknowns;
+    columns `delta`, `G`), and the LU factors of `J_x` (a `Warm` start's factors).
+    """
+    edge0, Y0 = unpack(cfg, x, params, scales)
+    if exact:
+        end, S, _ = propagate_with_sensitivities(cfg, Y0, edge0.P0, edge0.R0, params.G, scales.state)
+    else:
+        end = jnp.zeros(Y0.shape, Y0.dtype)  # the root's ends: unused by the Jacobians
+        S = coarse_sensitivities(cfg, Y0, edge0.P0, edge0.R0, params.G, scales.state, "dopri8", with_G=True)
+
+    def linear_residual(v, p):
+        prm = Params(params.a, p[0], p[1], params.theta)
+        edge, Y = unpack(cfg, v, prm, scales)
+        dq = jnp.stack([edge.P0 - edge0.P0, edge.R0 - edge0.R0, p[1] - params.G])
+        lin_end = end + jnp.einsum("nij,nj->ni", S[:, :, :5], Y - Y0) + jnp.einsum("nij,j->ni", S[:, :, 5:], dq)
+        return residual_from_ends(cfg, v, prm, scales, lin_end)
+
+    p0 = jnp.stack([params.delta, params.G])
+    J_x, J_p = jax.jacfwd(linear_residual, argnums=(0, 1))(x, p0)
+    lu, piv = jsl.lu_factor(J_x)
+    return -jsl.lu_solve((lu, piv), J_p), lu, piv
 
 
 # ---------------------------------------------------------------------------------

@@ -27,11 +27,16 @@ from ._shooting import (
     Params,
     ShootingConfig,
     Warm,
+    _params_at,
     check_state,
     continuation_solve,
     dense_states,
     forces,
+    guess_nodes,
+    initial_guess,
+    pack_guess,
     residual,
+    root_sensitivities,
     two_phase_solve,
     unpack,
 )
@@ -104,6 +109,20 @@ def _params(cfg: ShootingConfig, a, delta, G) -> Params:
     return Params(a, delta, G, jnp.asarray(theta))
 
 
+def make_config(contact: str, n_segments: int, rtol: float = 1e-10, solver: str = "dopri8",
+                material: AbstractMaterial = NeoHookean()) -> ShootingConfig:
+    """The `ShootingConfig` that `solve` uses for these settings."""
+    return ShootingConfig(
+        contact=contact,
+        n_segments=n_segments,
+        solver=solver,
+        rtol=rtol,
+        atol=rtol * 1e-2,
+        newton_tol=max(rtol * 10.0, 1e-10),
+        material=material,
+    )
+
+
 def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
     params = _params(cfg, a, delta, G)
     x_cold, converged, iterations, _, scales = two_phase_solve(cfg, jax.lax.stop_gradient(params), axis_name=_LANES)
@@ -123,8 +142,13 @@ def _solve_sequence(cfg: ShootingConfig, a, delta, G):
         w = jnp.clip(jnp.where(slope, (params.delta - d1) / jnp.where(slope, d1 - d0, 1.0), 0.0), -3.0, 3.0)
         warm = Warm(x=x1 + w * (x1 - x0), use=have >= 1)
         # Warm starts go straight to the accurate problem (measured: the coarse phase
-        # made a 20-point gravity fit 2x slower here; its gain is in cold batches).
-        x, conv, evals, _, scales = continuation_solve(cfg, params, None, warm)
+        # made a 20-point gravity fit 2x slower here); the first, cold, solve takes
+        # the two phases.
+        x, conv, evals, _, scales = jax.lax.cond(
+            have >= 1,
+            lambda: continuation_solve(cfg, params, None, warm),
+            lambda: two_phase_solve(cfg, params, None),
+        )
         new = (x, x1, params.delta, d1, have + 1)
         carry = jax.tree_util.tree_map(lambda n, o: jnp.where(conv, n, o), new, carry)
         return carry, (x, conv, evals, scales)
@@ -215,6 +239,109 @@ def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, differe
         return _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x, conv, evals, scales)
 
     return jax.vmap(finish)(a, delta, G, x, conv, evals, scales)
+
+
+class CurveOutput(eqx.Module):
+    """One force-depth point of `curve_batch` (nondimensional; see `Params`).
+
+    `F`: force / (C Re); `dF`: its total derivative with respect to `(delta, G)`;
+    `x`: the scaled unknowns of the root, `dx`: their derivatives (m, 2), `scales`
+    and `lu`, `piv` (LU factors of the Jacobian at the root): together the warm start
+    of a nearby point; `result`: a `RESULTS` code; `evals`: residual evaluations.
+    `F`, `dF`, `x`, `dx` are NaN where the point failed.
+    """
+
+    F: Any
+    dF: Any
+    x: Any
+    dx: Any
+    scales: Any
+    lu: Any
+    piv: Any
+    result: Any
+    evals: Any
+
+
+def _curve_point(cfg, verify, params, x, converged, evals, scales):
+    x = jax.lax.stop_gradient(x)
+    # Fixed-step sensitivities: dF within 1e-8 of the exact (adaptive variational)
+    # ones, measured, at a quarter of the cost.
+    dx, lu, piv = root_sensitivities(cfg, x, params, scales, exact=False)
+
+    def force_of(v, p):
+        prm = Params(params.a, p[0], p[1], params.theta)
+        edge, _ = unpack(cfg, v, prm, scales)
+        return forces(cfg, edge, prm)[0]
+
+    p0 = jnp.stack([params.delta, params.G])
+    F, (F_x, F_p) = jax.value_and_grad(force_of, argnums=(0, 1))(x, p0)
+    dF = F_x @ dx + F_p
+    finite = jnp.isfinite(F) & jnp.all(jnp.isfinite(dF)) & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(dx))
+    if verify:
+        # The same checks and classification as `solve` (dense first-integral check).
+        result = _finish_lane(cfg, 0.0, 0, False, params, x, converged, evals, scales).result
+        result = jnp.where((result == RESULTS.successful) & ~finite, RESULTS.verification_failed, result)
+    else:
+        result = jnp.where(converged & finite, RESULTS.successful, RESULTS.no_convergence)
+    ok = result == RESULTS.successful
+
+    def mask(v):
+        return jnp.where(ok, v, jnp.nan)
+
+    return CurveOutput(F=mask(F), dF=mask(dF), x=mask(x), dx=mask(dx), scales=scales, lu=lu, piv=piv,
+                       result=result, evals=evals)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G, warm=None):
+    """Points of force-depth curves with their derivatives (the fit's model).
+
+    Lanes `(a, delta, G)` (nondimensional, 1-D). With `sequential`, the cold-start
+    sequence of `solve(..., sequential=True)` (lanes sorted by depth). Otherwise a
+    batch in which lane i's Newton solve starts from `warm` (a `Warm` batch whose
+    `scales` are also those of the solve: with the same scales, the factors `lu`,
+    `piv` of a nearby root serve the first Newton steps, so a good warm start costs
+    one or two residual evaluations and no Jacobian), falling back to the cold start.
+    Derivatives come from `root_sensitivities` (implicit differentiation, no unrolled
+    iterations). With `verify`, each point gets `solve`'s dense checks and result
+    codes; without, only convergence and finiteness are checked (for intermediate
+    evaluations whose last one is verified).
+
+    `warm`: `(x, scales, lu, piv, use)`, batched.
+    """
+    if sequential:
+        x, conv, evals, scales = _solve_sequence(cfg, a, delta, G)
+
+        def finish(a, delta, G, x, conv, evals, scales):
+            return _curve_point(cfg, verify, _params(cfg, a, delta, G), x, conv, evals, scales)
+
+        return jax.vmap(finish)(a, delta, G, x, conv, evals, scales)
+
+    def lane(a, delta, G, x_w, scales_w, lu, piv, use):
+        params = _params(cfg, a, delta, G)
+        use = use & jnp.all(jnp.isfinite(x_w))
+        # The warm start's scales (its factors belong to them); the cold-start
+        # fallback's guesses are packed in them.
+        x_direct = pack_guess(cfg, guess_nodes(cfg, _params_at(cfg, params, 0.0, True)), scales_w)
+        x_easy = initial_guess(cfg, _params_at(cfg, params, 0.0, False), scales_w)
+        points = (scales_w, x_direct, x_easy)
+        x, conv, evals, _, _ = continuation_solve(cfg, params, _LANES, Warm(x_w, use, lu, piv), points=points)
+        return _curve_point(cfg, verify, params, x, conv, evals, scales_w)
+
+    return jax.vmap(lane, axis_name=_LANES)(a, delta, G, *warm)
+
+
+def curve_check(cfg: ShootingConfig, a, delta, G, out: CurveOutput):
+    """`solve`'s dense checks and result codes for the roots of an unverified
+    `curve_batch` evaluation (to be called inside a jitted program)."""
+
+    def one(a, delta, G, x, result, evals, scales):
+        params = _params(cfg, a, delta, G)
+        converged = result == RESULTS.successful
+        x = jnp.where(converged, x, 0.0)
+        return _finish_lane(cfg, 0.0, 0, False, params, x, converged, evals, scales).result
+
+    return jax.vmap(one)(a, delta, G, out.x, out.result, out.evals, out.scales)
 
 
 # Lanes per compiled batch: larger batches are solved in chunks of this size (a batch
@@ -369,15 +496,7 @@ def solve(
     outputs: list[tuple[np.ndarray, _LaneOutput, ShootingConfig]] = []
     skipped = np.nonzero(seg == 0)[0]
     for N in np.unique(seg[seg > 0]):
-        cfg = ShootingConfig(
-            contact=contact,
-            n_segments=int(N),
-            solver=solver,
-            rtol=rtol,
-            atol=rtol * 1e-2,
-            newton_tol=max(rtol * 10.0, 1e-10),
-            material=material,
-        )
+        cfg = make_config(contact, int(N), rtol, solver, material)
         idx = np.nonzero(seg == N)[0]
         lanes = (a_nd, delta, G) if len(idx) == n else (a_nd[idx], delta[idx], G[idx])
         if sequential:

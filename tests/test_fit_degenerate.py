@@ -55,7 +55,7 @@ def no_solve(monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("the solver was called on degenerate data")
 
-    for name in ("solve", "_reference_force", "_lm_program"):
+    for name in ("curve_batch", "_sequential_curve", "_lm_program"):
         monkeypatch.setattr(_fit, name, forbidden)
 
 

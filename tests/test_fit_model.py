@@ -1,0 +1,102 @@
+"""The fit's model with gravity: warm-started batch solves around an anchor, and the
+Jacobian from implicit differentiation (membrane_jax._fit._model, _solve.curve_batch).
+
+References are independent of the code under test: `solve` (cold-started batch, its
+own program) for the forces, and central finite differences of `solve` for the
+Jacobian.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import membrane_jax as mj
+import numpy as np
+import pytest
+from membrane_jax import _fit, _shooting
+from membrane_jax._fit import fit
+from membrane_jax._solve import RESULTS, _params, _solve_sequence, make_config
+
+H0, A, RE, RHO, G = 1e-3, 5.5e-3, 0.05, 1000.0, 9.81
+DEPTH = np.linspace(0.5e-3, 6e-3, 24)
+E = 1e6
+
+
+def solve_forces(E):
+    return np.asarray(mj.solve(E, H0, DEPTH, "stick", A, RE, RHO, G, n_segments=16).force)
+
+
+@pytest.fixture(scope="module")
+def anchor():
+    cfg = make_config("stick", 16)
+    return cfg, _fit._sequential_curve(cfg, DEPTH, E, H0, A, RE, RHO, G, verify=False)
+
+
+@pytest.mark.parametrize("theta", [0.0, 0.05, -0.2])
+def test_forces_and_jacobian_match_solve(anchor, theta):
+    cfg, anc = anchor
+    F, J, (out, _, _) = _fit._model(
+        jnp.asarray(math.log(E)), jnp.asarray([theta]), anc, jnp.asarray(DEPTH), H0, A, RE, RHO, G,
+        float(DEPTH.max()), cfg=cfg, use_offset=False,
+    )
+    assert np.all(np.asarray(out.result) == RESULTS.successful)
+    E_t = E * math.exp(theta)
+    np.testing.assert_allclose(np.asarray(F), solve_forces(E_t), rtol=1e-9)
+    h = 1e-3
+    fd = (solve_forces(E_t * math.exp(h)) - solve_forces(E_t * math.exp(-h))) / (2 * h)
+    np.testing.assert_allclose(np.asarray(J)[:, 0], fd, rtol=2e-6)
+    # Without gravity dF/dlog E = F exactly; with it the Jacobian must differ from F
+    # (else this test would not see the gravity term).
+    assert np.max(np.abs(np.asarray(J)[:, 0] / np.asarray(F) - 1)) > 1e-3
+
+
+def test_offset_column_matches_solve():
+    cfg = make_config("stick", 16)
+    anc = _fit._sequential_curve(cfg, DEPTH, E, H0, A, RE, 0.0, G, verify=False)
+    dscale = float(DEPTH.max())
+    t1 = 0.01
+    F, J, _ = _fit._model(
+        jnp.asarray(math.log(E)), jnp.asarray([0.0, t1]), anc, jnp.asarray(DEPTH), H0, A, RE, 0.0, G, dscale,
+        cfg=cfg, use_offset=True,
+    )
+
+    def forces(shift):
+        return np.asarray(mj.solve(E, H0, DEPTH + shift, "stick", A, RE, 0.0, G, n_segments=16).force)
+
+    np.testing.assert_allclose(np.asarray(F), forces(t1 * dscale), rtol=1e-9)
+    h = 1e-4 * dscale
+    fd = (forces(t1 * dscale + h) - forces(t1 * dscale - h)) / (2 * h) * dscale
+    np.testing.assert_allclose(np.asarray(J)[:, 1], fd, rtol=1e-5)
+
+
+def test_fixed_step_root_sensitivities_close_to_exact():
+    cfg = make_config("stick", 16)
+    C = E * H0 / 3
+    a = np.full(3, A / RE)
+    delta = np.array([1e-3, 3e-3, 6e-3]) / RE
+    Gn = np.full(3, RHO * G * RE**2 / C)
+    x, conv, _, scales = _solve_sequence(cfg, jnp.asarray(a), jnp.asarray(delta), jnp.asarray(Gn))
+    assert bool(np.all(conv))
+    for i in range(3):
+        params = _params(cfg, a[i], delta[i], Gn[i])
+        sc = _shooting.Scales(state=scales.state[i], P0=scales.P0[i])
+        exact, _, _ = _shooting.root_sensitivities(cfg, x[i], params, sc, exact=True)
+        approx, _, _ = _shooting.root_sensitivities(cfg, x[i], params, sc, exact=False)
+        err = np.max(np.abs(np.asarray(exact - approx))) / np.max(np.abs(np.asarray(exact)))
+        assert err < 1e-6
+
+
+def test_noisy_gravity_fit_stops_at_the_same_optimum_from_two_starts():
+    # At the noise floor of the forward solves Levenberg-Marquardt rejects every trial
+    # step; the xtol stop must end the fit there (it ran to 21 steps before), and the
+    # optimum must not depend on the start beyond the tolerance.
+    F = solve_forces(E)
+    rng = np.random.default_rng(3)
+    Fn = F * (1 + 0.02 * rng.standard_normal(F.size))
+    r1 = fit(DEPTH, Fn, H0, "stick", A, RE, RHO, G, sigma=F)
+    r2 = fit(DEPTH, Fn, H0, "stick", A, RE, RHO, G, sigma=F, E0=2.0 * E)
+    assert r1.success and r2.success, (r1.message, r2.message)
+    assert r1.iterations <= 8
+    assert r1.E == pytest.approx(r2.E, rel=5e-8)
+    assert r1.E == pytest.approx(E, rel=0.05)
