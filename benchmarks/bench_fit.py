@@ -3,7 +3,8 @@
     python benchmarks/bench_fit.py [--rho 1000] [--batch 100] [--contact stick]
 
 Prints compile+first-fit time, the median of warm single fits (fresh noise each), and
-the batch time (`fit_batch` loops over curves sharing one compiled program).
+the batch time of `fit_batch`, vectorized (vmap over chunks of curves) and one by one,
+on the same curves, with their largest disagreement in E.
 """
 
 from __future__ import annotations
@@ -46,12 +47,22 @@ def main() -> None:
           f"(min {min(times):.3f}) iterations={r.iterations}")
     if args.batch:
         forces = [noisy() for _ in range(args.batch)]
+        depths = [depth] * args.batch
+        kw = dict(rho=args.rho)
         t = time.perf_counter()
-        b = fit_batch([depth] * args.batch, forces, 1e-3, args.contact, rho=args.rho)
-        dt = time.perf_counter() - t
-        print(f"batch of {args.batch} curves: {dt:.2f} s ({dt / args.batch:.3f} s/curve), "
-              f"{int(b.success.sum())} succeeded")
-
+        fit_batch(depths[:2], forces[:2], 1e-3, args.contact, **kw)
+        print(f"vectorized batch, first call (compile + run, 2 curves): {time.perf_counter() - t:.2f} s")
+        rows = []
+        for vectorize in (True, False):
+            t = time.perf_counter()
+            b = fit_batch(depths, forces, 1e-3, args.contact, vectorize=vectorize, **kw)
+            dt = time.perf_counter() - t
+            rows.append(b)
+            name = "vectorized (vmap over chunks of 8 curves)" if vectorize else "one by one"
+            print(f"batch of {args.batch} curves, {name}: {dt:.2f} s ({dt / args.batch:.3f} s/curve), "
+                  f"{int(b.success.sum())} succeeded")
+        ok = rows[0].success & rows[1].success
+        print(f"max |E_vectorized / E_one_by_one - 1| = {np.max(np.abs(rows[0].E[ok] / rows[1].E[ok] - 1)):.1e}")
 
 if __name__ == "__main__":
     main()

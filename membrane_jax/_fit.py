@@ -50,8 +50,9 @@ import numpy as np
 import optimistix as optx
 
 from . import _validate
+from ._shooting import _any
 from ._solution import RESULTS
-from ._solve import SEGMENT_LADDER, curve_batch, curve_check, make_config, segments_for
+from ._solve import CURVES, SEGMENT_LADDER, curve_batch, curve_check, make_config, segments_for
 
 __all__ = [
     "FitResult",
@@ -433,13 +434,22 @@ def _pad(x: np.ndarray, n: int, fill: float) -> np.ndarray:
 # --------------------------------------------------------------------------- core
 
 
-def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_offset, theta_a=None):
+def _all(flag, axis_name):
+    """`flag`, or whether it holds on every lane of the named `vmap` axis."""
+    return ~_any(~flag, axis_name)
+
+
+def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_offset, theta_a=None,
+           outer_axis=None):
     """Forces (N) at `theta = (log(E/E_a), delta/dscale)` and their Jacobian (n, p),
     every point's Newton solve warm-started from the anchor's root by its tangent.
     At `theta == theta_a`, the anchor's own point, its values are returned as they are.
 
     **Returns:** `(F, J, (CurveOutput, delta, G))`; the last is the anchor of a
-    later evaluation (unverified: `curve_check` verifies it)."""
+    later evaluation (unverified: `curve_check` verifies it).
+
+    `outer_axis`: the name of a `vmap` over curves this runs under; the branches
+    (anchor values, warm batch or sequence) are then taken for all curves together."""
     out_a, delta_a, G_a = anchor
     E = jnp.exp(logE + theta[0])
     C = E * h0 / 3.0
@@ -452,10 +462,10 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_of
         dp = jnp.stack([delta - delta_a, jnp.broadcast_to(G - G_a, delta.shape)], axis=-1)
         x_w = out_a.x + jnp.einsum("nmk,nk->nm", out_a.dx, dp)
         warm = (x_w, out_a.scales, out_a.lu, out_a.piv, out_a.result == RESULTS.successful)
-        return curve_batch(cfg, False, False, a / Re * ones, delta, G * ones, warm)
+        return curve_batch(cfg, False, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis)
 
     def sequence(_):
-        return curve_batch(cfg, False, True, a / Re * ones, delta, G * ones)
+        return curve_batch(cfg, False, True, a / Re * ones, delta, G * ones, outer_axis=outer_axis)
 
     def evaluate(_):
         # The tangent predictor only near the anchor. Far from it a warm start wanders
@@ -466,12 +476,13 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_of
         near_G = (jnp.abs(log_G) <= _NEAR_LOG_G) | ((G == 0.0) & (G_a == 0.0))
         near = near_G & jnp.all(jnp.abs(delta - delta_a) <= _NEAR_DEPTH * delta_a)
         near = near & jnp.all(out_a.result == RESULTS.successful)
-        return jax.lax.cond(near, warm_batch, sequence, None)
+        return jax.lax.cond(_all(near, outer_axis), warm_batch, sequence, None)
 
     if theta_a is None:
         out = evaluate(None)
     else:
-        out = jax.lax.cond(jnp.all(theta == theta_a), lambda _: out_a, evaluate, None)
+        at_anchor = _all(jnp.all(theta == theta_a), outer_axis)
+        out = jax.lax.cond(at_anchor, lambda _: out_a, evaluate, None)
     scale = C * Re
     F = scale * out.F
     # F = C Re f(delta, G) with C ~ E, G ~ 1/E: dF/dlog E = F - C Re G df/dG.
@@ -498,9 +509,8 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
         return done | ((state.num_steps > 0) & small), result
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "use_offset", "max_steps", "tol"))
-def _lm_program(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, *,
-                cfg, use_offset, max_steps, tol):
+def _lm_core(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, *,
+             cfg, use_offset, max_steps, tol, outer_axis=None):
     """Levenberg-Marquardt on `theta = (log(E/E_a), delta/dscale)`; one XLA program.
     The anchor must be the solution at `theta0` (its first evaluation is free)."""
 
@@ -510,7 +520,7 @@ def _lm_program(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscal
         # linear map Levenberg-Marquardt builds is the plain matrix J, and the roots
         # come back as aux (the anchor of the next call, the point to verify).
         F, J, aux = _model(logE, jax.lax.stop_gradient(theta), anchor, depth, h0, a, Re, rho, g, dscale,
-                           cfg=cfg, use_offset=use_offset, theta_a=theta0)
+                           cfg=cfg, use_offset=use_offset, theta_a=theta0, outer_axis=outer_axis)
         F_lin = F + J @ (theta - jax.lax.stop_gradient(theta))
         return sw * (F_lin - force), (F, J, aux)
 
@@ -520,6 +530,34 @@ def _lm_program(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscal
     codes = curve_check(cfg, a / Re * jnp.ones_like(delta), delta, G * jnp.ones_like(delta), curve)
     curve = eqx.tree_at(lambda c: c.result, curve, codes)
     return out.value["theta"], F, J, (curve, delta, G), out.result == optx.RESULTS.successful, out.stats["num_steps"]
+
+
+_STATIC = ("cfg", "use_offset", "max_steps", "tol")
+_lm_program = jax.jit(_lm_core, static_argnames=_STATIC)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _lm_program_batch(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, *,
+                      cfg, use_offset, max_steps, tol):
+    """`_lm_program` for many curves at once (leading axis of every argument but
+    `a, Re, rho, g`): a `vmap` over curves whose solver branches are taken for all
+    curves together; each curve converges (or not) on its own."""
+    core = functools.partial(_lm_core, cfg=cfg, use_offset=use_offset, max_steps=max_steps, tol=tol,
+                             outer_axis=CURVES)
+    axes = (0, 0, 0, 0, 0, 0, 0, None, None, None, None, 0)
+    return jax.vmap(core, in_axes=axes, axis_name=CURVES)(theta0, logE, anchor, depth, force, sw, h0, a, Re,
+                                                          rho, g, dscale)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _sequences_batch(cfg, verify, a, delta, G):
+    """Cold-start sequences of many curves at once (`a` scalar, `delta` (K, L) sorted
+    per row, `G` (K,)): `curve_batch(..., sequential=True)` under a `vmap` over curves."""
+    def one(delta, G):
+        ones = jnp.ones_like(delta)
+        return curve_batch(cfg, verify, True, a * ones, delta, G * ones, outer_axis=CURVES)
+
+    return jax.vmap(one, axis_name=CURVES)(delta, G)
 
 
 def _curve_config(contact: str, n_segments: int, rtol: float):
@@ -936,6 +974,167 @@ def format_contacts(results: dict[str, FitResult]) -> str:
     return "\n".join(lines)
 
 
+# Curves per compiled batch of `fit_batch` (the last chunk is padded with copies): the
+# curves of a chunk run in lockstep, so a larger chunk waits longer for its slowest.
+_CURVE_CHUNK = 8
+
+
+def _bad_input_result(e: Exception, contact: str, h0: float | None, loss: str) -> FitResult:
+    nan = math.nan
+    return FitResult(E=nan, E_stderr=nan, E_ci95=(nan, nan), stiffness=nan, stiffness_stderr=nan,
+                     stiffness_ci95=(nan, nan), depth_offset=nan, depth_offset_stderr=nan,
+                     rms=nan, weighted_rms=nan, n_points=0, n_params=0, dof=0, iterations=0,
+                     success=False, message=f"bad input: {e}", contact=contact, h0=h0, a=math.nan,
+                     Re=math.nan, rho=math.nan, g=math.nan, loss=loss, weights=np.zeros(0),
+                     covariance=np.zeros((0, 0)), depth=np.zeros(0), force=np.zeros(0),
+                     fitted_force=np.zeros(0), residuals=np.zeros(0), n_segments=0)
+
+
+def _chunks(idx: list[int]):
+    """`idx` in chunks of `_CURVE_CHUNK`, each padded with its last entry."""
+    for k in range(0, len(idx), _CURVE_CHUNK):
+        part = idx[k:k + _CURVE_CHUNK]
+        yield part, part + [part[-1]] * (_CURVE_CHUNK - len(part))
+
+
+def _group(keys: dict[int, Any]) -> dict[Any, list[int]]:
+    out: dict[Any, list[int]] = {}
+    for i, k in keys.items():
+        out.setdefault(k, []).append(i)
+    return out
+
+
+def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, max_steps, solve_rtol, tol):
+    """`_one_fit` for many curves at once: the reference sequences, the anchor
+    sequences and one round of Levenberg-Marquardt each run as one program over a
+    chunk of curves (`vmap`). `curves[i]` holds the checked `d, F, w` and `h0`.
+
+    **Returns:** `{i: raw}` as `_one_fit`; `raw` is None for a curve that did not
+    converge in that round (the caller fits it alone), with `E_hint` set when it got
+    a valid point to start from."""
+    gravity = rho * g > 0
+    p = 2 if depth_offset else 1
+    prep = {}
+    for i, c in curves.items():
+        d, F, w = c["d"], c["F"], c["w"]
+        order = np.argsort(d, kind="stable")
+        d, F, w = d[order], F[order], w[order]
+        n = d.size
+        nb = _bucket(n)
+        fscale = float(np.sqrt(np.mean(w * F**2)))
+        used = w > 0
+        if gravity:
+            idx = np.flatnonzero(used)
+            pick = idx[np.unique(np.round(np.linspace(0, idx.size - 1, min(idx.size, _GUESS_POINTS))).astype(int))]
+            d_ref = _pad(d[pick], _GUESS_POINTS, float(np.max(d[pick])))
+        else:
+            pick = np.arange(n)
+            d_ref = _pad(d, nb, float(np.max(d)))
+        prep[i] = dict(d=d, F=F, w=w, n=n, nb=nb, used=used, inverse=np.argsort(order), h0=c["h0"],
+                       sw=_pad(10.0 * np.sqrt(w) / fscale, nb, 0.0), d_pad=_pad(d, nb, float(np.max(d))),
+                       F_pad=_pad(F, nb, 0.0), pick=pick, d_ref=d_ref, dscale=float(np.max(d)))
+
+    def unsorted(i, raw):
+        inv = prep[i]["inverse"]
+        for key in ("F", "J"):
+            if key in raw:
+                raw[key] = raw[key][inv]
+        return raw
+
+    def take(tree, k):
+        return jax.tree_util.tree_map(lambda v: v[k], tree)
+
+    raws: dict[int, Any] = {}
+    # 1. The gravity-free reference at E_REF (all depths, or a few for the guess).
+    ref_out = {}
+    keys = {i: (q["d_ref"].size, _segments(a, Re, q["d_pad"], q["h0"], _E_REF, 0.0, 0.0, contact))
+            for i, q in prep.items()}
+    for (L, seg_ref), idx in _group(keys).items():
+        cfg = _curve_config(contact, seg_ref, solve_rtol)
+        for part, padded in _chunks(idx):
+            delta = np.stack([prep[i]["d_ref"] for i in padded]) / Re
+            out = jax.device_get(_sequences_batch(cfg, not gravity, a / Re, jnp.asarray(delta),
+                                                  jnp.zeros(len(padded))))
+            for k, i in enumerate(part):
+                ref_out[i] = (take(out, k), seg_ref, delta[k])
+    # 2. The start point of each curve (closed form without gravity or offset).
+    start = {}
+    for i, q in prep.items():
+        out_ref, seg_ref, delta_ref = ref_out[i]
+        pick, used, w, F, d = q["pick"], q["used"], q["w"], q["F"], q["d"]
+        k = pick.size
+        codes = np.asarray(out_ref.result)[:k]
+        if np.any(codes[used[pick]] != RESULTS.successful):
+            raws[i] = dict(fail=_failure_text(np.where(used[pick], codes, 0), d[pick]))
+            continue
+        h0 = q["h0"]
+        Fr = _E_REF * h0 / 3.0 * Re * np.asarray(out_ref.F)[:k]
+        wk, Fk = w[pick], F[pick]
+        scale = float(np.sum(wk * Fk * Fr) / np.sum(wk * Fr**2))
+        if not scale > 0:
+            raws[i] = dict(fail="the data do not increase the force with depth as the model does "
+                           "(least-squares stiffness <= 0)")
+            continue
+        E_guess = _E_REF * scale
+        if not gravity and not depth_offset:
+            Ff = Fr * scale
+            raws[i] = unsorted(i, dict(E=E_guess, delta=0.0, F=Ff, J=Ff[:, None], iterations=0, converged=True,
+                                       n_segments=seg_ref,
+                                       note="closed form: F is proportional to E*h0 without gravity"))
+            continue
+        anchor = None
+        if gravity:
+            A = Fr / _E_REF
+            B = rho * g * Re**3 * np.asarray(out_ref.dF)[:k, 1]
+            E_lin = float(np.sum(wk * (Fk - B) * A) / np.sum(wk * A**2))
+            if math.isfinite(E_lin) and E_lin > 0.1 * E_guess:
+                E_guess = E_lin
+        else:
+            anchor = (out_ref, delta_ref, 0.0)
+        seg = _segments(a, Re, d, h0, E_guess, rho, g, contact)
+        if anchor is not None and seg != seg_ref:
+            anchor = None
+        start[i] = (E_guess, seg, anchor)
+    # 3. Anchor sequences and one round of Levenberg-Marquardt, by chunks of curves.
+    keys = {i: (prep[i]["nb"], start[i][1], start[i][2] is None) for i in start}
+    for (nb, seg, need_anchor), idx in _group(keys).items():
+        cfg = _curve_config(contact, seg, solve_rtol)
+        for part, padded in _chunks(idx):
+            E = np.array([start[i][0] for i in padded])
+            h0 = np.array([prep[i]["h0"] for i in padded])
+            d_pad = np.stack([prep[i]["d_pad"] for i in padded])
+            if need_anchor:
+                G = rho * g * Re**2 / (E * h0 / 3.0)
+                out = _sequences_batch(cfg, False, a / Re, jnp.asarray(d_pad / Re), jnp.asarray(G))
+                anchor = (out, jnp.asarray(d_pad / Re), jnp.asarray(G))
+            else:
+                anchors = [start[i][2] for i in padded]
+                anchor = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *anchors)
+            theta0 = jnp.zeros((len(padded), p))
+            theta, Fm, J, new_anchor, conv, steps = _lm_program_batch(
+                theta0, jnp.log(jnp.asarray(E)), anchor, jnp.asarray(d_pad),
+                jnp.asarray(np.stack([prep[i]["F_pad"] for i in padded])),
+                jnp.asarray(np.stack([prep[i]["sw"] for i in padded])), jnp.asarray(h0), a, Re, rho, g,
+                jnp.asarray([prep[i]["dscale"] for i in padded]),
+                cfg=cfg, use_offset=bool(depth_offset), max_steps=min(_STEPS_PER_ANCHOR, max_steps), tol=tol)
+            theta, Fm, J, conv, steps = (np.asarray(v) for v in (theta, Fm, J, conv, steps))
+            codes_all = np.asarray(new_anchor[0].result)
+            for k, i in enumerate(part):
+                q = prep[i]
+                n = q["n"]
+                E_new = float(E[k] * math.exp(float(theta[k, 0])))
+                delta_new = float(theta[k, 1]) * q["dscale"] if depth_offset else 0.0
+                ok_lanes = bool(np.all(codes_all[k, :n][q["used"]] == RESULTS.successful))
+                finite = bool(np.all(np.isfinite(theta[k]))) and E_new > 0
+                need = _segments(a, Re, q["d"] + delta_new, q["h0"], E_new, rho, g, contact) if finite else seg
+                if ok_lanes and bool(conv[k]) and need <= seg:
+                    raws[i] = unsorted(i, dict(E=E_new, delta=delta_new, F=Fm[k, :n], J=J[k, :n, :p],
+                                               iterations=int(steps[k]), converged=True, n_segments=seg, note=""))
+                else:
+                    raws[i] = None if not (finite and ok_lanes) else dict(hint=(E_new, delta_new))
+    return raws
+
+
 def fit_batch(
     depths: Sequence[Any],
     forces: Sequence[Any],
@@ -943,42 +1142,89 @@ def fit_batch(
     contact: str = "stick",
     *,
     sigmas: Sequence[Any] | None = None,
+    vectorize: bool = True,
     **kwargs: Any,
 ) -> FitBatch:
     """Fit many curves (e.g. one per patient), each with its own success flag.
 
     `depths`, `forces` (and `sigmas`): sequences of 1-D arrays (ragged allowed) or 2-D
-    arrays, one row per curve. `h0` is a scalar or one value per curve. The curves are
-    fitted one after another with the same compiled programs (curves of up to 24
-    points share one); a curve with bad data gets `success=False` and the error as
-    its message instead of stopping the batch. Other keyword arguments go to `fit`.
+    arrays, one row per curve. `h0` is a scalar or one value per curve (None: fit the
+    stiffness `E*h0` of each, as `fit_stiffness`). Other keyword arguments go to `fit`.
+
+    With `vectorize` (default), curves are fitted in chunks of `_CURVE_CHUNK` (8) as
+    one `vmap`-ed program each (reference solves, anchor sequences and a round of
+    Levenberg-Marquardt over all curves of a chunk at once; the last chunk is padded
+    with copies); a curve that does not converge within that round is then fitted
+    alone, from where it got to. Robust (`loss="huber"`) fits, fits with a given `E0`
+    (or `S0`) and a batch of one are fitted one by one, as with `vectorize=False`. The
+    two agree to the fit's tolerance `tol`. A curve with bad data gets `success=False`
+    and the error as its message instead of stopping the batch.
     """
     m = len(depths)
     if len(forces) != m:
         raise ValueError(f"{m} depth curves but {len(forces)} force curves")
-    h0s = np.broadcast_to(np.asarray(h0, dtype=object), (m,)) if h0 is not None else [None] * m
-    results = []
+    if sigmas is not None and len(sigmas) != m:
+        raise ValueError(f"{m} depth curves but {len(sigmas)} sigma curves")
+    known = h0 is not None
+    h0s = np.broadcast_to(np.asarray(h0, dtype=object), (m,)) if known else [None] * m
+    geometry = dict(a=kwargs.pop("a", 5.5e-3), Re=kwargs.pop("Re", 0.05), rho=kwargs.pop("rho", 1000.0),
+                    g=kwargs.pop("g", 9.81))
+    E0 = kwargs.pop("E0", None)
+    if not known and kwargs.get("S0") is not None:
+        E0 = float(kwargs.pop("S0")) / _H0_CARRIER
+    kwargs.pop("S0", None)
+    fit_h0 = kwargs.pop("fit_h0", False)
+    opts = _fit_defaults(kwargs)
+    results: list[FitResult | None] = [None] * m
+    prepared: dict[int, dict] = {}
+    p = 2 if opts["depth_offset"] else 1
     for i in range(m):
-        kw = dict(kwargs, contact=contact)
-        if sigmas is not None:
-            kw["sigma"] = sigmas[i]
+        h0_i = float(h0s[i]) if known else _H0_CARRIER
+        sigma = None if sigmas is None else sigmas[i]
         try:
-            if h0s[i] is None:
-                r = fit_stiffness(depths[i], forces[i], **kw)
-            else:
-                r = fit(depths[i], forces[i], float(h0s[i]), **kw)
+            if fit_h0:
+                raise IdentifiabilityError(JOINT_E_H0_MESSAGE)
+            if opts["loss"] not in ("linear", "huber"):
+                raise ValueError(f"loss must be 'linear' or 'huber'; got {opts['loss']!r}")
+            if E0 is not None and not (np.isfinite(E0) and E0 > 0):
+                raise ValueError(f"E0 must be finite and > 0 Pa; got {E0!r}")
+            c = _validate.check_contact(contact)
+            d, F, w = check_data(depths[i], forces[i], sigma, opts["weights"], n_params=p,
+                                 allow_zero_depth=opts["depth_offset"])
+            chk = _validate.check_parameters(E=_E_REF, h0=h0_i, depth=float(np.max(d)), contact=c, **geometry)
         except ValueError as e:
-            nan = math.nan
-            r = FitResult(E=nan, E_stderr=nan, E_ci95=(nan, nan), stiffness=nan, stiffness_stderr=nan,
-                          stiffness_ci95=(nan, nan), depth_offset=nan, depth_offset_stderr=nan,
-                          rms=nan, weighted_rms=nan, n_points=0, n_params=0, dof=0, iterations=0,
-                          success=False, message=f"bad input: {e}", contact=contact,
-                          h0=None if h0s[i] is None else float(h0s[i]), a=math.nan, Re=math.nan,
-                          rho=math.nan, g=math.nan, loss=kwargs.get("loss", "linear"),
-                          weights=np.zeros(0), covariance=np.zeros((0, 0)), depth=np.zeros(0),
-                          force=np.zeros(0), fitted_force=np.zeros(0), residuals=np.zeros(0),
-                          n_segments=0)
-        results.append(r)
+            results[i] = _bad_input_result(e, contact, float(h0s[i]) if known else None, opts["loss"])
+            continue
+        prepared[i] = dict(d=d, F=F, w=w, h0=float(chk["h0"]), sigma=sigma)
+
+    def alone(i, E_start=None):
+        q = prepared[i]
+        kw = dict(opts, sigma=q["sigma"])
+        try:
+            return _fit_impl(depths[i], forces[i], h0=q["h0"], h0_known=known, contact=contact, E0=E_start,
+                             **geometry, **kw)
+        except ValueError as e:
+            return _bad_input_result(e, contact, q["h0"] if known else None, opts["loss"])
+
+    vector = vectorize and opts["loss"] == "linear" and E0 is None and len(prepared) > 1
+    if vector:
+        g_ = {k: float(_validate.check_parameters(E=_E_REF, h0=1e-3, depth=1e-3, contact=contact,
+                                                   **geometry)[k]) for k in ("a", "Re", "rho", "g")}
+        raws = _fit_many(prepared, contact=_validate.check_contact(contact), **g_,
+                         depth_offset=opts["depth_offset"], max_steps=opts["max_steps"],
+                         solve_rtol=opts["solve_rtol"], tol=opts["tol"])
+        fin = dict(h0_known=known, contact=_validate.check_contact(contact), **g_,
+                   depth_offset=opts["depth_offset"], loss="linear", absolute_sigma=opts["absolute_sigma"])
+        for i, raw in raws.items():
+            q = prepared[i]
+            if raw is None or "hint" in raw:
+                E_start = None if raw is None else raw["hint"][0]
+                results[i] = alone(i, E_start)
+            else:
+                results[i] = _finish(raw, q["d"], q["F"], q["w"], q["w"], h0=q["h0"], **fin)
+    for i in prepared:
+        if results[i] is None:
+            results[i] = alone(i, E0)
     return FitBatch(
         E=np.array([r.E for r in results]),
         E_stderr=np.array([r.E_stderr for r in results]),

@@ -259,9 +259,8 @@ def coarse_propagate(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     return jax.vmap(one)(u[:-1], u[1:], Y0)
 
 
-def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, with_G: bool = False):
-    """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply
-    (with `with_G`, a `G` column too: shape (n_segments, 5, 8)).
+def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
+    """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply.
 
     The Jacobian of the accurate phase (and of its cold-start fallback): the tangents
     are integrated with Dopri8 on a fixed grid of `cfg.jacobian_substeps` steps per
@@ -274,15 +273,15 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, with_G
     u = _node_u(cfg)
     # Always an explicit method: implicit ones (kvaerno5) refuse constant steps.
     solver = diffrax.Dopri8()
-    nq = 3 if with_G else 2
-    tq = jnp.concatenate([jnp.zeros((4, nq)), jnp.eye(nq)], axis=0)  # (4 + nq, nq): P0, R0[, G]
+    nq = 2
+    tq = jnp.concatenate([jnp.zeros((4, nq)), jnp.eye(nq)], axis=0)  # (4 + nq, nq): P0, R0
 
     def f(t, y, q):
-        return rhs_u(t, y, q[0], q[1], q[2] if with_G else G, scales, cfg.mesh_cluster, cfg.material)
+        return rhs_u(t, y, q[0], q[1], G, scales, cfg.mesh_cluster, cfg.material)
 
     def vf(t, state, args):
-        y, S = state  # S: (5, 4 + nq) = 4 state columns (no V), P0, R0[, G]
-        q = jnp.stack([P0, R0, G] if with_G else [P0, R0])
+        y, S = state  # S: (5, 4 + nq) = 4 state columns (no V), P0, R0
+        q = jnp.stack([P0, R0])
 
         def push(ty, tq_):
             return jax.jvp(lambda y_, q_: f(t, y_, q_), (y, q), (ty, tq_))
@@ -472,7 +471,9 @@ def root_sensitivities(cfg: ShootingConfig, x: Array, params: Params, scales: Sc
     implicit function theorem: `dx/d(delta, G) = -J_x^-1 J_(delta, G)`, both Jacobians
     from ONE pass of the variational equations, the scales held fixed. `exact`: the
     adaptive integration of the residual (`propagate_with_sensitivities`); otherwise
-    `approximate_sensitivities` (fixed steps, ~4x cheaper; see `curve_batch`).
+    `coarse_sensitivities(..., "dopri8", with_G=True)` (one unrolled Dopri8 step per
+    segment, no error control: ~5x cheaper, derivatives within ~1e-7 of the exact ones
+    at the segment counts `segments_for` picks; see `curve_batch`).
 
     **Returns:** `(dx, lu, piv)`: `dx`, shape `(n_unknowns, 2)` (scaled unknowns;
     columns `delta`, `G`), and the LU factors of `J_x` (a `Warm` start's factors).

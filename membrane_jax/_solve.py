@@ -27,6 +27,7 @@ from ._shooting import (
     Params,
     ShootingConfig,
     Warm,
+    _any,
     _params_at,
     check_state,
     continuation_solve,
@@ -129,10 +130,14 @@ def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differen
     return _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, converged, iterations, scales)
 
 
-def _solve_sequence(cfg: ShootingConfig, a, delta, G):
+def _solve_sequence(cfg: ShootingConfig, a, delta, G, axis_name: str | None = None):
     """Cold-start unknowns of the lanes, solved one after another (`lax.scan`): each
     Newton solve starts from the last solution, extrapolated linearly in depth from
-    the last two (in scaled unknowns); where that fails, the cold start follows."""
+    the last two (in scaled unknowns); where that fails, the cold start follows.
+
+    `axis_name`: the sequence is one lane of a `vmap` of that name (many curves, one
+    sequence each); its branches are then taken for all lanes together (a real
+    branch, not a select that would run both)."""
     m = cfg.n_unknowns
 
     def step(carry, lane):
@@ -143,11 +148,13 @@ def _solve_sequence(cfg: ShootingConfig, a, delta, G):
         warm = Warm(x=x1 + w * (x1 - x0), use=have >= 1)
         # Warm starts go straight to the accurate problem (measured: the coarse phase
         # made a 20-point gravity fit 2x slower here); the first, cold, solve takes
-        # the two phases.
+        # the two phases (in a batch of sequences: when any lane needs a cold start,
+        # all take the two phases, the warm ones warm-started in both).
+        cold = _any(have < 1, axis_name)
         x, conv, evals, _, scales = jax.lax.cond(
-            have >= 1,
-            lambda: continuation_solve(cfg, params, None, warm),
-            lambda: two_phase_solve(cfg, params, None),
+            cold,
+            lambda: two_phase_solve(cfg, params, axis_name, None if axis_name is None else warm),
+            lambda: continuation_solve(cfg, params, axis_name, warm),
         )
         new = (x, x1, params.delta, d1, have + 1)
         carry = jax.tree_util.tree_map(lambda n, o: jnp.where(conv, n, o), new, carry)
@@ -292,8 +299,14 @@ def _curve_point(cfg, verify, params, x, converged, evals, scales):
                        result=result, evals=evals)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G, warm=None):
+# The axis of a `vmap` over many curves (`fit_batch`): `curve_batch` called with
+# `outer_axis=CURVES` inside it takes its solver branches for all curves together.
+CURVES = "curves"
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2), static_argnames=("outer_axis",))
+def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G, warm=None,
+                outer_axis: str | None = None):
     """Points of force-depth curves with their derivatives (the fit's model).
 
     Lanes `(a, delta, G)` (nondimensional, 1-D). With `sequential`, the cold-start
@@ -307,10 +320,12 @@ def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G
     codes; without, only convergence and finiteness are checked (for intermediate
     evaluations whose last one is verified).
 
-    `warm`: `(x, scales, lu, piv, use)`, batched.
+    `warm`: `(x, scales, lu, piv, use)`, batched. `outer_axis`: the name of a `vmap`
+    this call runs under (one curve per lane of it, e.g. `CURVES`): the Newton solves'
+    Jacobian branches are then decided across it too, so that they stay real branches.
     """
     if sequential:
-        x, conv, evals, scales = _solve_sequence(cfg, a, delta, G)
+        x, conv, evals, scales = _solve_sequence(cfg, a, delta, G, outer_axis)
 
         def finish(a, delta, G, x, conv, evals, scales):
             return _curve_point(cfg, verify, _params(cfg, a, delta, G), x, conv, evals, scales)
@@ -325,7 +340,8 @@ def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G
         x_direct = pack_guess(cfg, guess_nodes(cfg, _params_at(cfg, params, 0.0, True)), scales_w)
         x_easy = initial_guess(cfg, _params_at(cfg, params, 0.0, False), scales_w)
         points = (scales_w, x_direct, x_easy)
-        x, conv, evals, _, _ = continuation_solve(cfg, params, _LANES, Warm(x_w, use, lu, piv), points=points)
+        axes = _LANES if outer_axis is None else (outer_axis, _LANES)
+        x, conv, evals, _, _ = continuation_solve(cfg, params, axes, Warm(x_w, use, lu, piv), points=points)
         return _curve_point(cfg, verify, params, x, conv, evals, scales_w)
 
     return jax.vmap(lane, axis_name=_LANES)(a, delta, G, *warm)

@@ -15,7 +15,7 @@ import membrane_jax as mj
 import numpy as np
 import pytest
 from membrane_jax import _fit, _shooting
-from membrane_jax._fit import fit
+from membrane_jax._fit import fit, fit_batch
 from membrane_jax._solve import RESULTS, _params, _solve_sequence, make_config
 
 H0, A, RE, RHO, G = 1e-3, 5.5e-3, 0.05, 1000.0, 9.81
@@ -100,3 +100,23 @@ def test_noisy_gravity_fit_stops_at_the_same_optimum_from_two_starts():
     assert r1.iterations <= 8
     assert r1.E == pytest.approx(r2.E, rel=5e-8)
     assert r1.E == pytest.approx(E, rel=0.05)
+
+
+@pytest.mark.slow
+def test_vectorized_gravity_batch_matches_single_fits():
+    # Curves of different moduli (one far from the others' segment count would be
+    # fitted in its own chunk), one with bad data: the vmap-ed batch must give each
+    # curve the fit `fit` gives it, to the fit's tolerance, and flag the bad one.
+    rng = np.random.default_rng(5)
+    moduli = [5e5, 1e6, 2e6]
+    curves = [solve_forces(Ei) * (1 + 0.02 * rng.standard_normal(DEPTH.size)) for Ei in moduli]
+    forces = curves + [np.zeros(DEPTH.size)]
+    b = fit_batch([DEPTH] * 4, forces, H0, "stick", a=A, Re=RE, rho=RHO, g=G)
+    assert list(b.success) == [True, True, True, False]
+    assert b.message[3].startswith("bad input")
+    for i, Ei in enumerate(moduli):
+        single = fit(DEPTH, curves[i], H0, "stick", A, RE, RHO, G)
+        assert single.success
+        assert b.E[i] == pytest.approx(single.E, rel=5e-8)
+        assert b.E_stderr[i] == pytest.approx(single.E_stderr, rel=1e-6)
+        assert b.E[i] == pytest.approx(Ei, rel=0.05)
