@@ -688,6 +688,10 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
             anchor = _sequential_curve(cfg, d_pad + delta, E_cur, h0, a, Re, rho, g, verify=False)
             anchor_seg = seg
         refresh = False
+        # As NumPy arrays: an anchor from the LM program (a later round) and one from a
+        # sequence differ in weak types, which recompiled the LM program (~60 s, seen
+        # once in 100 fits).
+        anchor = jax.tree_util.tree_map(np.asarray, anchor)
         theta0 = jnp.asarray([0.0, delta / dscale] if depth_offset else [0.0])
         theta, Fm, J, new_anchor, conv, steps = _lm_program(
             theta0, logE, anchor, args[0], jnp.asarray(F_pad), jnp.asarray(sw_pad), *args[1:],
@@ -1090,7 +1094,7 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
             if math.isfinite(E_lin) and E_lin > 0.1 * E_guess:
                 E_guess = E_lin
         else:
-            anchor = (out_ref, delta_ref, 0.0)
+            anchor = (out_ref, delta_ref, np.float64(0.0))
         seg = _segments(a, Re, d, h0, E_guess, rho, g, contact)
         if anchor is not None and seg != seg_ref:
             anchor = None
