@@ -50,7 +50,7 @@ def main() -> None:
         depths = [depth] * args.batch
         kw = dict(rho=args.rho)
         t = time.perf_counter()
-        fit_batch(depths[:2], forces[:2], 1e-3, args.contact, **kw)
+        fit_batch(depths[:2], forces[:2], 1e-3, args.contact, vectorize=True, **kw)
         print(f"vectorized batch, first call (compile + run, 2 curves): {time.perf_counter() - t:.2f} s")
         rows = []
         for vectorize in (True, False):

@@ -1146,7 +1146,7 @@ def fit_batch(
     contact: str = "stick",
     *,
     sigmas: Sequence[Any] | None = None,
-    vectorize: bool = True,
+    vectorize: bool | None = None,
     **kwargs: Any,
 ) -> FitBatch:
     """Fit many curves (e.g. one per patient), each with its own success flag.
@@ -1155,15 +1155,21 @@ def fit_batch(
     arrays, one row per curve. `h0` is a scalar or one value per curve (None: fit the
     stiffness `E*h0` of each, as `fit_stiffness`). Other keyword arguments go to `fit`.
 
-    With `vectorize` (default), curves are fitted in chunks of `_CURVE_CHUNK` (8) as
+    With `vectorize`, curves are fitted in chunks of `_CURVE_CHUNK` (8) as
     one `vmap`-ed program each (reference solves, anchor sequences and a round of
     Levenberg-Marquardt over all curves of a chunk at once; the last chunk is padded
     with copies); a curve that does not converge within that round is then fitted
     alone, from where it got to. Robust (`loss="huber"`) fits, fits with a given `E0`
     (or `S0`) and a batch of one are fitted one by one, as with `vectorize=False`. The
-    two agree to the fit's tolerance `tol`. A curve with bad data gets `success=False`
-    and the error as its message instead of stopping the batch.
+    two agree to the fit's tolerance `tol`. `vectorize=None` (default) vectorizes
+    only when JAX runs on an accelerator: on a CPU the lanes of a chunk cost as much as
+    separate fits and the chunk runs in lockstep with its slowest curve (measured on 2
+    cores, 100 gravity curves: 0.45 s per curve vectorized, 0.35 s one by one). A
+    curve with bad data gets `success=False` and the error as its message instead of
+    stopping the batch.
     """
+    if vectorize is None:
+        vectorize = jax.default_backend() != "cpu"
     m = len(depths)
     if len(forces) != m:
         raise ValueError(f"{m} depth curves but {len(forces)} force curves")

@@ -179,11 +179,11 @@ def test_batch_each_with_own_success(curves):
     rng = np.random.default_rng(11)
     noisy = curves["stick"] * (1 + 0.02 * rng.standard_normal(DEPTH.size))
     forces = [curves["stick"] * s for s in (0.5, 1.0, 2.0)] + [np.zeros(DEPTH.size), noisy]
-    b = fit_batch([DEPTH] * 5, forces, H0, rho=0.0)
+    b = fit_batch([DEPTH] * 5, forces, H0, rho=0.0, vectorize=True)
     assert list(b.success) == [True, True, True, False, True]
     assert np.allclose(b.E[:3], [5e5, 1e6, 2e6], rtol=1e-6)
     assert "zero at every point" in b.message[3]
-    # The vmap-ed batch (default) and the one-by-one loop give the same fits (the
+    # The vmap-ed batch and the one-by-one loop give the same fits (the
     # standard errors compared on the noisy curve: on noise-free data they measure
     # only the forward solves' ~1e-11 noise).
     loop = fit_batch([DEPTH] * 5, forces, H0, rho=0.0, vectorize=False)

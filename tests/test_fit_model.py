@@ -111,7 +111,7 @@ def test_vectorized_gravity_batch_matches_single_fits():
     moduli = [5e5, 1e6, 2e6]
     curves = [solve_forces(Ei) * (1 + 0.02 * rng.standard_normal(DEPTH.size)) for Ei in moduli]
     forces = curves + [np.zeros(DEPTH.size)]
-    b = fit_batch([DEPTH] * 4, forces, H0, "stick", a=A, Re=RE, rho=RHO, g=G)
+    b = fit_batch([DEPTH] * 4, forces, H0, "stick", a=A, Re=RE, rho=RHO, g=G, vectorize=True)
     assert list(b.success) == [True, True, True, False]
     assert b.message[3].startswith("bad input")
     for i, Ei in enumerate(moduli):
