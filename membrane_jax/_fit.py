@@ -592,6 +592,36 @@ def _segments(a, Re, depth, h0, E, rho, g, contact) -> int:
     return int(np.max(seg))
 
 
+def _start_guess(out_ref, pick, used, w, F, d, h0, Re, rho, g, *, gravity, closed_form):
+    """The start point from the gravity-free reference at `E_REF` on the depths
+    `d[pick]`: `{"fail": reason}`, `{"E": E, "F": F_fit}` (the exact closed form, when
+    `closed_form`: without gravity F is proportional to E) or `{"E": E}` (a start guess;
+    with gravity corrected to first order in G)."""
+    k = pick.size
+    codes = np.asarray(out_ref.result)[:k]
+    if np.any(codes[used[pick]] != RESULTS.successful):
+        return dict(fail=_failure_text(np.where(used[pick], codes, 0), d[pick]))
+    Fr = _E_REF * h0 / 3.0 * Re * np.asarray(out_ref.F)[:k]
+    wk, Fk = w[pick], F[pick]
+    scale = float(np.sum(wk * Fk * Fr) / np.sum(wk * Fr**2))
+    if not scale > 0:
+        return dict(fail="the data do not increase the force with depth as the model does "
+                    "(least-squares stiffness <= 0)")
+    E_guess = _E_REF * scale
+    if closed_form:
+        # Exact: F(E) = F_ref E / E_ref, J = dF/dlog E = F.
+        return dict(E=E_guess, F=Fr * scale)
+    if gravity:
+        # First order in gravity: F = C Re (f + G df/dG) = E A + B, with
+        # A = h0 Re f / 3 and B = rho g Re^3 df/dG independent of E.
+        A = Fr / _E_REF
+        B = rho * g * Re**3 * np.asarray(out_ref.dF)[:k, 1]
+        E_lin = float(np.sum(wk * (Fk - B) * A) / np.sum(wk * A**2))
+        if math.isfinite(E_lin) and E_lin > 0.1 * E_guess:
+            E_guess = E_lin
+    return dict(E=E_guess)
+
+
 def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_sigma,
              max_steps, solve_rtol, tol, ref=None):
     """A weighted least-squares fit (no robust loss); returns a dict of raw results."""
@@ -637,32 +667,17 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
                                               a, Re, 0.0, 0.0, verify=not gravity)
             ref = (pick, jax.device_get(out_ref))
         pick, out_ref = ref
-        k = pick.size
-        codes = np.asarray(out_ref.result)[:k]
-        if np.any(codes[used[pick]] != RESULTS.successful):
-            return dict(fail=_failure_text(np.where(used[pick], codes, 0), d[pick]))
-        C_ref = _E_REF * h0 / 3.0
-        Fr = C_ref * Re * np.asarray(out_ref.F)[:k]
-        wk, Fk = w[pick], F[pick]
-        scale = float(np.sum(wk * Fk * Fr) / np.sum(wk * Fr**2))
-        if not scale > 0:
-            return dict(fail="the data do not increase the force with depth as the model does "
-                        "(least-squares stiffness <= 0)")
-        E_guess = _E_REF * scale
-        if not gravity and not depth_offset:
-            # Closed form, exact: F(E) = F_ref E / E_ref, J = dF/dlog E = F.
-            Ff = Fr * scale
+        closed = not gravity and not depth_offset
+        st = _start_guess(out_ref, pick, used, w, F, d, h0, Re, rho, g, gravity=gravity, closed_form=closed)
+        if "fail" in st:
+            return st
+        E_guess = st["E"]
+        if closed:
+            Ff = st["F"]
             return unsorted(dict(E=E_guess, delta=0.0, F=Ff, J=Ff[:, None], iterations=0, converged=True,
                                  ref=ref, n_segments=seg_ref,
                                  note="closed form: F is proportional to E*h0 without gravity"))
         if gravity:
-            # First order in gravity: F = C Re (f + G df/dG) = E A + B, with
-            # A = h0 Re f / 3 and B = rho g Re^3 df/dG independent of E.
-            A = Fr / _E_REF
-            B = rho * g * Re**3 * np.asarray(out_ref.dF)[:k, 1]
-            E_lin = float(np.sum(wk * (Fk - B) * A) / np.sum(wk * A**2))
-            if math.isfinite(E_lin) and E_lin > 0.1 * E_guess:
-                E_guess = E_lin
             # The gravity-free reference is no anchor with gravity (its tangent in G
             # misses the small depths): a cold-start sequence at E_guess follows.
             refresh = True
@@ -1065,36 +1080,20 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
     start = {}
     for i, q in prep.items():
         out_ref, seg_ref, delta_ref = ref_out[i]
-        pick, used, w, F, d = q["pick"], q["used"], q["w"], q["F"], q["d"]
-        k = pick.size
-        codes = np.asarray(out_ref.result)[:k]
-        if np.any(codes[used[pick]] != RESULTS.successful):
-            raws[i] = dict(fail=_failure_text(np.where(used[pick], codes, 0), d[pick]))
+        pick, used, w, F, d, h0 = q["pick"], q["used"], q["w"], q["F"], q["d"], q["h0"]
+        closed = not gravity and not depth_offset
+        st = _start_guess(out_ref, pick, used, w, F, d, h0, Re, rho, g, gravity=gravity, closed_form=closed)
+        if "fail" in st:
+            raws[i] = st
             continue
-        h0 = q["h0"]
-        Fr = _E_REF * h0 / 3.0 * Re * np.asarray(out_ref.F)[:k]
-        wk, Fk = w[pick], F[pick]
-        scale = float(np.sum(wk * Fk * Fr) / np.sum(wk * Fr**2))
-        if not scale > 0:
-            raws[i] = dict(fail="the data do not increase the force with depth as the model does "
-                           "(least-squares stiffness <= 0)")
-            continue
-        E_guess = _E_REF * scale
-        if not gravity and not depth_offset:
-            Ff = Fr * scale
+        E_guess = st["E"]
+        if closed:
+            Ff = st["F"]
             raws[i] = unsorted(i, dict(E=E_guess, delta=0.0, F=Ff, J=Ff[:, None], iterations=0, converged=True,
                                        n_segments=seg_ref,
                                        note="closed form: F is proportional to E*h0 without gravity"))
             continue
-        anchor = None
-        if gravity:
-            A = Fr / _E_REF
-            B = rho * g * Re**3 * np.asarray(out_ref.dF)[:k, 1]
-            E_lin = float(np.sum(wk * (Fk - B) * A) / np.sum(wk * A**2))
-            if math.isfinite(E_lin) and E_lin > 0.1 * E_guess:
-                E_guess = E_lin
-        else:
-            anchor = (out_ref, delta_ref, np.float64(0.0))
+        anchor = None if gravity else (out_ref, delta_ref, np.float64(0.0))
         seg = _segments(a, Re, d, h0, E_guess, rho, g, contact)
         if anchor is not None and seg != seg_ref:
             anchor = None
