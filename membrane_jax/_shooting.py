@@ -620,6 +620,13 @@ class Warm(eqx.Module):
 
 # Evaluations a warm start may take before the cold start takes over.
 _WARM_EVALS = 12
+# Old LU factors are kept while the simplified Newton corrections contract at least
+# this fast; slower (measured: 0.2 per iteration for 12 iterations on a soft case), a
+# fresh Jacobian is cheaper than the extra iterations.
+_KEEP_CONTRACTION = 0.1
+# Newton tolerance of the intermediate problems of the continuation: each is only the
+# start point of the next step; the target itself is solved to `cfg.newton_tol`.
+_INTERMEDIATE_TOL = 1e-5
 
 
 def _params_at(cfg: ShootingConfig, params: Params, s, gravity_from_start):
@@ -669,6 +676,8 @@ def continuation_solve(
     damping. Under `vmap` with `axis_name`, a Jacobian is evaluated for all lanes when
     any lane asks (a real branch, not a select), and continuation steps of one lane
     do not wait for the Newton iterations of another: lanes stay in one loop.
+    Intermediate problems of the continuation are solved to `_INTERMEDIATE_TOL`
+    only (each is just the start of the next step); the target to `cfg.newton_tol`.
 
     With `warm`, a first Newton solve of the target itself (stage -1) starts from
     `warm.x` with a fresh Jacobian; if it fails within `_WARM_EVALS` evaluations, the
@@ -694,6 +703,9 @@ def continuation_solve(
 
     scales, x_direct, x_easy = cold_start_points(cfg, params) if points is None else points
     needs_continuation = (params.G > 0.0) | (theta_target > 0.0) | (params.delta > delta_easy)
+    # Stage 0 solves the target itself unless the edge law is stick (slip and rounded:
+    # `theta = 0` throughout, and stage 0 has the target's gravity and depth).
+    direct_is_target = theta_target == 0.0
     m = x_direct.shape[0]
     lam_min = 1e-3
     max_evals = 2 * cfg.newton_max_iter
@@ -729,7 +741,9 @@ def continuation_solve(
         dx_bar, dx_new = -both[0], -both[1]
         finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(dx_new))
         n_dx, n_bar, n_new = norm(c.dx), norm(dx_bar), norm(dx_new)
-        tol = cfg.newton_tol * (1.0 + norm(point))
+        is_target = (c.s_try >= 1.0) | ((c.stage == 0) & direct_is_target) | ((c.stage <= 1) & ~needs_continuation)
+        newton_tol = jnp.where(is_target, cfg.newton_tol, max(cfg.newton_tol, _INTERMEDIATE_TOL))
+        tol = newton_tol * (1.0 + norm(point))
         monotone = jnp.isfinite(n_bar) & (n_bar <= (1.0 - c.lam / 4.0) * n_dx)
         accepted = finite & (c.start | monotone)
         conv_new = accepted & (n_new <= tol)
@@ -759,7 +773,7 @@ def continuation_solve(
         fresh = jnp.where(accepted, got_jac, c.fresh)
         lam = jnp.where(accepted & ~c.start, lam_up, jnp.where(damp, lam_damped, c.lam))
         start = refresh
-        need_jac = refresh | damp | (accepted & ~c.start & ((contraction > 0.25) | (lam_up < 1.0)))
+        need_jac = refresh | damp | (accepted & ~c.start & ((contraction > _KEEP_CONTRACTION) | (lam_up < 1.0)))
         need_jac = need_jac | (accepted & c.start & ~got_jac & (c.lam < 1.0))
         it = c.it + 1
 
@@ -771,6 +785,7 @@ def continuation_solve(
         s_new = jnp.where(ok, c.s_try, c.s)
         gravity_on = jnp.where(stage < 2, jnp.where(ok, c.gravity_try, c.gravity_on), c.gravity_on)
         s_new = jnp.where((stage < 2) & ok & ~needs_continuation, 1.0, s_new)
+        s_new = jnp.where((stage == 0) & ok & direct_is_target, 1.0, s_new)
         # Both base attempts failed: give up (s = 2 ends the loop as a failure).
         s_new = jnp.where((stage == 1) & ~ok, 2.0, s_new)
         ds = jnp.where(stage == 2, jnp.where(ok, 2.0 * c.ds, c.ds / 4.0), c.ds)
@@ -791,9 +806,10 @@ def continuation_solve(
             fresh=pick(jnp.array(False), fresh),
             lam=pick(jnp.array(1.0), lam),
             start=pick(jnp.array(True), start),
-            # Old factors serve a continuation step; a new guess or a retry after a
-            # failed step gets a fresh Jacobian.
-            need_jac=pick((stage_new == 1) | ~ok, need_jac),
+            # Old factors serve a continuation step in gravity or depth; a new guess,
+            # a retry after a failed step, or a step in the edge law (which changes
+            # the Jacobian's edge rows) gets a fresh Jacobian.
+            need_jac=pick((stage_new == 1) | ~ok | (theta_target > 0.0), need_jac),
             it=pick(jnp.array(0), it),
             x_base=x_base,
             s=pick(s_new, c.s),
