@@ -712,6 +712,11 @@ def main(argv=None) -> int:
         if len(cases) == 1:  # one case per contact: the stick batch call is the single solve
             row["single_s"] = row["single_max_s"] = row["batch_s"]["stick"]
         rows.append(row)
+        # Each setting compiles programs of its own that are not used again: release
+        # them (every XLA:CPU executable holds memory mappings of its own, and ~45
+        # compilations in one process ran into the kernel's per-process limit,
+        # vm.max_map_count: "LLVM compilation error: Cannot allocate memory").
+        jax.clear_caches()
     rows += scipy_rows(peer, ref, scipy_ref)
 
     batch_rows = (
