@@ -9,6 +9,14 @@ stretch that the profile's slope implies, by a short fixed-point iteration. This
 reproduces the boundary layers of width `1/k` that soft membranes form near the punch
 and the clamp, where a parabola (paper eq. 9) is far off.
 
+`refine_profile` improves it for large deformations (`guess_nodes(..., refined=True)`,
+the cold start's first attempt): the in-plane displacement `u` of Föppl–von Kármán
+theory for that profile (the membrane is pulled in towards the punch, so the hoop
+strain is negative in between and the meridional strain spreads out, where
+"material points move vertically" puts all the strain where the slope is), the
+neo-Hookean tensions of those strains, and the profile again with that variable
+meridional tension, `(1/R) (R T_s z')' - G z = -P0` by finite differences, twice.
+
 The guess is never differentiated (inputs pass through `stop_gradient`). It is
 written in `jax.numpy`, so it runs inside the compiled solve (no host callback);
 `decay_number` runs it jitted on concrete NumPy inputs.
@@ -198,3 +206,83 @@ def decay_number(a, delta, G) -> onp.ndarray:
         return onp.concatenate([v, onp.full(size - n, v[-1] if n else 0.5)])
 
     return onp.asarray(_decay_number(pad(a), pad(delta), pad(G)))[:n]
+
+
+# ---------------------------------------------------------------------------------
+# Refinement: in-plane displacement and a variable-tension profile (one lane, 1-D).
+
+
+def _trapezoid(f, R):
+    return np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(R))
+
+
+def inplane_strains(R, dz, a, theta):
+    """Strains and meridian angle from the in-plane (FvK) displacement of a profile.
+
+    Solves `u'' + u'/R - u/R^2 = -phi' - phi/(2R)`, `phi = z'^2/2` (small-strain
+    equilibrium of an incompressible sheet, Poisson ratio 1/2), with `u(1) = 0` and at
+    the punch edge `e_phi = (1 - theta) e_s` (`theta = 1`: stick, `u(a) = 0`; `0`:
+    slip/rounded, equal strains), by second-order finite differences on `R`.
+
+    **Arguments:** `R` increasing grid on [a, 1], `dz` the slope `dz/dR` there, `a`
+    punch radius / Re, `theta` edge-law blend (scalars: one lane).
+
+    **Returns:** `(e_s, e_phi, alpha)` on `R`: `lam - 1` from the exact kinematics
+    `lam_s^2 = (1 + u')^2 + z'^2`, `lam_phi = 1 + u/R`, and `tan(alpha) = z'/(1 + u')`.
+    """
+    phi = 0.5 * dz**2
+    rhs = -np.gradient(phi, R) - 0.5 * phi / R
+    hm, hp, Ri = R[1:-1] - R[:-2], R[2:] - R[1:-1], R[1:-1]
+    s = hm + hp
+    free = 1.0 - theta
+    h_first = R[1] - R[0]
+    one, zero = np.ones(1), np.zeros(1)
+    lower = np.concatenate([zero, 2.0 / (hm * s) - 1.0 / (Ri * s), zero])
+    diag = np.concatenate([np.reshape(-free / h_first - 1.0 / a, (1,)), -2.0 / (hm * hp) - 1.0 / Ri**2, one])
+    upper = np.concatenate([np.reshape(free / h_first, (1,)), 2.0 / (hp * s) + 1.0 / (Ri * s), zero])
+    b = np.concatenate([np.reshape(-free * phi[0], (1,)), rhs[1:-1], zero])
+    u = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, b[:, None])[:, 0]
+    du = np.gradient(u, R)
+    q = 2.0 * du + du**2 + dz**2  # lam_s^2 - 1
+    return q / (1.0 + np.sqrt(1.0 + q)), u / R, np.arctan2(dz, 1.0 + du)
+
+
+def variable_tension_profile(R, T, a, delta, G):
+    """`(z, P0)`: `(1/R) (R T z')' - G z = -P0` with `z(a) = -delta`, `z(1) = 0` and
+    zero volume change `int_a^1 R z dR = a^2 delta / 2` (finite differences on `R`;
+    `T` the meridional tension / C on `R`)."""
+    hm, hp, Ri = R[1:-1] - R[:-2], R[2:] - R[1:-1], R[1:-1]
+    half = 0.5 * (hm + hp)
+    RT = R * T
+    lo = 0.5 * (RT[1:-1] + RT[:-2]) / (hm * half * Ri)
+    up = 0.5 * (RT[2:] + RT[1:-1]) / (hp * half * Ri)
+    one, zero = np.ones(1), np.zeros(1)
+    diag = np.concatenate([one, -lo - up - G, one])
+    lower = np.concatenate([zero, lo, zero])
+    upper = np.concatenate([zero, up, zero])
+    # z = z_d + P0 z_p: the depth alone, and a unit pressure alone.
+    b = np.stack(
+        [
+            np.concatenate([-np.reshape(delta, (1,)), np.zeros_like(Ri), zero]),
+            np.concatenate([zero, -np.ones_like(Ri), zero]),
+        ],
+        axis=1,
+    )
+    zz = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, b)
+    z_d, z_p = zz[:, 0], zz[:, 1]
+    P0 = (a**2 * delta / 2 - _trapezoid(R * z_d, R)) / _trapezoid(R * z_p, R)
+    return z_d + P0 * z_p, P0
+
+
+def refine_profile(R, z, a, delta, G, theta, material, passes: int = 2):
+    """The refined guess on `R` from the profile `z` (see the module docstring).
+
+    **Returns:** `(e_s, e_phi, alpha, z, P0)` on `R` (nondimensional; one lane).
+    """
+    P0 = np.zeros(())
+    for _ in range(passes):
+        e_s, e_phi, _ = inplane_strains(R, np.gradient(z, R), a, theta)
+        T, _ = material.tensions(1.0 + e_s, 1.0 + e_phi)
+        z, P0 = variable_tension_profile(R, np.maximum(T, 1e-3 * np.max(T)), a, delta, G)
+    e_s, e_phi, alpha = inplane_strains(R, np.gradient(z, R), a, theta)
+    return e_s, e_phi, alpha, z, P0

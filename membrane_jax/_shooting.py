@@ -10,8 +10,10 @@ Jacobian; it is exposed to JAX through a `custom_jvp`, so `jax.linearize`,
 optimistix's Newton and its implicit differentiation all use it.
 
 Robust cold start: a damped Newton method (Deuflhard's natural monotonicity test)
-from a guess whose amplitudes scale with the depth and gravity, inside an adaptive
-continuation (each lane takes its own steps). It runs in two phases
+on the target from a refined guess (in-plane displacement and variable tension,
+`_guess.refine_profile`); where that fails, from a guess whose amplitudes scale with
+the depth and gravity, inside an adaptive continuation (each lane takes its own
+steps). It runs in two phases
 (`two_phase_solve`): first on a coarse discrete problem (one fixed Dopri8 step per
 segment, `coarse_propagate`), whose root warm-starts the accurate problem (adaptive
 diffrax integration, `propagate`); the accurate cold start is the fallback.
@@ -30,7 +32,7 @@ import jax.scipy.linalg as jsl
 import optimistix as optx
 
 from ._custom_types import Array
-from ._guess import profile_guess
+from ._guess import profile_guess, refine_profile
 from ._material import AbstractMaterial, NeoHookean
 from ._ode import mesh_map, rhs_u
 
@@ -502,14 +504,18 @@ def root_sensitivities(cfg: ShootingConfig, x: Array, params: Params, scales: Sc
 # Initial guess.
 
 
-def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 32):
+def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 32, refined: bool = False):
     """Physical node states `(n_segments + 1, 5)`, `P0` and `e_phi(R0+)` of the guess.
 
-    The profile comes from `profile_guess` (the Bessel-function membrane solution);
-    material points are taken to move vertically (`lam_s = 1/cos(alpha)`), which is
-    consistent with `e_phi = 0`; slip and rounded edges start from a mean hoop strain
-    at R0+ relaxed linearly to 0 at the clamp. One lane (scalar parameters); not
-    differentiated.
+    The profile comes from `profile_guess` (the Bessel-function membrane solution).
+    Without `refined`, material points are taken to move vertically (`lam_s =
+    1/cos(alpha)`), which is consistent with `e_phi = 0`; slip and rounded edges start
+    from a mean hoop strain at R0+ relaxed linearly to 0 at the clamp. With `refined`,
+    strains, angle, profile and `P0` come from `refine_profile` (in-plane
+    displacement and variable tension; the edge law `theta` of `params`, or slip): far
+    closer at large depth (measured: the stick target then converges directly in 5–9
+    evaluations, where the unrefined guess needs the rounded-edge continuation).
+    One lane (scalar parameters); not differentiated.
     """
     p = jax.lax.stop_gradient(params)
     a, delta, G, theta = (jnp.reshape(jnp.asarray(v, jnp.float64), (1, 1)) for v in (p.a, p.delta, p.G, p.theta))
@@ -519,13 +525,20 @@ def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 3
     g = u - beta * jnp.sin(2 * jnp.pi * u) / (2 * jnp.pi)
     R = a + (1.0 - a) * g
     z, dz, e_mean, _, P0 = profile_guess(R, a, delta, G)
-    cos_a = 1.0 / jnp.sqrt(1.0 + dz**2)
-    alpha = jnp.arctan(dz)
-    e_phi0 = e_mean[:, None] * (1.0 if cfg.contact == "slip" else (1.0 - theta))
-    # Material points moved vertically only (u = 0) is kinematically consistent with
-    # e_phi = 0 and lam_s = 1/cos(alpha); e_phi(R0+) is then relaxed linearly to 0.
-    e_s = 1.0 / cos_a - 1.0
-    e_phi = e_phi0 * (1.0 - g)
+    if refined:
+        edge_law = 0.0 if cfg.contact == "slip" else theta[0, 0]
+        e_s, e_phi, alpha, z, P0 = (
+            v[None] for v in refine_profile(R[0], z[0], a[0, 0], delta[0, 0], G[0, 0], edge_law, cfg.material)
+        )
+        e_phi0 = e_phi[:, :1]
+    else:
+        cos_a = 1.0 / jnp.sqrt(1.0 + dz**2)
+        alpha = jnp.arctan(dz)
+        e_phi0 = e_mean[:, None] * (1.0 if cfg.contact == "slip" else (1.0 - theta))
+        # Material points moved vertically only (u = 0) is kinematically consistent
+        # with e_phi = 0 and lam_s = 1/cos(alpha); e_phi(R0+) is then relaxed to 0.
+        e_s = 1.0 / cos_a - 1.0
+        e_phi = e_phi0 * (1.0 - g)
     r = R * (1.0 + e_phi)
     dr = jnp.gradient(r, axis=1) / jnp.gradient(R, axis=1)
     f = 2.0 * jnp.pi * r * z * dr
@@ -618,7 +631,8 @@ class Warm(eqx.Module):
     piv: Array | None = None
 
 
-# Evaluations a warm start may take before the cold start takes over.
+# Evaluations the first attempt at the target (stage -1: the warm start, or the
+# refined guess) may take before the continuation from the unrefined guess takes over.
 _WARM_EVALS = 12
 # Old LU factors are kept while the simplified Newton corrections contract at least
 # this fast; slower (measured: 0.2 per iteration for 12 iterations on a soft case), a
@@ -638,14 +652,25 @@ def _params_at(cfg: ShootingConfig, params: Params, s, gravity_from_start):
     return Params(params.a, delta, G, theta_target * s)
 
 
-def cold_start_points(cfg: ShootingConfig, params: Params) -> tuple[Scales, Array, Array]:
-    """`(scales, x_direct, x_easy)`: the scales and the two base guesses (scaled) of
-    `continuation_solve` (computed once, shared by its coarse and accurate phases)."""
+def start_guesses(cfg: ShootingConfig, params: Params, scales: Scales) -> tuple[Array, Array, Array]:
+    """`(x_direct, x_easy, x_refined)` of `continuation_solve`, packed in `scales`: the
+    unrefined guesses of the base problems (stages 0 and 1) and the refined guess of
+    the target itself (its first attempt)."""
+    x_direct = initial_guess(cfg, _params_at(cfg, params, 0.0, True), scales)
+    x_easy = initial_guess(cfg, _params_at(cfg, params, 0.0, False), scales)
+    theta_target = 1.0 if cfg.contact == "stick" else 0.0
+    target = Params(params.a, params.delta, params.G, jnp.asarray(theta_target))
+    x_refined = pack_guess(cfg, guess_nodes(cfg, target, refined=True), scales)
+    return x_direct, x_easy, x_refined
+
+
+def cold_start_points(cfg: ShootingConfig, params: Params) -> tuple[Scales, Array, Array, Array]:
+    """`(scales, x_direct, x_easy, x_refined)`: the scales (from the unrefined guess of
+    the direct base problem) and `start_guesses` in them (computed once, shared by
+    the coarse and accurate phases of `continuation_solve`)."""
     guess_direct = guess_nodes(cfg, _params_at(cfg, params, 0.0, True))
     scales = scales_from_guess(params, guess_direct[0], guess_direct[1])
-    x_direct = pack_guess(cfg, guess_direct, scales)
-    x_easy = initial_guess(cfg, _params_at(cfg, params, 0.0, False), scales)
-    return scales, x_direct, x_easy
+    return (scales, *start_guesses(cfg, params, scales))
 
 
 def continuation_solve(
@@ -654,11 +679,16 @@ def continuation_solve(
     axis_name: str | None = None,
     warm: Warm | None = None,
     coarse: bool = False,
-    points: tuple[Scales, Array, Array] | None = None,
+    points: tuple[Scales, Array, Array, Array] | None = None,
     return_factors: bool = False,
 ):
     """Cold-start solve of one case (one lane of a `vmap` named `axis_name`).
 
+    Stage -1 solves the target itself from the refined guess (`guess_nodes(...,
+    refined=True)`) or from the warm start `warm` (below), with a budget of
+    `_WARM_EVALS` evaluations; measured, the refined guess converges there in 5–9
+    evaluations over most of the parameter space. Where it fails, the continuation
+    from the unrefined guess follows (stages 0–2), as if stage -1 had not been tried.
     The base problem is the target with the rounded edge law in place of stick (the
     rounded law converges from the guess far more often). Stage 0 solves it from the
     guess; if that fails, stage 1 solves it without gravity and at a depth of at most
@@ -679,9 +709,8 @@ def continuation_solve(
     Intermediate problems of the continuation are solved to `_INTERMEDIATE_TOL`
     only (each is just the start of the next step); the target to `cfg.newton_tol`.
 
-    With `warm`, a first Newton solve of the target itself (stage -1) starts from
-    `warm.x` with a fresh Jacobian; if it fails within `_WARM_EVALS` evaluations, the
-    cold start above follows.
+    With `warm` (and `warm.use`), stage -1 starts from `warm.x` instead, with a fresh
+    Jacobian unless `warm` brings LU factors.
 
     With `coarse`, every residual is that of the fixed-step discrete problem
     (`coarse_propagate`, about 1e-9 from the accurate one at the segment counts that
@@ -701,7 +730,7 @@ def continuation_solve(
     def params_at(s, gravity_from_start):
         return _params_at(cfg, params, s, gravity_from_start)
 
-    scales, x_direct, x_easy = cold_start_points(cfg, params) if points is None else points
+    scales, x_direct, x_easy, x_refined = cold_start_points(cfg, params) if points is None else points
     needs_continuation = (params.G > 0.0) | (theta_target > 0.0) | (params.delta > delta_easy)
     # Stage 0 solves the target itself unless the edge law is stick (slip and rounded:
     # `theta = 0` throughout, and stage 0 has the target's gravity and depth).
@@ -824,15 +853,17 @@ def continuation_solve(
         return jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, c)
 
     def cond(c):
-        return ~finished(c) & (c.evals < total_evals + jnp.where(use_warm, _WARM_EVALS, 0))
+        return ~finished(c) & (c.evals < total_evals + _WARM_EVALS)
 
     lu0, piv0, have_factors = jnp.eye(m), jnp.arange(m, dtype=jnp.int32), jnp.array(False)
+    # Stage -1, the first attempt at the target itself: from the warm start, or from
+    # the refined guess.
     if warm is None:
         use_warm = jnp.array(False)
-        x0 = x_direct
+        x0 = x_refined
     else:
         use_warm = jnp.asarray(warm.use)
-        x0 = jnp.where(use_warm, jax.lax.stop_gradient(warm.x), x_direct)
+        x0 = jnp.where(use_warm, jax.lax.stop_gradient(warm.x), x_refined)
         if warm.lu is not None:
             have_factors = use_warm
             lu0 = jnp.where(use_warm, jax.lax.stop_gradient(warm.lu), lu0)
@@ -850,9 +881,9 @@ def continuation_solve(
         x_base=x0,
         s=jnp.array(-1.0),
         ds=jnp.array(1.0),
-        stage=jnp.where(use_warm, -1, 0),
+        stage=jnp.array(-1),
         gravity_on=jnp.array(True),
-        s_try=jnp.where(use_warm, 1.0, 0.0),
+        s_try=jnp.array(1.0),
         gravity_try=jnp.array(True),
         n=jnp.array(0),
         evals=jnp.array(0),

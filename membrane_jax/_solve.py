@@ -28,16 +28,13 @@ from ._shooting import (
     ShootingConfig,
     Warm,
     _any,
-    _params_at,
     check_state,
     continuation_solve,
     dense_states,
     forces,
-    guess_nodes,
-    initial_guess,
-    pack_guess,
     residual,
     root_sensitivities,
+    start_guesses,
     two_phase_solve,
     unpack,
 )
@@ -337,9 +334,7 @@ def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G
         use = use & jnp.all(jnp.isfinite(x_w))
         # The warm start's scales (its factors belong to them); the cold-start
         # fallback's guesses are packed in them.
-        x_direct = pack_guess(cfg, guess_nodes(cfg, _params_at(cfg, params, 0.0, True)), scales_w)
-        x_easy = initial_guess(cfg, _params_at(cfg, params, 0.0, False), scales_w)
-        points = (scales_w, x_direct, x_easy)
+        points = (scales_w, *start_guesses(cfg, params, scales_w))
         axes = _LANES if outer_axis is None else (outer_axis, _LANES)
         x, conv, evals, _, _ = continuation_solve(cfg, params, axes, Warm(x_w, use, lu, piv), points=points)
         return _curve_point(cfg, verify, params, x, conv, evals, scales_w)

@@ -42,7 +42,9 @@ def test_sequence_of_unrelated_cases_matches_batch(contact):
 
 def test_depth_curve_is_cheaper_and_equal():
     """A force-depth curve (stick, gravity, 16 depths given in reverse order): the same
-    forces as the cold-started batch to 1e-9, in under half the residual evaluations."""
+    forces as the cold-started batch to 1e-9, in fewer residual evaluations (measured
+    71 against 107 since the refined cold-start guess of session 8; before it the cold
+    batch took ~2.5x as many and the sequence under half of them)."""
     depths = np.linspace(0.5e-3, 8e-3, h.BATCH)
     cases = [h.case(1e6, d) for d in depths]
     order = np.arange(len(cases))[::-1]
@@ -51,5 +53,5 @@ def test_depth_curve_is_cheaper_and_equal():
     assert np.all(seq["success"]) and np.all(np.asarray(ref.success))
     assert np.max(h.rel(seq["force"], np.asarray(ref.force))) < 1e-9
     assert np.max(h.rel(seq["pressure"], np.asarray(ref.pressure))) < 1e-9
-    assert seq["iterations"].sum() < 0.5 * np.asarray(ref.iterations).sum(), (
+    assert seq["iterations"].sum() < 0.8 * np.asarray(ref.iterations).sum(), (
         seq["iterations"], np.asarray(ref.iterations))

@@ -1,0 +1,89 @@
+"""The refined cold-start guess (`_guess.refine_profile`, `guess_nodes(refined=True)`).
+
+- Its two linear solves against closed forms derived here, not in the package:
+  the Föppl–von Kármán in-plane displacement for a constant slope `c`
+  (`u = -c^2/8 R log R + B R + D/R`), and the membrane profile under a uniform tension
+  without gravity (`z = c0 + c1 log R + c2 R^2`, `P0 = -4 T c2`).
+- Its purpose: on the default case it is closer to the converged root than the
+  unrefined guess, and the cold start then needs far fewer residual evaluations
+  (18 before this guess, measured session 7; the bound below leaves room).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import membrane_jax
+import numpy as np
+import pytest
+from membrane_jax import _guess
+from membrane_jax import _shooting as sh
+
+
+def _grid(a, n=801, beta=0.7):
+    u = np.linspace(0.0, 1.0, n)
+    return a + (1.0 - a) * (u - beta * np.sin(2 * np.pi * u) / (2 * np.pi))
+
+
+@pytest.mark.parametrize("theta", [1.0, 0.0])
+def test_inplane_displacement_matches_closed_form(theta):
+    a, c = 0.11, 0.3
+    # u = k R log R + B R + D / R with k = -c^2/8; u(1) = 0 gives D = -B. At a:
+    # stick u(a) = 0; free u'(a) + c^2/2 = u(a)/a (equal linear strains), i.e.
+    # u'(a) - u(a)/a = k - 2 D / a^2 = -c^2/2 (the log terms cancel).
+    k = -(c**2) / 8.0
+    B = -k * a * np.log(a) / (a - 1.0 / a) if theta == 1.0 else -(k + c**2 / 2.0) * a**2 / 2.0
+    errors = []
+    for n in (801, 3201):
+        R = _grid(a, n)
+        e_s, e_phi, alpha = jax.jit(_guess.inplane_strains)(jnp.asarray(R), jnp.full(R.shape, c), a, theta)
+        u = k * R * np.log(R) + B * R - B / R
+        du = k * (np.log(R) + 1.0) + B + B / R**2
+        lam_s = np.sqrt((1.0 + du) ** 2 + c**2)
+        errors.append([
+            np.max(np.abs(np.asarray(e_phi) - u / R)) / np.max(np.abs(u / R)),
+            np.max(np.abs(np.asarray(e_s) / (lam_s - 1.0) - 1.0)),
+            np.max(np.abs(np.asarray(alpha) / np.arctan2(c, 1.0 + du) - 1.0)),
+        ])
+    errors = np.array(errors)
+    # Measured at 801 points: stick 7e-7, 1.1e-3, 8e-5; free 4e-4, 4e-4, 2e-5. The
+    # one-sided differences at the ends are first order: 4x the points, ~4x smaller.
+    assert np.all(errors[0] < [1e-3, 2e-3, 2e-4]), errors[0]
+    assert np.all(errors[1] < 0.35 * errors[0]), errors
+
+
+def test_uniform_tension_profile_matches_closed_form():
+    a, delta, T = 0.11, 0.12, 0.7
+    R = _grid(a, n=2001)
+    z, P0 = jax.jit(_guess.variable_tension_profile)(jnp.asarray(R), jnp.full(R.shape, T), a, delta, 0.0)
+    # z(a) = -delta, z(1) = 0, int_a^1 R z dR = a^2 delta / 2, on (1, log R, R^2).
+    A = np.array(
+        [
+            [1.0, np.log(a), a**2],
+            [1.0, 0.0, 1.0],
+            [(1 - a**2) / 2, -0.25 - (a**2 / 2 * np.log(a) - a**2 / 4), (1 - a**4) / 4],
+        ]
+    )
+    c0, c1, c2 = np.linalg.solve(A, [-delta, 0.0, a**2 * delta / 2])
+    np.testing.assert_allclose(np.asarray(z), c0 + c1 * np.log(R) + c2 * R**2, rtol=0, atol=1e-5 * delta)
+    np.testing.assert_allclose(float(P0), -4.0 * T * c2, rtol=1e-4)
+
+
+@pytest.mark.parametrize("contact", ["stick", "slip"])
+def test_refined_guess_is_closer_and_converges_fast(contact):
+    cfg = sh.ShootingConfig(contact=contact)
+    C = 1e6 * 1e-3 / 3.0
+    theta = 1.0 if contact == "stick" else 0.0
+    params = sh.Params(jnp.asarray(0.11), jnp.asarray(0.12), jnp.asarray(1000 * 9.81 * 0.05**2 / C), jnp.asarray(theta))
+    scales, x_direct, _, x_refined = jax.jit(lambda p: sh.cold_start_points(cfg, p))(params)
+    x, converged, evals, _, _ = jax.jit(lambda p: sh.continuation_solve(cfg, p, coarse=True))(params)
+    assert bool(converged)
+    # The unrefined guess is that of the rounded-edge base problem for stick; the
+    # refined one is of the target itself: the comparison is on the target's root.
+    err_refined = float(jnp.max(jnp.abs(x_refined - x)))
+    err_plain = float(jnp.max(jnp.abs(x_direct - x)))
+    assert err_refined < 0.5 * err_plain, (err_refined, err_plain)  # measured ~0.3x (stick)
+    assert int(evals) <= 10, int(evals)  # measured 6 (stick), 6 (slip); 18 and 12 before
+    # And through `solve`: both phases together.
+    sol = membrane_jax.solve(E=1e6, h0=1e-3, depth=6e-3, contact=contact)
+    assert bool(sol.success) and int(sol.iterations) <= 12, int(sol.iterations)
