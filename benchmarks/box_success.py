@@ -6,6 +6,7 @@ Box: E in [3e3, 1e8] Pa x depth in [0.1, 15] mm x h0 in [0.2, 3] mm x a/Re in
 cold (no user guess), one batched `solve` per (contact, gravity).
 
 Usage: python benchmarks/box_success.py [--points N] [--check K] [--out FILE.md]
+                                        [--contact stick slip] [--gravity on off]
   --points: grid points per axis (default 4: 4^4 = 256 cases per contact x gravity)
   --check:  cross-check K random successful cases against SciPy solve_bvp
 """
@@ -36,6 +37,8 @@ def main(argv=None) -> int:
     parser.add_argument("--points", type=int, default=4)
     parser.add_argument("--check", type=int, default=0)
     parser.add_argument("--out", default=None)
+    parser.add_argument("--contact", nargs="+", default=["stick", "slip"], choices=["stick", "slip"])
+    parser.add_argument("--gravity", nargs="+", default=["on", "off"], choices=["on", "off"])
     args = parser.parse_args(argv)
     cases = grid(args.points)
     a = 5.5e-3
@@ -48,7 +51,8 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     failures = []
     checks = []
-    for contact, rho in itertools.product(("stick", "slip"), (1000.0, 0.0)):
+    rhos = [1000.0 if g == "on" else 0.0 for g in args.gravity]
+    for contact, rho in itertools.product(args.contact, rhos):
         E, d, h0, ratio = cases.T
         t0 = time.perf_counter()
         sol = mj.solve(E=E, h0=h0, depth=d, contact=contact, a=a, Re=a / ratio, rho=rho, throw=False)
