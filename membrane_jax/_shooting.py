@@ -652,22 +652,26 @@ def _params_at(cfg: ShootingConfig, params: Params, s, gravity_from_start):
     return Params(params.a, delta, G, theta_target * s)
 
 
-def start_guesses(cfg: ShootingConfig, params: Params, scales: Scales) -> tuple[Array, Array, Array]:
-    """`(x_direct, x_easy, x_refined)` of `continuation_solve`, packed in `scales`: the
-    unrefined guesses of the base problems (stages 0 and 1) and the refined guess of
-    the target itself (its first attempt)."""
+def start_guesses(cfg: ShootingConfig, params: Params, scales: Scales) -> tuple[Array, Array]:
+    """`(x_direct, x_easy)` of `continuation_solve`, packed in `scales`: the unrefined
+    guesses of its base problems (stages 0 and 1)."""
     x_direct = initial_guess(cfg, _params_at(cfg, params, 0.0, True), scales)
     x_easy = initial_guess(cfg, _params_at(cfg, params, 0.0, False), scales)
+    return x_direct, x_easy
+
+
+def refined_start(cfg: ShootingConfig, params: Params, scales: Scales) -> Array:
+    """The refined guess of the target itself (`guess_nodes(..., refined=True)`),
+    packed in `scales`: the start of `continuation_solve`'s first attempt."""
     theta_target = 1.0 if cfg.contact == "stick" else 0.0
     target = Params(params.a, params.delta, params.G, jnp.asarray(theta_target))
-    x_refined = pack_guess(cfg, guess_nodes(cfg, target, refined=True), scales)
-    return x_direct, x_easy, x_refined
+    return pack_guess(cfg, guess_nodes(cfg, target, refined=True), scales)
 
 
-def cold_start_points(cfg: ShootingConfig, params: Params) -> tuple[Scales, Array, Array, Array]:
-    """`(scales, x_direct, x_easy, x_refined)`: the scales (from the unrefined guess of
-    the direct base problem) and `start_guesses` in them (computed once, shared by
-    the coarse and accurate phases of `continuation_solve`)."""
+def cold_start_points(cfg: ShootingConfig, params: Params) -> tuple[Scales, Array, Array]:
+    """`(scales, x_direct, x_easy)`: the scales (from the unrefined guess of the direct
+    base problem) and `start_guesses` in them (computed once, shared by the coarse and
+    accurate phases of `continuation_solve`)."""
     guess_direct = guess_nodes(cfg, _params_at(cfg, params, 0.0, True))
     scales = scales_from_guess(params, guess_direct[0], guess_direct[1])
     return (scales, *start_guesses(cfg, params, scales))
@@ -679,7 +683,7 @@ def continuation_solve(
     axis_name: str | None = None,
     warm: Warm | None = None,
     coarse: bool = False,
-    points: tuple[Scales, Array, Array, Array] | None = None,
+    points: tuple[Scales, Array, Array] | None = None,
     return_factors: bool = False,
 ):
     """Cold-start solve of one case (one lane of a `vmap` named `axis_name`).
@@ -730,7 +734,7 @@ def continuation_solve(
     def params_at(s, gravity_from_start):
         return _params_at(cfg, params, s, gravity_from_start)
 
-    scales, x_direct, x_easy, x_refined = cold_start_points(cfg, params) if points is None else points
+    scales, x_direct, x_easy = cold_start_points(cfg, params) if points is None else points
     needs_continuation = (params.G > 0.0) | (theta_target > 0.0) | (params.delta > delta_easy)
     # Stage 0 solves the target itself unless the edge law is stick (slip and rounded:
     # `theta = 0` throughout, and stage 0 has the target's gravity and depth).
@@ -858,11 +862,18 @@ def continuation_solve(
     lu0, piv0, have_factors = jnp.eye(m), jnp.arange(m, dtype=jnp.int32), jnp.array(False)
     # Stage -1, the first attempt at the target itself: from the warm start, or from
     # the refined guess.
+    # the refined guess (computed only when some lane needs it: it costs about as much
+    # as one or two residual evaluations, measured ~0.3 ms per lane).
     if warm is None:
         use_warm = jnp.array(False)
-        x0 = x_refined
+        x0 = refined_start(cfg, params, scales)
     else:
         use_warm = jnp.asarray(warm.use)
+        x_refined = jax.lax.cond(
+            _any(~use_warm, axis_name),
+            lambda: refined_start(cfg, params, scales),
+            lambda: jnp.zeros(m),
+        )
         x0 = jnp.where(use_warm, jax.lax.stop_gradient(warm.x), x_refined)
         if warm.lu is not None:
             have_factors = use_warm

@@ -75,7 +75,8 @@ def test_refined_guess_is_closer_and_converges_fast(contact):
     C = 1e6 * 1e-3 / 3.0
     theta = 1.0 if contact == "stick" else 0.0
     params = sh.Params(jnp.asarray(0.11), jnp.asarray(0.12), jnp.asarray(1000 * 9.81 * 0.05**2 / C), jnp.asarray(theta))
-    scales, x_direct, _, x_refined = jax.jit(lambda p: sh.cold_start_points(cfg, p))(params)
+    scales, x_direct, _ = jax.jit(lambda p: sh.cold_start_points(cfg, p))(params)
+    x_refined = jax.jit(lambda p, sc: sh.refined_start(cfg, p, sc))(params, scales)
     x, converged, evals, _, _ = jax.jit(lambda p: sh.continuation_solve(cfg, p, coarse=True))(params)
     assert bool(converged)
     # The unrefined guess is that of the rounded-edge base problem for stick; the
