@@ -366,9 +366,11 @@ def cases_files(draw) -> Spec:
     if mutation == "dup":
         header.insert(draw(st.integers(0, len(header))), Cell(draw(st.sampled_from(columns))))
     elif mutation == "unknown":
-        header.insert(
-            draw(st.integers(0, len(header))), Cell(draw(st.sampled_from(UNKNOWN_CASE_COLUMNS)))
-        )
+        name = draw(st.sampled_from(UNKNOWN_CASE_COLUMNS))
+        # A U+FEFF that opens the file is a byte-order mark (stripped), not part of a
+        # column name: "\ufeffE" is unknown only after the first column.
+        first = 1 if name.startswith("\ufeff") else 0
+        header.insert(draw(st.integers(first, len(header))), Cell(name))
     elif mutation == "empty":
         header.insert(draw(st.sampled_from([len(header), 0])), Cell(""))
     elif mutation == "case":
