@@ -461,7 +461,7 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_of
     def warm_batch(_):
         dp = jnp.stack([delta - delta_a, jnp.broadcast_to(G - G_a, delta.shape)], axis=-1)
         x_w = out_a.x + jnp.einsum("nmk,nk->nm", out_a.dx, dp)
-        warm = (x_w, out_a.scales, out_a.lu, out_a.piv, out_a.result == RESULTS.successful)
+        warm = (x_w, out_a.scales, out_a.factors, out_a.result == RESULTS.successful)
         return curve_batch(cfg, False, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis)
 
     def sequence(_):

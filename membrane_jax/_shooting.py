@@ -385,6 +385,196 @@ def residual_and_jacobian(
     return r, _jacobian_from_sensitivities(cfg, x, args, end, S)
 
 
+# ---------------------------------------------------------------------------------
+# Linear algebra of the Newton steps. Up to `DENSE_MAX_SEGMENTS` segments, the dense
+# Jacobian is LU-factored (`jax.scipy.linalg.lu_factor`: fast for a few hundred
+# unknowns). Beyond, its block structure is used instead: a stabilised march
+# (Godunov–Conte orthonormalisation), O(n_segments) work and memory, where the dense
+# LU would cost O(n_segments^3) (measured: 1024 segments did not finish one case in
+# 18 min).
+#
+# The march: `p` = (head unknowns, P0) are the unknowns every segment sees. The
+# augmented correction `Z_j = (dY_j, dp)` (dimension d = 5 + n_p) obeys
+# `Z_{j+1} = T_j Z_j + t_j`, `T_j = [[A_j, B_j], [0, I]]` (A_j, B_j: the segment's
+# sensitivities to its start state and to p), `t_j = (-r_j, 0)` (r_j its continuity
+# residual), from `Z_0 = [H; I] dp` (H = dY_0/dp); the n_p end rows (clamp, corner)
+# close it: `[G_e, G_p] Z_N = r_tail`. The affine set of corrections that satisfy
+# everything up to node j is kept as `Q_j c_j + q_j` with `Q_j` orthonormal (d x n_p)
+# and `q_j` orthogonal to it; `T_j Q_j = Q_{j+1} U_{j+1}` (QR). The free directions at
+# the edge (slope, strain, P0) are the growing and neutral ones (the decaying
+# boundary-layer mode is fixed by `z(R0) = -d`), so the march is stable where
+# condensing into single shooting (`Z_N = M dp`) would overflow.
+
+DENSE_MAX_SEGMENTS = 128
+
+
+def uses_march(cfg: ShootingConfig) -> bool:
+    """Whether the Newton steps use the block march instead of a dense LU."""
+    return cfg.n_segments > DENSE_MAX_SEGMENTS
+
+
+class MarchFactors(eqx.Module):
+    """The factorisation of the shooting Jacobian by the stabilised march."""
+
+    T: Array  # (N, d, d) segment maps of the augmented correction
+    Q: Array  # (N + 1, d, n_p) orthonormal bases
+    U: Array  # (N + 1, n_p, n_p) upper triangular: T_j Q_j = Q_{j+1} U_{j+1}; [H; I] = Q_0 U_0
+    W: Array  # (n_p, d) the end rows [G_e, G_p]
+    K: Array  # (n_p, n_p) W Q_N
+
+
+def _qr_small(M: Array) -> tuple[Array, Array]:
+    """Thin QR of a small tall matrix (d x k, k <= 4): classical Gram–Schmidt applied
+    twice (orthogonal to rounding), unrolled; no LAPACK call (see `continuation_solve`
+    on batched LAPACK calls)."""
+    k = M.shape[1]
+    cols = []
+    U = jnp.zeros((k, k), M.dtype)
+    for i in range(k):
+        v = M[:, i]
+        for _ in range(2):
+            for j, q in enumerate(cols):
+                c = q @ v
+                v = v - c * q
+                U = U.at[j, i].add(c)
+        nrm = jnp.sqrt(v @ v)
+        U = U.at[i, i].set(nrm)
+        cols.append(v / nrm)
+    return jnp.stack(cols, axis=1), U
+
+
+def _back_substitute(U: Array, b: Array) -> Array:
+    """`U^-1 b` for a small upper-triangular `U`, unrolled."""
+    k = U.shape[0]
+    x = [None] * k
+    for i in reversed(range(k)):
+        s = b[i]
+        for j in range(i + 1, k):
+            s = s - U[i, j] * x[j]
+        x[i] = s / U[i, i]
+    return jnp.stack(x)
+
+
+def _solve_small(K: Array, b: Array) -> Array:
+    Q, U = _qr_small(K)
+    return _back_substitute(U, Q.T @ b)
+
+
+def _block_jacobian(cfg: ShootingConfig, x, params, scales, end, S):
+    """The blocks of the shooting Jacobian at `x`: `A` (N, 5, 5), `B` (N, 5, n_p),
+    `H` (5, n_p), `G_e` (n_p, 5), `G_p` (n_p, n_p), with p = (head unknowns, P0)
+    (scaled) and `S` the segments' sensitivities (columns: 5 states, P0, R0, ...)."""
+    nh, N = cfg.n_head, cfg.n_segments
+
+    def with_p(p):
+        return x.at[:nh].set(p[:nh]).at[-1].set(p[-1])
+
+    def head_map(p):
+        edge, Y = unpack(cfg, with_p(p), params, scales)
+        return Y[0], jnp.stack([edge.P0, edge.R0])
+
+    def tail(e_last, p):
+        return residual_from_ends(cfg, with_p(p), params, scales, end.at[-1].set(e_last))[5 * (N - 1) :]
+
+    p0 = jnp.concatenate([x[:nh], x[-1:]])
+    H, D = jax.jacfwd(head_map)(p0)
+    G_e, G_p = jax.jacfwd(tail, argnums=(0, 1))(end[-1], p0)
+    B = jnp.einsum("nij,jk->nik", S[:, :, 5:7], D)
+    return S[:, :, :5], B, H, G_e, G_p
+
+
+def march_factor(A, B, H, G_e, G_p) -> MarchFactors:
+    """Factor the shooting Jacobian from its blocks (`_block_jacobian`)."""
+    N, n_p = A.shape[0], H.shape[1]
+    bottom = jnp.broadcast_to(jnp.concatenate([jnp.zeros((n_p, 5)), jnp.eye(n_p)], axis=1), (N, n_p, 5 + n_p))
+    T = jnp.concatenate([jnp.concatenate([A, B], axis=2), bottom], axis=1)
+    Q0, U0 = _qr_small(jnp.concatenate([H, jnp.eye(n_p)], axis=0))
+
+    def step(Q, Tj):
+        Qn, Un = _qr_small(Tj @ Q)
+        return Qn, (Qn, Un)
+
+    QN, (Qs, Us) = jax.lax.scan(step, Q0, T)
+    W = jnp.concatenate([G_e, G_p], axis=1)
+    return MarchFactors(
+        T=T,
+        Q=jnp.concatenate([Q0[None], Qs]),
+        U=jnp.concatenate([U0[None], Us]),
+        W=W,
+        K=W @ QN,
+    )
+
+
+def march_solve(cfg: ShootingConfig, f: MarchFactors, r: Array) -> Array:
+    """`J^-1 r` from the march factors (`r` in the residual's layout)."""
+    N, n_p, nh = cfg.n_segments, f.K.shape[0], cfg.n_head
+    d = 5 + n_p
+    t = jnp.concatenate([-r[: 5 * (N - 1)].reshape(N - 1, 5), jnp.zeros((1, 5))], axis=0)
+    t = jnp.concatenate([t, jnp.zeros((N, n_p))], axis=1)
+
+    def forward(q, inp):
+        Tj, tj, Qn = inp
+        s = Tj @ q + tj
+        v = Qn.T @ s
+        qn = s - Qn @ v
+        return qn, (qn, v)
+
+    qN, (qs, vs) = jax.lax.scan(forward, jnp.zeros(d), (f.T, t, f.Q[1:]))
+    cN = _solve_small(f.K, r[5 * (N - 1) :] - f.W @ qN)
+
+    def backward(c, inp):
+        Un, vn = inp
+        cj = _back_substitute(Un, c - vn)
+        return cj, cj
+
+    c0, cs = jax.lax.scan(backward, cN, (f.U[1:], vs), reverse=True)
+    Z = jnp.einsum("jak,jk->ja", f.Q[:N], cs) + jnp.concatenate([jnp.zeros((1, d)), qs[:-1]], axis=0)
+    dp = _back_substitute(f.U[0], c0)
+    return jnp.concatenate([dp[:nh], Z[1:, :5].reshape(-1), dp[nh:]])
+
+
+def identity_factors(cfg: ShootingConfig):
+    """Placeholder factors (of the identity for the dense LU; finite for the march)."""
+    m = cfg.n_unknowns
+    if not uses_march(cfg):
+        return jnp.eye(m), jnp.arange(m, dtype=jnp.int32)
+    N, n_p = cfg.n_segments, cfg.n_head + 1
+    d = 5 + n_p
+    E = jnp.eye(d)[:, :n_p]
+    return MarchFactors(
+        T=jnp.broadcast_to(jnp.eye(d), (N, d, d)),
+        Q=jnp.broadcast_to(E, (N + 1, d, n_p)),
+        U=jnp.broadcast_to(jnp.eye(n_p), (N + 1, n_p, n_p)),
+        W=E.T,
+        K=jnp.eye(n_p),
+    )
+
+
+def factor_solve(cfg: ShootingConfig, factors, r: Array) -> Array:
+    """`J^-1 r` from `factors` (dense LU factors or `MarchFactors`)."""
+    if uses_march(cfg):
+        return march_solve(cfg, factors, r)
+    return jsl.lu_solve(factors, r)
+
+
+def residual_and_factors(cfg: ShootingConfig, x: Array, args, coarse: bool = False):
+    """`residual_and_jacobian`, the Jacobian factored: dense LU factors, or the march
+    (`MarchFactors`) beyond `DENSE_MAX_SEGMENTS` segments, never forming it."""
+    if not uses_march(cfg):
+        r, J = residual_and_jacobian(cfg, x, args, coarse)
+        return r, jsl.lu_factor(J)
+    _, params, scales = args
+    edge, Y = unpack(cfg, x, params, scales)
+    if coarse:
+        end = coarse_propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+        S = coarse_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    else:
+        end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+        S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    r = residual_from_ends(cfg, x, params, scales, end)
+    return r, march_factor(*_block_jacobian(cfg, x, params, scales, end, S))
+
+
 def coarse_residual(x: Array, args) -> Array:
     """Shooting residual of the fixed-step discrete problem (`coarse_propagate`)."""
     cfg, params, scales = args
@@ -477,8 +667,9 @@ def root_sensitivities(cfg: ShootingConfig, x: Array, params: Params, scales: Sc
     segment, no error control: ~5x cheaper, derivatives within ~1e-7 of the exact ones
     at the segment counts `segments_for` picks; see `curve_batch`).
 
-    **Returns:** `(dx, lu, piv)`: `dx`, shape `(n_unknowns, 2)` (scaled unknowns;
-    columns `delta`, `G`), and the LU factors of `J_x` (a `Warm` start's factors).
+    **Returns:** `(dx, factors)`: `dx`, shape `(n_unknowns, 2)` (scaled unknowns;
+    columns `delta`, `G`), and the factors of `J_x` (a `Warm` start's factors: dense
+    LU, or `MarchFactors` beyond `DENSE_MAX_SEGMENTS` segments).
     """
     edge0, Y0 = unpack(cfg, x, params, scales)
     if exact:
@@ -495,9 +686,14 @@ def root_sensitivities(cfg: ShootingConfig, x: Array, params: Params, scales: Sc
         return residual_from_ends(cfg, v, prm, scales, lin_end)
 
     p0 = jnp.stack([params.delta, params.G])
+    if uses_march(cfg):
+        J_p = jax.jacfwd(linear_residual, argnums=1)(x, p0)
+        factors = march_factor(*_block_jacobian(cfg, x, params, scales, end, S))
+        dx = jax.vmap(lambda col: march_solve(cfg, factors, col), in_axes=1, out_axes=1)(J_p)
+        return -dx, factors
     J_x, J_p = jax.jacfwd(linear_residual, argnums=(0, 1))(x, p0)
-    lu, piv = jsl.lu_factor(J_x)
-    return -jsl.lu_solve((lu, piv), J_p), lu, piv
+    factors = jsl.lu_factor(J_x)
+    return -jsl.lu_solve(factors, J_p), factors
 
 
 # ---------------------------------------------------------------------------------
@@ -598,9 +794,8 @@ def _any(flag: Array, axis_name: str | None) -> Array:
 class _Carry(eqx.Module):
     # The current Newton solve.
     x: Array  # last accepted iterate (scaled unknowns)
-    dx: Array  # Newton correction at x, from the factors (lu, piv)
-    lu: Array
-    piv: Array
+    dx: Array  # Newton correction at x, from the factors
+    factors: object  # of the Jacobian (`factor_solve`)
     fresh: Array  # the factors were computed at x
     lam: Array  # damping factor of the next trial
     start: Array  # the next evaluation is at x itself (new solve or Jacobian refresh)
@@ -625,10 +820,10 @@ class Warm(eqx.Module):
 
     x: Array
     use: Array
-    # LU factors of an approximate Jacobian near `x` (`jax.scipy.linalg.lu_factor`):
-    # with them, the first evaluation needs no Jacobian.
-    lu: Array | None = None
-    piv: Array | None = None
+    # Factors of an approximate Jacobian near `x` (`factor_solve`: LU factors from
+    # `jax.scipy.linalg.lu_factor`, or `MarchFactors`): with them, the first
+    # evaluation needs no Jacobian.
+    factors: object = None
 
 
 # Evaluations the first attempt at the target (stage -1: the warm start, or the
@@ -722,7 +917,7 @@ def continuation_solve(
     `coarse_sensitivities` (one Tsit5 step's tangents, ~1e-5..4e-4 from exact): a
     cheap first phase whose root warm-starts the accurate solve. `points`
     passes `cold_start_points(cfg, params)` in when the caller has them; with
-    `return_factors`, the last LU factors of the Jacobian come back too (a sixth
+    `return_factors`, the last factors of the Jacobian come back too (a sixth
     element), for a `Warm` start of the next phase.
 
     **Returns:** `(x, converged, residual evaluations, Newton solves, scales)`; `x` is
@@ -757,20 +952,17 @@ def continuation_solve(
         got_jac = _any(c.need_jac & active, axis_name)
 
         def with_jacobian(_):
-            r, J = residual_and_jacobian(cfg, point, args, coarse)
-            lu, piv = jsl.lu_factor(J)
-            return r, lu, piv
+            return residual_and_factors(cfg, point, args, coarse)
 
         def without_jacobian(_):
-            return (coarse_residual if coarse else residual)(point, args), c.lu, c.piv
+            return (coarse_residual if coarse else residual)(point, args), c.factors
 
-        r, lu_new, piv_new = jax.lax.cond(got_jac, with_jacobian, without_jacobian, None)
+        r, factors_new = jax.lax.cond(got_jac, with_jacobian, without_jacobian, None)
         # Both corrections (old and new factors) in ONE batched LAPACK call that depends
         # on the factorisation: XLA's CPU runtime can deadlock when two batched LAPACK
         # calls run at once and occupy every thread of its pool (seen with 2 cores).
-        both = jax.vmap(lambda lu, piv: jsl.lu_solve((lu, piv), r))(
-            jnp.stack([c.lu, lu_new]), jnp.stack([c.piv, piv_new])
-        )
+        stacked = jax.tree_util.tree_map(lambda o, n: jnp.stack([o, n]), c.factors, factors_new)
+        both = jax.vmap(lambda f: factor_solve(cfg, f, r))(stacked)
         dx_bar, dx_new = -both[0], -both[1]
         finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(dx_new))
         n_dx, n_bar, n_new = norm(c.dx), norm(dx_bar), norm(dx_new)
@@ -801,8 +993,7 @@ def continuation_solve(
         x = jnp.where(accepted, point, c.x)
         dx = jnp.where(accepted, dx_new, c.dx)
         keep = accepted & got_jac
-        lu = jnp.where(keep, lu_new, c.lu)
-        piv = jnp.where(keep, piv_new, c.piv)
+        factors = jax.tree_util.tree_map(lambda n, o: jnp.where(keep, n, o), factors_new, c.factors)
         fresh = jnp.where(accepted, got_jac, c.fresh)
         lam = jnp.where(accepted & ~c.start, lam_up, jnp.where(damp, lam_damped, c.lam))
         start = refresh
@@ -834,8 +1025,7 @@ def continuation_solve(
         new = _Carry(
             x=pick(x_next, x),
             dx=dx,
-            lu=lu,
-            piv=piv,
+            factors=factors,
             fresh=pick(jnp.array(False), fresh),
             lam=pick(jnp.array(1.0), lam),
             start=pick(jnp.array(True), start),
@@ -859,7 +1049,7 @@ def continuation_solve(
     def cond(c):
         return ~finished(c) & (c.evals < total_evals + _WARM_EVALS)
 
-    lu0, piv0, have_factors = jnp.eye(m), jnp.arange(m, dtype=jnp.int32), jnp.array(False)
+    factors0, have_factors = identity_factors(cfg), jnp.array(False)
     # Stage -1, the first attempt at the target itself: from the warm start, or from
     # the refined guess.
     # the refined guess (computed only when some lane needs it: it costs about as much
@@ -875,15 +1065,15 @@ def continuation_solve(
             lambda: jnp.zeros(m),
         )
         x0 = jnp.where(use_warm, jax.lax.stop_gradient(warm.x), x_refined)
-        if warm.lu is not None:
+        if warm.factors is not None:
             have_factors = use_warm
-            lu0 = jnp.where(use_warm, jax.lax.stop_gradient(warm.lu), lu0)
-            piv0 = jnp.where(use_warm, warm.piv, piv0)
+            factors0 = jax.tree_util.tree_map(
+                lambda w, i: jnp.where(use_warm, jax.lax.stop_gradient(w), i), warm.factors, factors0
+            )
     init = _Carry(
         x=x0,
         dx=jnp.zeros(m),
-        lu=lu0,
-        piv=piv0,
+        factors=factors0,
         fresh=jnp.array(False),
         lam=jnp.array(1.0),
         start=jnp.array(True),
@@ -901,7 +1091,7 @@ def continuation_solve(
     )
     c = jax.lax.while_loop(cond, body, init)
     if return_factors:
-        return c.x_base, c.s == 1.0, c.evals, c.n, scales, (c.lu, c.piv)
+        return c.x_base, c.s == 1.0, c.evals, c.n, scales, c.factors
     return c.x_base, c.s == 1.0, c.evals, c.n, scales
 
 
@@ -918,10 +1108,10 @@ def two_phase_solve(
     those of both phases together.
     """
     points = cold_start_points(cfg, params)
-    x_c, conv_c, evals_c, n_c, _, (lu, piv) = continuation_solve(
+    x_c, conv_c, evals_c, n_c, _, factors = continuation_solve(
         cfg, params, axis_name, warm, coarse=True, points=points, return_factors=True
     )
-    accurate_warm = Warm(x=x_c, use=conv_c, lu=lu, piv=piv)
+    accurate_warm = Warm(x=x_c, use=conv_c, factors=factors)
     x, conv, evals, n, scales = continuation_solve(cfg, params, axis_name, accurate_warm, points=points)
     return x, conv, evals + evals_c, n + n_c, scales
 

@@ -40,7 +40,7 @@ from ._shooting import (
 )
 from ._solution import RESULTS, Profiles, Solution
 
-SEGMENT_LADDER = (16, 32, 64, 128)
+SEGMENT_LADDER = (16, 32, 64, 128, 256, 512, 1024)
 # Segments per unit of k (Re - a), k = sqrt(rho g / T) the inverse boundary-layer
 # width of the guess: measured, 16 segments fail beyond k (Re - a) ~ 15.
 _SEGMENTS_PER_DECAY = 1.3
@@ -62,8 +62,10 @@ def _is_concrete(*values: Any) -> bool:
 # The vmap axis of a batch: lanes share the decision to evaluate a Jacobian.
 _LANES = "lanes"
 
-# Beyond this many boundary-layer widths in Re - a, 128 segments are not enough.
-MAX_DECAY_NUMBER = 100.0
+# Beyond this many boundary-layer widths in Re - a, 1024 segments are not enough
+# (1024 / _SEGMENTS_PER_DECAY). Above 128 segments the Newton steps use the block
+# march (`_shooting.uses_march`), not a dense LU.
+MAX_DECAY_NUMBER = 780.0
 
 
 def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray, contact: str = "stick") -> np.ndarray:
@@ -250,7 +252,7 @@ class CurveOutput(eqx.Module):
 
     `F`: force / (C Re); `dF`: its total derivative with respect to `(delta, G)`;
     `x`: the scaled unknowns of the root, `dx`: their derivatives (m, 2), `scales`
-    and `lu`, `piv` (LU factors of the Jacobian at the root): together the warm start
+    and `factors` (of the Jacobian at the root, `factor_solve`): together the warm start
     of a nearby point; `result`: a `RESULTS` code; `evals`: residual evaluations.
     `F`, `dF`, `x`, `dx` are NaN where the point failed.
     """
@@ -260,8 +262,7 @@ class CurveOutput(eqx.Module):
     x: Any
     dx: Any
     scales: Any
-    lu: Any
-    piv: Any
+    factors: Any
     result: Any
     evals: Any
 
@@ -270,7 +271,7 @@ def _curve_point(cfg, verify, params, x, converged, evals, scales):
     x = jax.lax.stop_gradient(x)
     # Fixed-step sensitivities: dF within 1e-8 of the exact (adaptive variational)
     # ones, measured, at a quarter of the cost.
-    dx, lu, piv = root_sensitivities(cfg, x, params, scales, exact=False)
+    dx, factors = root_sensitivities(cfg, x, params, scales, exact=False)
 
     def force_of(v, p):
         prm = Params(params.a, p[0], p[1], params.theta)
@@ -292,7 +293,7 @@ def _curve_point(cfg, verify, params, x, converged, evals, scales):
     def mask(v):
         return jnp.where(ok, v, jnp.nan)
 
-    return CurveOutput(F=mask(F), dF=mask(dF), x=mask(x), dx=mask(dx), scales=scales, lu=lu, piv=piv,
+    return CurveOutput(F=mask(F), dF=mask(dF), x=mask(x), dx=mask(dx), scales=scales, factors=factors,
                        result=result, evals=evals)
 
 
@@ -309,15 +310,15 @@ def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G
     Lanes `(a, delta, G)` (nondimensional, 1-D). With `sequential`, the cold-start
     sequence of `solve(..., sequential=True)` (lanes sorted by depth). Otherwise a
     batch in which lane i's Newton solve starts from `warm` (a `Warm` batch whose
-    `scales` are also those of the solve: with the same scales, the factors `lu`,
-    `piv` of a nearby root serve the first Newton steps, so a good warm start costs
+    `scales` are also those of the solve: with the same scales, the `factors` of a
+    nearby root serve the first Newton steps, so a good warm start costs
     one or two residual evaluations and no Jacobian), falling back to the cold start.
     Derivatives come from `root_sensitivities` (implicit differentiation, no unrolled
     iterations). With `verify`, each point gets `solve`'s dense checks and result
     codes; without, only convergence and finiteness are checked (for intermediate
     evaluations whose last one is verified).
 
-    `warm`: `(x, scales, lu, piv, use)`, batched. `outer_axis`: the name of a `vmap`
+    `warm`: `(x, scales, factors, use)`, batched. `outer_axis`: the name of a `vmap`
     this call runs under (one curve per lane of it, e.g. `CURVES`): the Newton solves'
     Jacobian branches are then decided across it too, so that they stay real branches.
     """
@@ -329,14 +330,14 @@ def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G
 
         return jax.vmap(finish)(a, delta, G, x, conv, evals, scales)
 
-    def lane(a, delta, G, x_w, scales_w, lu, piv, use):
+    def lane(a, delta, G, x_w, scales_w, factors, use):
         params = _params(cfg, a, delta, G)
         use = use & jnp.all(jnp.isfinite(x_w))
         # The warm start's scales (its factors belong to them); the cold-start
         # fallback's guesses are packed in them.
         points = (scales_w, *start_guesses(cfg, params, scales_w))
         axes = _LANES if outer_axis is None else (outer_axis, _LANES)
-        x, conv, evals, _, _ = continuation_solve(cfg, params, axes, Warm(x_w, use, lu, piv), points=points)
+        x, conv, evals, _, _ = continuation_solve(cfg, params, axes, Warm(x_w, use, factors), points=points)
         return _curve_point(cfg, verify, params, x, conv, evals, scales_w)
 
     return jax.vmap(lane, axis_name=_LANES)(a, delta, G, *warm)
@@ -461,7 +462,7 @@ def solve(
     - `n_profile_points`: approximate number of profile points on `R0 <= R <= Re`.
     - `throw`: raise `SolverError` if any case fails (use False for batches).
     - `n_segments`: shooting segments; default chosen per case from the expected
-      boundary-layer width (16 to 128; cases beyond 128 are reported, not tried).
+      boundary-layer width (16 to 1024; cases beyond 1024 are reported, not tried).
     - `rtol`: relative tolerance of the ODE integration (the force is accurate to
       about this, relative); the Newton tolerance follows it.
     - `solver`: diffrax solver: "dopri8" (default), "tsit5", "dopri5" or "kvaerno5".
