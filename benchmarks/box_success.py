@@ -69,6 +69,7 @@ def main(argv=None) -> int:
         print(lines[-1], flush=True)
         for i in np.nonzero(~ok)[0]:
             failures.append((contact, rho, *cases[i], mj.RESULTS.message(int(np.asarray(sol.result)[i]))))
+            print("  failed:", failures[-1][:6], failures[-1][6][:70], flush=True)
         if args.check:
             from tests.reference_scipy import reference_solve  # test-only dependency
 

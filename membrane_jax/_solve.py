@@ -62,10 +62,12 @@ def _is_concrete(*values: Any) -> bool:
 # The vmap axis of a batch: lanes share the decision to evaluate a Jacobian.
 _LANES = "lanes"
 
-# Beyond this many boundary-layer widths in Re - a, 1024 segments are not enough
-# (1024 / _SEGMENTS_PER_DECAY). Above 128 segments the Newton steps use the block
-# march (`_shooting.uses_march`), not a dense LU.
-MAX_DECAY_NUMBER = 780.0
+# Beyond this many boundary-layer widths in Re - a, cases are not attempted. Above
+# 128 segments the Newton steps use the block march (`_shooting.uses_march`), not a
+# dense LU. Measured (E = 3 kPa, depth 0.1 mm, gravity, stick): k = 131-550 converge
+# with 256-1024 segments (7-66 evaluations); k = 727 (1024 segments) did not converge
+# in 133 evaluations (427 s), so the limit is set below it.
+MAX_DECAY_NUMBER = 600.0
 
 
 def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray, contact: str = "stick") -> np.ndarray:

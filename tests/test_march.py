@@ -78,8 +78,8 @@ def test_forced_march_reproduces_dense_path(contact, monkeypatch):
 def test_ladder_reaches_1024_segments():
     a = np.full(5, 0.1)
     delta = np.full(5, 0.1e-3 / 0.055)
-    # Gravity numbers chosen for decay numbers ~ 50, 150, 300, 600 and beyond the limit.
-    k_target = np.array([50.0, 150.0, 300.0, 600.0, 2.0 * MAX_DECAY_NUMBER])
+    # Gravity numbers chosen for decay numbers ~ 50, 150, 300, 550 and beyond the limit.
+    k_target = np.array([50.0, 150.0, 300.0, 550.0, 2.0 * MAX_DECAY_NUMBER])
     G = np.array([1.0])
     ks = []
     Gs = []
