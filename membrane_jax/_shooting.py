@@ -373,6 +373,12 @@ def residual_and_jacobian(
     """Accurate residual and approximate dense Jacobian (`approximate_sensitivities`)
     of the cold start; with `coarse`, the coarse phase's residual and Jacobian
     (`coarse_propagate`, `coarse_sensitivities`)."""
+    r, end, S = _ends_and_sensitivities(cfg, x, args, coarse)
+    return r, _jacobian_from_sensitivities(cfg, x, args, end, S)
+
+
+def _ends_and_sensitivities(cfg: ShootingConfig, x: Array, args, coarse: bool):
+    """Residual, segment ends and Newton sensitivities at `x` (accurate or coarse)."""
     _, params, scales = args
     edge, Y = unpack(cfg, x, params, scales)
     if coarse:
@@ -381,8 +387,7 @@ def residual_and_jacobian(
     else:
         end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
         S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-    r = residual_from_ends(cfg, x, params, scales, end)
-    return r, _jacobian_from_sensitivities(cfg, x, args, end, S)
+    return residual_from_ends(cfg, x, params, scales, end), end, S
 
 
 # ---------------------------------------------------------------------------------
@@ -564,14 +569,7 @@ def residual_and_factors(cfg: ShootingConfig, x: Array, args, coarse: bool = Fal
         r, J = residual_and_jacobian(cfg, x, args, coarse)
         return r, jsl.lu_factor(J)
     _, params, scales = args
-    edge, Y = unpack(cfg, x, params, scales)
-    if coarse:
-        end = coarse_propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-        S = coarse_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-    else:
-        end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-        S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-    r = residual_from_ends(cfg, x, params, scales, end)
+    r, end, S = _ends_and_sensitivities(cfg, x, args, coarse)
     return r, march_factor(*_block_jacobian(cfg, x, params, scales, end, S))
 
 
