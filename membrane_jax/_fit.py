@@ -16,7 +16,7 @@ Data flow:
    A cold-start sequence at the start point (`curve_batch`, sequential) is the
    *anchor*: every later evaluation solves all points as one batch, each Newton solve
    started from the anchor's root moved along its tangent `dx/d(delta, G)` and using
-   the anchor's LU factors (one to three residual evaluations, no Jacobian), the
+   the anchor's Jacobian factors (one to three residual evaluations, no Jacobian), the
    cold start as fallback. The Jacobian `dF/dtheta` comes from implicit
    differentiation at each root (`root_sensitivities`: fixed-step variational
    equations, within 1e-8 of the exact ones), never from unrolled iterations. The

@@ -827,7 +827,7 @@ class Warm(eqx.Module):
 # Evaluations the first attempt at the target (stage -1: the warm start, or the
 # refined guess) may take before the continuation from the unrefined guess takes over.
 _WARM_EVALS = 12
-# Old LU factors are kept while the simplified Newton corrections contract at least
+# Old factors are kept while the simplified Newton corrections contract at least
 # this fast; slower (measured: 0.2 per iteration for 12 iterations on a soft case), a
 # fresh Jacobian is cheaper than the extra iterations.
 _KEEP_CONTRACTION = 0.1
@@ -907,7 +907,7 @@ def continuation_solve(
     only (each is just the start of the next step); the target to `cfg.newton_tol`.
 
     With `warm` (and `warm.use`), stage -1 starts from `warm.x` instead, with a fresh
-    Jacobian unless `warm` brings LU factors.
+    Jacobian unless `warm` brings factors.
 
     With `coarse`, every residual is that of the fixed-step discrete problem
     (`coarse_propagate`, about 1e-9 from the accurate one at the segment counts that
