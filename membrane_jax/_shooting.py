@@ -65,8 +65,9 @@ class ShootingConfig:
     - `max_continuation_steps`: total Newton solves allowed in the continuation.
     - `jacobian_substeps`: fixed steps per segment of the approximate Jacobians
       (`approximate_sensitivities`, `coarse_sensitivities`).
-    - `tangent_solver`: the explicit method of the coarse phase's Jacobian ("tsit5"
-      or "dopri8"; `coarse_sensitivities`).
+    - `tangent_solver`: the explicit method of the coarse phase's Jacobian ("dopri8",
+      the default: the exact Jacobian of the coarse problem, or "tsit5";
+      `coarse_sensitivities`).
     - `material`: the strain-energy law.
     """
 
@@ -81,7 +82,7 @@ class ShootingConfig:
     newton_max_iter: int = 12
     max_continuation_steps: int = 10
     jacobian_substeps: int = 1
-    tangent_solver: str = "tsit5"
+    tangent_solver: str = "dopri8"
     material: AbstractMaterial = NeoHookean()
 
     @property
@@ -320,9 +321,14 @@ def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, solver: str
     The Jacobian of the coarse phase: the tangents of `cfg.jacobian_substeps`
     fixed steps of `cfg.tangent_solver` per segment, stages unrolled (the
     derivative of an explicit Runge–Kutta step is the same step applied to the
-    variational equations). Measured against the exact sensitivities: Tsit5, one
-    step, 1.1e-5 (tested) to 3.5e-4 relative, a Newton contraction of about that per
-    iteration; Dopri8 5e-8. The volume column is the exact unit vector (no right-hand
+    variational equations). With Dopri8 and one step (the defaults) these are the
+    exact derivatives of `coarse_propagate`, so the coarse phase is a true Newton
+    method on its own discrete problem (tested). Tsit5 tangents are cheaper but only
+    1.1e-5 to 3.5e-4 (relative) from exact in mild cases and 17 % in a 64-segment
+    gravity boundary layer (slip, G = 3, measured), where the coarse Newton then
+    failed from the converged root itself; with Dopri8 tangents it converged in one
+    evaluation, and a batch of 26 slip gravity cases at 32 segments took 8.2 s instead
+    of 41.9 s (session 10). The volume column is the exact unit vector (no right-hand
     side depends on `V`); `G` is not an unknown and gets no column. Nothing returned
     to the caller depends on these: the accurate phase that follows re-solves on
     `propagate`, whose JVP gives every derivative the caller sees.
@@ -912,7 +918,7 @@ def continuation_solve(
     With `coarse`, every residual is that of the fixed-step discrete problem
     (`coarse_propagate`, about 1e-9 from the accurate one at the segment counts that
     `segments_for` picks, for a fraction of the cost) and the Jacobian comes from
-    `coarse_sensitivities` (one Tsit5 step's tangents, ~1e-5..4e-4 from exact): a
+    `coarse_sensitivities` (the exact tangents of the coarse step): a
     cheap first phase whose root warm-starts the accurate solve. `points`
     passes `cold_start_points(cfg, params)` in when the caller has them; with
     `return_factors`, the last factors of the Jacobian come back too (a sixth

@@ -25,8 +25,9 @@ from membrane_jax import _solve
 @pytest.mark.parametrize("coarse, bound", [(False, 1e-6), (True, 1e-2)])
 def test_newton_jacobian_matches_exact(contact, coarse, bound):
     # Accurate phase (Dopri8 tangents): only a structural error (column order, a missing
-    # sensitivity) could exceed 1e-6. Coarse phase (one unrolled Tsit5 step per
-    # segment, cheaper): ~1e-4 accurate; 1e-2 still keeps Newton's contraction fast.
+    # sensitivity) could exceed 1e-6. Coarse phase: the exact Jacobian of the coarse
+    # residual (one unrolled Dopri8 step per segment and its tangents), which is itself
+    # within 1e-2 of the accurate one.
     cfg = sh.ShootingConfig(contact=contact)
     C = 1e6 * 1e-3 / 3.0
     params = sh.Params(jnp.asarray(0.11), jnp.asarray(0.12), jnp.asarray(1000 * 9.81 * 0.05**2 / C),
@@ -42,10 +43,13 @@ def test_newton_jacobian_matches_exact(contact, coarse, bound):
         r_coarse = jax.jit(lambda v: sh.coarse_residual(v, args))(x)
         np.testing.assert_array_equal(np.asarray(r_approx), np.asarray(r_coarse))
         assert float(jnp.max(jnp.abs(r_coarse - r_exact))) < 1e-7
+        J_coarse = jax.jit(jax.jacfwd(lambda v: sh.coarse_residual(v, args)))(x)
+        own = float(jnp.max(jnp.abs(J_approx - J_coarse)) / jnp.max(jnp.abs(J_coarse)))
+        assert own < 1e-12, own  # same arithmetic, forward-mode AD: rounding only
     else:
         np.testing.assert_array_equal(np.asarray(r_approx), np.asarray(r_exact))
     err = float(jnp.max(jnp.abs(J_approx - J_exact)) / jnp.max(jnp.abs(J_exact)))
-    assert err < bound, err  # measured: accurate 4.3e-11 (stick), coarse 1.1e-5 (stick)
+    assert err < bound, err  # measured: accurate 4.3e-11 (stick), coarse 1.1e-5 (stick, Tsit5 tangents)
 
 
 def test_chunked_batch_matches_single_solves(monkeypatch):
