@@ -63,8 +63,9 @@ class ShootingConfig:
     - `newton_max_iter`: Newton iterations per continuation step; each Newton solve may
       take twice as many residual evaluations (trials included).
     - `max_continuation_steps`: total Newton solves allowed in the continuation.
-    - `jacobian_substeps`: fixed steps per segment of the approximate Jacobians
-      (`approximate_sensitivities`, `coarse_sensitivities`).
+    - `jacobian_substeps`: fixed steps per segment of the accurate phase's
+      approximate Jacobian (`approximate_sensitivities`; the coarse phase's takes the
+      steps of its own discrete problem, `_COARSE_STEPS`).
     - `tangent_solver`: the explicit method of the coarse phase's Jacobian ("dopri8",
       the default: the exact Jacobian of the coarse problem, or "tsit5";
       `coarse_sensitivities`).
@@ -318,11 +319,11 @@ def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, solver: str
                          with_G: bool = False):
     """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply.
 
-    The Jacobian of the coarse phase: the tangents of `cfg.jacobian_substeps`
-    fixed steps of `cfg.tangent_solver` per segment, stages unrolled (the
-    derivative of an explicit Runge–Kutta step is the same step applied to the
-    variational equations). With Dopri8 and one step (the defaults) these are the
-    exact derivatives of `coarse_propagate`, so the coarse phase is a true Newton
+    The Jacobian of the coarse phase: per segment, the tangents of the
+    `_COARSE_STEPS` fixed steps of `coarse_propagate` taken with
+    `cfg.tangent_solver`, stages unrolled (the derivative of an explicit Runge–Kutta
+    step is the same step applied to the variational equations). With Dopri8 (the
+    default, `coarse_propagate`'s own tableau) these are the exact derivatives of `coarse_propagate`, so the coarse phase is a true Newton
     method on its own discrete problem (tested). Tsit5 tangents are cheaper but only
     1.1e-5 to 3.5e-4 (relative) from exact in mild cases and 17 % in a 64-segment
     gravity boundary layer (slip, G = 3, measured), where the coarse Newton then
@@ -345,7 +346,7 @@ def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, solver: str
         def f(v):
             P, R = P0 + v[5], R0 + v[6]
             GG = G + v[7] if with_G else G
-            return _fixed_steps(cfg, tableau, cfg.jacobian_substeps, u0, u1, y0 + v[:5], P, R, GG, scales)
+            return _fixed_steps(cfg, tableau, _COARSE_STEPS, u0, u1, y0 + v[:5], P, R, GG, scales)
 
         _, dS = jax.vmap(lambda t: jax.jvp(f, (jnp.zeros(k + 1),), (t,)), out_axes=(None, 1))(tangents)
         return jnp.concatenate([dS[:, :4], jnp.eye(5)[:, 4:], dS[:, 4:]], axis=1)
@@ -884,6 +885,7 @@ def continuation_solve(
     coarse: bool = False,
     points: tuple[Scales, Array, Array] | None = None,
     return_factors: bool = False,
+    eval_cap: Array | None = None,
 ):
     """Cold-start solve of one case (one lane of a `vmap` named `axis_name`).
 
@@ -922,7 +924,10 @@ def continuation_solve(
     cheap first phase whose root warm-starts the accurate solve. `points`
     passes `cold_start_points(cfg, params)` in when the caller has them; with
     `return_factors`, the last factors of the Jacobian come back too (a sixth
-    element), for a `Warm` start of the next phase.
+    element), for a `Warm` start of the next phase. `eval_cap` (traced int): stop
+    after this many residual evaluations even though the budget is not spent (the
+    lane then reports no convergence); `solve` uses it to stop slow lanes of a batch
+    early and re-solve them apart (`_solve._solve_chunked`).
 
     **Returns:** `(x, converged, residual evaluations, Newton solves, scales)`; `x` is
     scaled by `scales`.
@@ -1051,7 +1056,8 @@ def continuation_solve(
         return jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, c)
 
     def cond(c):
-        return ~finished(c) & (c.evals < total_evals + _WARM_EVALS)
+        keep_going = ~finished(c) & (c.evals < total_evals + _WARM_EVALS)
+        return keep_going if eval_cap is None else keep_going & (c.evals < eval_cap)
 
     factors0, have_factors = identity_factors(cfg), jnp.array(False)
     # Stage -1, the first attempt at the target itself: from the warm start, or from
@@ -1100,7 +1106,8 @@ def continuation_solve(
 
 
 def two_phase_solve(
-    cfg: ShootingConfig, params: Params, axis_name: str | None = None, warm: Warm | None = None
+    cfg: ShootingConfig, params: Params, axis_name: str | None = None, warm: Warm | None = None,
+    eval_cap: Array | None = None,
 ) -> tuple[Array, Array, Array, Array, Scales]:
     """`continuation_solve` in two phases: the whole cold start (or the warm start
     `warm`) on the coarse fixed-step problem, then the accurate problem warm-started
@@ -1108,15 +1115,18 @@ def two_phase_solve(
     fails, or its root does not lead to an accurate one within `_WARM_EVALS`
     evaluations, the accurate cold start runs as if there had been no coarse phase.
 
+    `eval_cap`: as in `continuation_solve`, for both phases together.
+
     **Returns:** as `continuation_solve`; the evaluation and Newton-solve counts are
     those of both phases together.
     """
     points = cold_start_points(cfg, params)
     x_c, conv_c, evals_c, n_c, _, factors = continuation_solve(
-        cfg, params, axis_name, warm, coarse=True, points=points, return_factors=True
+        cfg, params, axis_name, warm, coarse=True, points=points, return_factors=True, eval_cap=eval_cap
     )
     accurate_warm = Warm(x=x_c, use=conv_c, factors=factors)
-    x, conv, evals, n, scales = continuation_solve(cfg, params, axis_name, accurate_warm, points=points)
+    x, conv, evals, n, scales = continuation_solve(cfg, params, axis_name, accurate_warm, points=points,
+                                                   eval_cap=None if eval_cap is None else eval_cap - evals_c)
     return x, conv, evals + evals_c, n + n_c, scales
 
 

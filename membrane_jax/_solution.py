@@ -81,7 +81,8 @@ class Solution(eqx.Module):
     - `success`, `result` (code, see `RESULTS`), `message` (property),
       `iterations` (cold-start Newton iterations, i.e. residual evaluations, all
       continuation steps together; for a cold start, the coarse and the accurate
-      phase's evaluations added, though a coarse one costs several times less).
+      phase's evaluations added, though a coarse one costs several times less; a
+      lane that took a second attempt, see `solve`, counts both).
     - `contact`: the edge law used ("stick", "slip" (A4) or "rounded").
     - `profiles`: `Profiles` when requested, else None.
 

@@ -10,6 +10,7 @@ it would only repeat a converged Newton step, and it costs compile time.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import Any
@@ -29,11 +30,13 @@ from ._shooting import (
     Warm,
     _any,
     check_state,
+    cold_start_points,
     continuation_solve,
     dense_states,
     forces,
     residual,
     root_sensitivities,
+    scale_vector,
     start_guesses,
     two_phase_solve,
     unpack,
@@ -125,9 +128,11 @@ def make_config(contact: str, n_segments: int, rtol: float = 1e-10, solver: str 
     )
 
 
-def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, a, delta, G):
+def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool, eval_cap, a, delta, G):
     params = _params(cfg, a, delta, G)
-    x_cold, converged, iterations, _, scales = two_phase_solve(cfg, jax.lax.stop_gradient(params), axis_name=_LANES)
+    x_cold, converged, iterations, _, scales = two_phase_solve(
+        cfg, jax.lax.stop_gradient(params), axis_name=_LANES, eval_cap=eval_cap
+    )
     return _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, converged, iterations, scales)
 
 
@@ -236,9 +241,12 @@ def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, con
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
 def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool,
-                 sequential: bool, a, delta, G):
+                 sequential: bool, a, delta, G, eval_cap=None):
+    """The lanes `(a, delta, G)` solved as one `vmap`-ed batch (or, with
+    `sequential`, one warm-started sequence). `eval_cap` (traced int, batches only):
+    each lane's cap on residual evaluations, see `STRAGGLER_CAP`."""
     if not sequential:
-        lane = functools.partial(_solve_lane, cfg, polish_tol, n_profile, differentiable)
+        lane = functools.partial(_solve_lane, cfg, polish_tol, n_profile, differentiable, eval_cap)
         return jax.vmap(lane, axis_name=_LANES)(a, delta, G)
     x, conv, evals, scales = _solve_sequence(cfg, *jax.lax.stop_gradient((a, delta, G)))
 
@@ -247,6 +255,40 @@ def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, differe
         return _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x, conv, evals, scales)
 
     return jax.vmap(finish)(a, delta, G, x, conv, evals, scales)
+
+
+def _slip_lane_via_stick(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
+    """One slip lane solved from the stick solution of the same case: the stick cold
+    start (`two_phase_solve` with the stick edge law, same segments), its root read
+    as a slip start (`R0 = a`, the hoop strain at the edge 0, every node and `P0` as
+    they are), then the slip solve warm-started there. Where the membrane hardly
+    slides (thin gravity boundary layers at small depth) this converges in a few
+    evaluations where slip's own cold start does not (measured: E = 3 kPa, depth
+    0.1 mm, h0 0.49 mm, a/Re 0.165, 128 segments: stick 8 evaluations, then slip 6;
+    slip's own cold start failed after 224). Lanes whose stick solve fails are
+    reported as not converged without a slip attempt."""
+    cfg_st = dataclasses.replace(cfg, contact="stick")
+    params = _params(cfg, a, delta, G)
+    params_st = jax.lax.stop_gradient(_params(cfg_st, a, delta, G))
+    x_st, conv_st, evals_st, _, scales_st = two_phase_solve(cfg_st, params_st, axis_name=_LANES)
+    phys = x_st * scale_vector(cfg_st, scales_st)
+    points = cold_start_points(cfg, jax.lax.stop_gradient(params))
+    phys = jnp.concatenate([phys[: cfg_st.n_head], jnp.zeros(1), phys[cfg_st.n_head :]])
+    x0 = phys / scale_vector(cfg, points[0])
+    # No slip attempt (cap 0) where stick failed: it would repeat slip's own cold start.
+    cap = jnp.where(conv_st, _NO_CAP, 0)
+    x, converged, evals, _, scales = two_phase_solve(
+        cfg, jax.lax.stop_gradient(params), _LANES, Warm(x=x0, use=conv_st), eval_cap=cap
+    )
+    return _finish_lane(cfg, polish_tol, n_profile, False, params, x, converged & conv_st, evals + evals_st,
+                        scales)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _slip_batch_via_stick(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
+    """`_slip_lane_via_stick` over a batch (the fallback of slip lanes that failed)."""
+    lane = functools.partial(_slip_lane_via_stick, cfg, polish_tol, n_profile)
+    return jax.vmap(lane, axis_name=_LANES)(a, delta, G)
 
 
 class CurveOutput(eqx.Module):
@@ -364,35 +406,110 @@ def curve_check(cfg: ShootingConfig, a, delta, G, out: CurveOutput):
 # padded to the next power of two, so that few batch shapes are ever compiled.
 CHUNK = 128
 
+# Stragglers. In a batch of 64 segments or more (`_CAP_MIN_SEGMENTS`, where one
+# evaluation costs 10-100x that at 16 segments), a lane's cold start (both phases
+# together) may take at most `STRAGGLER_CAP` residual evaluations (the full budget is
+# `ShootingConfig.max_continuation_steps * 2 * newton_max_iter + 12`, 252 by
+# default); the lanes stopped by that cap are then re-solved, from the cold start and
+# with the full budget, in a batch of their own (a few lanes: each evaluation costs
+# a fraction of the full batch's). A lane that finished below the cap never saw it,
+# and a capped one is solved again in full, so the cap changes no outcome (slip lanes
+# first try the start from stick, see `_rescue`, which can only add successes).
+# Below 64 segments a lockstep batch costs little and the second attempt's programs
+# would cost more to compile than they save (measured, 16 segments, 179 slip lanes:
+# 8 s warm in lockstep).
+STRAGGLER_CAP = 64
+_CAP_MIN_SEGMENTS = 64
+_NO_CAP = np.int32(2**30)
+
 
 def _padded_size(n: int) -> int:
     return min(CHUNK, 1 << max(0, math.ceil(math.log2(max(n, 1)))))
 
 
+def _pad(v, size: int, xp):
+    """`v` (lanes first) padded to `size` lanes by repeating its last lane."""
+    if v.shape[0] == size:
+        return v
+    return xp.concatenate([v, xp.repeat(v[-1:], size - v.shape[0], axis=0)])
+
+
 def _solve_chunked(cfg, polish_tol, n_profile, differentiable, sequential, a, delta, G):
     """`_solve_batch` over chunks of at most `CHUNK` lanes (padding repeats the last
-    lane; padded lanes are dropped), concatenated."""
+    lane; padded lanes are dropped), concatenated; concrete batches re-solve their
+    stragglers apart (see `STRAGGLER_CAP`)."""
     n = a.shape[0]
     xp = np if isinstance(a, np.ndarray) else jnp
     # A sequence gains nothing from a power of two: pad it to a multiple of 8 only.
     size = min(CHUNK, 8 * math.ceil(n / 8)) if sequential else _padded_size(n)
+    capped = xp is np and not sequential and size > 1 and cfg.n_segments >= _CAP_MIN_SEGMENTS
+    cap = np.int32(STRAGGLER_CAP) if capped else _NO_CAP
     parts = []
     for start in range(0, n, size):
         stop = min(start + size, n)
-
-        def padded(v, start=start, stop=stop):
-            chunk = v[start:stop]
-            if stop - start < size:
-                chunk = xp.concatenate([chunk, xp.repeat(chunk[-1:], size - (stop - start))])
-            return chunk
-
-        out = _solve_batch(cfg, polish_tol, n_profile, differentiable, sequential, padded(a), padded(delta), padded(G))
+        lanes = [_pad(v[start:stop], size, xp) for v in (a, delta, G)]
+        out = _solve_batch(cfg, polish_tol, n_profile, differentiable, sequential, *lanes,
+                           eval_cap=None if sequential else cap)
         if xp is np:
             out = jax.device_get(out)  # one transfer; the rest is NumPy
-        parts.append(jax.tree_util.tree_map(lambda leaf, m=stop - start: leaf[:m], out))
+        out = jax.tree_util.tree_map(lambda leaf, m=stop - start: leaf[:m], out)
+        if xp is np and not sequential:
+            out = _rescue(cfg, polish_tol, n_profile, [v[:stop - start] for v in lanes], out, capped)
+        parts.append(out)
     if len(parts) == 1:
         return parts[0]
     return jax.tree_util.tree_map(lambda *leaves: xp.concatenate(leaves), *parts)
+
+
+_UNCONVERGED = (RESULTS.no_convergence, RESULTS.no_convergence_steep)
+
+
+def _merge(out: _LaneOutput, idx: np.ndarray, again: _LaneOutput, take: np.ndarray) -> _LaneOutput:
+    """`out` (NumPy) with lanes `idx[take]` replaced by `again[take]` (lanes of
+    `again` in the order of `idx`), the residual evaluations of both attempts added."""
+    rows = idx[take]
+
+    def merge(old, new):
+        merged = np.array(old)
+        merged[rows] = new[: idx.size][take]
+        return merged
+
+    merged = jax.tree_util.tree_map(merge, out, again)
+    iterations = np.array(out.iterations)
+    iterations[idx] += again.iterations[: idx.size]
+    return eqx.tree_at(lambda o: o.iterations, merged, iterations)
+
+
+def _rescue(cfg, polish_tol, n_profile, lanes, out: _LaneOutput, capped: bool) -> _LaneOutput:
+    """Second attempts at the lanes of a concrete batch (`out`, NumPy) that did not
+    converge:
+
+    1. slip only, lanes with `no_convergence`: from the stick solution of the same
+       case (`_slip_lane_via_stick`); its outcome is kept wherever that solve
+       converged (success, or a fold);
+    2. with the straggler cap (`STRAGGLER_CAP`): the lanes that the cap may have
+       stopped and that are still not converged are solved again, from the cold start
+       with the full budget, apart (a lane that failed in its own right at the cap is
+       solved again all the same).
+    """
+    first_evals = np.array(out.iterations)
+    if cfg.contact == "slip":
+        # Not the lanes stopped near the fold (`no_convergence_steep`): stick folds
+        # there first.
+        idx = np.nonzero(out.result == RESULTS.no_convergence)[0]
+        if idx.size:
+            size = _padded_size(idx.size)
+            sub = [_pad(v[idx], size, np) for v in lanes]
+            again = jax.device_get(_slip_batch_via_stick(cfg, polish_tol, n_profile, *sub))
+            out = _merge(out, idx, again, ~np.isin(again.result[: idx.size], _UNCONVERGED))
+    if capped:
+        idx = np.nonzero(np.isin(out.result, _UNCONVERGED) & (first_evals >= STRAGGLER_CAP))[0]
+        if idx.size:
+            size = _padded_size(idx.size)
+            sub = [_pad(v[idx], size, np) for v in lanes]
+            again = jax.device_get(_solve_batch(cfg, polish_tol, n_profile, False, False, *sub, eval_cap=_NO_CAP))
+            out = _merge(out, idx, again, np.ones(idx.size, bool))
+    return out
 
 
 def _profiles_si(cfg, out: _LaneOutput, a, Re, C, n_under: int = 16) -> Profiles:
@@ -445,7 +562,11 @@ def solve(
     """Solve the indentation of a membrane on an incompressible liquid.
 
     Array-valued parameters broadcast together and are solved as one `vmap`-ed batch
-    in which every case succeeds or fails on its own. `jax.grad` / `jax.jacfwd` of
+    in which every case succeeds or fails on its own. Cases that do not converge get
+    second attempts (concrete inputs only): slip cases from the stick solution of the
+    same case, and in batches of 64 shooting segments or more, where a case stops
+    after 64 residual evaluations so as not to hold up the others, from the cold
+    start again with the full budget, apart (see `STRAGGLER_CAP`). `jax.grad` / `jax.jacfwd` of
     the outputs with respect to any numeric parameter work (implicit differentiation
     of the shooting root); under such a transform the inputs are not validated.
 

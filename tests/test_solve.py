@@ -241,6 +241,47 @@ def test_vmap_matches_loop():
     assert not sol.success[h.I_FOLD] and np.all(sol.success[: h.I_FOLD])
 
 
+@pytest.mark.parametrize("contact", ["stick", "slip"])
+def test_stragglers_are_resolved_apart(monkeypatch, contact):
+    """A batch's lanes stopped by the straggler cap get a second attempt: with the cap
+    at 4 evaluations (below what any cold start needs) and applied at 16 segments
+    (by default only from 64), the batch gives the same
+    results as with the default cap, every lane's work counted (both attempts).
+    Stick lanes are re-solved apart with the full budget; slip lanes first from the
+    stick solution of the same case (`_solve._slip_lane_via_stick`), which must land
+    on the same slip root. Without the second attempt the capped lanes would report
+    no convergence."""
+    from membrane_jax import _solve
+
+    base = h.default_batch(contact)
+    monkeypatch.setattr(_solve, "STRAGGLER_CAP", 4)
+    monkeypatch.setattr(_solve, "_CAP_MIN_SEGMENTS", h.SEGMENTS)
+    via_stick = []
+    route = _solve._slip_batch_via_stick
+
+    def spy(*args):
+        out = route(*args)
+        via_stick.append(np.asarray(out.result))
+        return out
+
+    monkeypatch.setattr(_solve, "_slip_batch_via_stick", spy)
+    capped = h.batch_solve(contact, h.BATCH_CASES)
+    assert np.array_equal(capped.result, base.result)
+    if contact == "slip":
+        # The start from stick was taken and converged for most lanes.
+        assert len(via_stick) == 1 and np.sum(via_stick[0] == RESULTS.successful) >= len(h.BATCH_CASES) // 2
+    else:
+        assert not via_stick
+    retried = capped.iterations > base.iterations
+    assert retried.sum() >= len(h.BATCH_CASES) // 2, (capped.iterations, base.iterations)
+    assert np.all(capped.iterations[retried] >= 4 + 1)
+    ok = base.success
+    for field in ("force", "pressure", "R0", "edge_angle"):
+        np.testing.assert_allclose(getattr(capped, field)[ok], getattr(base, field)[ok], rtol=1e-9, atol=0,
+                                   err_msg=field)
+    assert np.all(np.isnan(capped.force[~ok]))
+
+
 def test_broadcast_shape():
     """Inputs broadcast: a (2, 1) E against (1, 8) depths gives (2, 8) outputs (16 lanes,
     the width of the default stick program, so nothing new is compiled)."""
