@@ -323,8 +323,9 @@ def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, solver: str
     `_COARSE_STEPS` fixed steps of `coarse_propagate` taken with
     `cfg.tangent_solver`, stages unrolled (the derivative of an explicit Runge–Kutta
     step is the same step applied to the variational equations). With Dopri8 (the
-    default, `coarse_propagate`'s own tableau) these are the exact derivatives of `coarse_propagate`, so the coarse phase is a true Newton
-    method on its own discrete problem (tested). Tsit5 tangents are cheaper but only
+    default, `coarse_propagate`'s own tableau) these are the exact derivatives of
+    `coarse_propagate`, so the coarse phase is a true Newton method on its own
+    discrete problem (tested). Tsit5 tangents are cheaper but only
     1.1e-5 to 3.5e-4 (relative) from exact in mild cases and 17 % in a 64-segment
     gravity boundary layer (slip, G = 3, measured), where the coarse Newton then
     failed from the converged root itself; with Dopri8 tangents it converged in one
@@ -1107,7 +1108,7 @@ def continuation_solve(
 
 def two_phase_solve(
     cfg: ShootingConfig, params: Params, axis_name: str | None = None, warm: Warm | None = None,
-    eval_cap: Array | None = None,
+    eval_cap: Array | None = None, points: tuple[Scales, Array, Array] | None = None,
 ) -> tuple[Array, Array, Array, Array, Scales]:
     """`continuation_solve` in two phases: the whole cold start (or the warm start
     `warm`) on the coarse fixed-step problem, then the accurate problem warm-started
@@ -1115,12 +1116,13 @@ def two_phase_solve(
     fails, or its root does not lead to an accurate one within `_WARM_EVALS`
     evaluations, the accurate cold start runs as if there had been no coarse phase.
 
-    `eval_cap`: as in `continuation_solve`, for both phases together.
+    `eval_cap`: as in `continuation_solve`, for both phases together. `points`:
+    `cold_start_points(cfg, params)`, when the caller has them already.
 
     **Returns:** as `continuation_solve`; the evaluation and Newton-solve counts are
     those of both phases together.
     """
-    points = cold_start_points(cfg, params)
+    points = cold_start_points(cfg, params) if points is None else points
     x_c, conv_c, evals_c, n_c, _, factors = continuation_solve(
         cfg, params, axis_name, warm, coarse=True, points=points, return_factors=True, eval_cap=eval_cap
     )

@@ -278,7 +278,7 @@ def _slip_lane_via_stick(cfg: ShootingConfig, polish_tol: float, n_profile: int,
     # No slip attempt (cap 0) where stick failed: it would repeat slip's own cold start.
     cap = jnp.where(conv_st, _NO_CAP, 0)
     x, converged, evals, _, scales = two_phase_solve(
-        cfg, jax.lax.stop_gradient(params), _LANES, Warm(x=x0, use=conv_st), eval_cap=cap
+        cfg, jax.lax.stop_gradient(params), _LANES, Warm(x=x0, use=conv_st), eval_cap=cap, points=points
     )
     return _finish_lane(cfg, polish_tol, n_profile, False, params, x, converged & conv_st, evals + evals_st,
                         scales)

@@ -282,6 +282,37 @@ def test_stragglers_are_resolved_apart(monkeypatch, contact):
     assert np.all(np.isnan(capped.force[~ok]))
 
 
+
+@pytest.mark.slow
+def test_slip_from_stick_thin_layer_matches_reference(monkeypatch):
+    """A case of issue 2's box that only the start from stick solves (a thin gravity
+    boundary layer at small depth, 128 segments: slip's own cold start runs out of
+    evaluations; measured, session 11): the second attempt is taken, converges, and
+    its force, P0 and R0 agree with SciPy solve_bvp (tol 1e-10) to 1e-8 relative.
+    Compiles the 128-segment slip and stick programs (~3 min): slow."""
+    from membrane_jax import _solve
+
+    via_stick = []
+    route = _solve._slip_batch_via_stick
+
+    def spy(*args):
+        out = route(*args)
+        via_stick.append(np.asarray(out.result))
+        return out
+
+    monkeypatch.setattr(_solve, "_slip_batch_via_stick", spy)
+    a, ratio = 5.5e-3, float(np.geomspace(0.05, 0.3, 4)[2])  # the box's a/Re = 0.165
+    c = h.case(3e3, 0.1e-3, h0=float(np.geomspace(0.2e-3, 3e-3, 4)[1]), a=a, Re=a / ratio)
+    sol = membrane_jax.solve(c["E"], c["h0"], c["depth"], "slip", c["a"], c["Re"], c["rho"], c["g"],
+                             throw=False)
+    assert len(via_stick) == 1 and via_stick[0][0] == RESULTS.successful
+    assert bool(sol.success), sol.message
+    ref = h.reference_case("slip", c)
+    assert ref["success"] and ref["tol_met"] is not None
+    for ours, key in ((sol.force, "force"), (sol.pressure, "pressure"), (sol.R0, "R0")):
+        assert h.rel(ours, ref[key]) < h.REL_TOL_REFERENCE, (key, float(ours), ref[key])
+
+
 def test_broadcast_shape():
     """Inputs broadcast: a (2, 1) E against (1, 8) depths gives (2, 8) outputs (16 lanes,
     the width of the default stick program, so nothing new is compiled)."""
