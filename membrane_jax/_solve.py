@@ -490,18 +490,27 @@ def _rescue(cfg, polish_tol, n_profile, lanes, out: _LaneOutput, capped: bool) -
     2. with the straggler cap (`STRAGGLER_CAP`): the lanes that the cap may have
        stopped and that are still not converged are solved again, from the cold start
        with the full budget, apart (a lane that failed in its own right at the cap is
-       solved again all the same).
+       solved again all the same);
+    3. slip only: lanes that step 2 left with `no_convergence` and that step 1 did not
+       try (they had stopped at the cap near the fold, `no_convergence_steep`) get the
+       start from stick after all.
     """
     first_evals = np.array(out.iterations)
-    if cfg.contact == "slip":
+    tried = np.zeros(first_evals.shape, bool)
+
+    def via_stick(out):
         # Not the lanes stopped near the fold (`no_convergence_steep`): stick folds
         # there first.
-        idx = np.nonzero(out.result == RESULTS.no_convergence)[0]
-        if idx.size:
-            size = _padded_size(idx.size)
-            sub = [_pad(v[idx], size, np) for v in lanes]
-            again = jax.device_get(_slip_batch_via_stick(cfg, polish_tol, n_profile, *sub))
-            out = _merge(out, idx, again, ~np.isin(again.result[: idx.size], _UNCONVERGED))
+        idx = np.nonzero((out.result == RESULTS.no_convergence) & ~tried)[0]
+        if not idx.size:
+            return out
+        tried[idx] = True
+        sub = [_pad(v[idx], _padded_size(idx.size), np) for v in lanes]
+        again = jax.device_get(_slip_batch_via_stick(cfg, polish_tol, n_profile, *sub))
+        return _merge(out, idx, again, ~np.isin(again.result[: idx.size], _UNCONVERGED))
+
+    if cfg.contact == "slip":
+        out = via_stick(out)
     if capped:
         idx = np.nonzero(np.isin(out.result, _UNCONVERGED) & (first_evals >= STRAGGLER_CAP))[0]
         if idx.size:
@@ -509,6 +518,8 @@ def _rescue(cfg, polish_tol, n_profile, lanes, out: _LaneOutput, capped: bool) -
             sub = [_pad(v[idx], size, np) for v in lanes]
             again = jax.device_get(_solve_batch(cfg, polish_tol, n_profile, False, False, *sub, eval_cap=_NO_CAP))
             out = _merge(out, idx, again, np.ones(idx.size, bool))
+            if cfg.contact == "slip":
+                out = via_stick(out)
     return out
 
 

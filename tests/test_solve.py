@@ -283,6 +283,53 @@ def test_stragglers_are_resolved_apart(monkeypatch, contact):
 
 
 
+
+def test_rescue_order_of_second_attempts(monkeypatch):
+    """`_solve._rescue`'s bookkeeping, with both second attempts replaced by fakes
+    (lane ids carried in `a`): a slip lane stopped at the cap near the fold
+    (`no_convergence_steep`) is first re-solved with the full budget and, when that
+    ends in plain `no_convergence`, then tried from stick; a plain `no_convergence`
+    lane is tried from stick once, first; an uncapped steep lane is left alone; the
+    evaluations of every attempt are added."""
+    from membrane_jax import _solve
+
+    cap = _solve.STRAGGLER_CAP
+    calls = []
+
+    def out_of(result, iterations, F):
+        n = len(result)
+        z = np.zeros(n)
+        return _solve._LaneOutput(F=np.asarray(F, float), Fm=z, Fp=z, P0=z, R0=z, alpha0=z, T_s0=z, lam_s0=z,
+                                  lam_phi0=z, min_T_phi=z, first_integral_error=z,
+                                  result=np.asarray(result, np.int32), iterations=np.asarray(iterations),
+                                  profile=None)
+
+    def fake_retry(cfg, polish_tol, n_profile, differentiable, sequential, a, delta, G, eval_cap):
+        calls.append(("retry", sorted(set(np.asarray(a).astype(int).tolist()))))
+        assert eval_cap == _solve._NO_CAP
+        return out_of([RESULTS.no_convergence] * len(a), [100] * len(a), np.full(len(a), np.nan))
+
+    def fake_via_stick(cfg, polish_tol, n_profile, a, delta, G):
+        calls.append(("stick", sorted(set(np.asarray(a).astype(int).tolist()))))
+        return out_of([RESULTS.successful] * len(a), [20] * len(a), 10.0 + np.asarray(a))
+
+    monkeypatch.setattr(_solve, "_solve_batch", fake_retry)
+    monkeypatch.setattr(_solve, "_slip_batch_via_stick", fake_via_stick)
+    nc, steep, ok = RESULTS.no_convergence, RESULTS.no_convergence_steep, RESULTS.successful
+    out = out_of([steep, ok, nc, steep], [cap, 5, cap, 10], [np.nan, 1.0, np.nan, np.nan])
+    lanes = [np.arange(4.0), np.ones(4), np.ones(4)]
+    cfg = _solve.make_config("slip", 64)
+    res = _solve._rescue(cfg, 0.0, 0, lanes, out, capped=True)
+    assert calls == [("stick", [2]), ("retry", [0]), ("stick", [0])]
+    assert res.result.tolist() == [ok, ok, ok, steep]
+    assert res.F.tolist()[:3] == [10.0, 1.0, 12.0] and np.isnan(res.F[3])
+    assert res.iterations.tolist() == [cap + 100 + 20, 5, cap + 20, 10]
+    # Stick lanes never take the start from stick.
+    calls.clear()
+    res = _solve._rescue(_solve.make_config("stick", 64), 0.0, 0, lanes, out, capped=True)
+    assert calls == [("retry", [0, 2])]
+
+
 @pytest.mark.slow
 def test_slip_from_stick_thin_layer_matches_reference(monkeypatch):
     """A case of issue 2's box that only the start from stick solves (a thin gravity
