@@ -241,6 +241,10 @@ def test_vmap_matches_loop():
     assert not sol.success[h.I_FOLD] and np.all(sol.success[: h.I_FOLD])
 
 
+# ~3 min per law (two more compiled programs each): slow since session 12, when the
+# default run came near the CI limit on a slow day (`_rescue`'s logic is tested by
+# `test_rescue_order_of_second_attempts` in the default run).
+@pytest.mark.slow
 @pytest.mark.parametrize("contact", ["stick", "slip"])
 def test_stragglers_are_resolved_apart(monkeypatch, contact):
     """A batch's lanes stopped by the straggler cap get a second attempt: with the cap
