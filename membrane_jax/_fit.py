@@ -526,7 +526,10 @@ def _lm_core(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, 
 
     solver = _LevenbergMarquardt(rtol=tol, atol=tol, verbose=_VERBOSE)
     out = optx.least_squares(fn, solver, {"theta": theta0}, has_aux=True, max_steps=max_steps, throw=False)
-    F, J, (curve, delta, G) = out.aux
+    # The aux of the returned point is the solver state's: optimistix's `out.aux` is
+    # that of the accepted point before it (its `step` returns the previous aux), so
+    # the forces, Jacobian and anchor would lag one accepted step behind `E`.
+    F, J, (curve, delta, G) = out.state.aux
     codes = curve_check(cfg, a / Re * jnp.ones_like(delta), delta, G * jnp.ones_like(delta), curve)
     curve = eqx.tree_at(lambda c: c.result, curve, codes)
     return out.value["theta"], F, J, (curve, delta, G), out.result == optx.RESULTS.successful, out.stats["num_steps"]

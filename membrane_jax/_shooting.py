@@ -869,12 +869,17 @@ def refined_start(cfg: ShootingConfig, params: Params, scales: Scales) -> Array:
     return pack_guess(cfg, guess_nodes(cfg, target, refined=True), scales)
 
 
-def cold_start_points(cfg: ShootingConfig, params: Params) -> tuple[Scales, Array, Array]:
-    """`(scales, x_direct, x_easy)`: the scales (from the unrefined guess of the direct
-    base problem) and `start_guesses` in them (computed once, shared by the coarse and
-    accurate phases of `continuation_solve`)."""
+def cold_start_scales(cfg: ShootingConfig, params: Params) -> Scales:
+    """The scales of `continuation_solve`'s unknowns: from the unrefined guess of the
+    direct base problem."""
     guess_direct = guess_nodes(cfg, _params_at(cfg, params, 0.0, True))
-    scales = scales_from_guess(params, guess_direct[0], guess_direct[1])
+    return scales_from_guess(params, guess_direct[0], guess_direct[1])
+
+
+def cold_start_points(cfg: ShootingConfig, params: Params) -> tuple[Scales, Array, Array]:
+    """`(scales, x_direct, x_easy)`: `cold_start_scales` and `start_guesses` in them
+    (computed once, shared by the coarse and accurate phases of `continuation_solve`)."""
+    scales = cold_start_scales(cfg, params)
     return (scales, *start_guesses(cfg, params, scales))
 
 
@@ -884,7 +889,7 @@ def continuation_solve(
     axis_name: str | None = None,
     warm: Warm | None = None,
     coarse: bool = False,
-    points: tuple[Scales, Array, Array] | None = None,
+    points: tuple[Scales, Array | None, Array | None] | None = None,
     return_factors: bool = False,
     eval_cap: Array | None = None,
 ):
@@ -923,7 +928,9 @@ def continuation_solve(
     `segments_for` picks, for a fraction of the cost) and the Jacobian comes from
     `coarse_sensitivities` (the exact tangents of the coarse step): a
     cheap first phase whose root warm-starts the accurate solve. `points`
-    passes `cold_start_points(cfg, params)` in when the caller has them; with
+    passes `cold_start_points(cfg, params)` in when the caller has them, or
+    `(scales, None, None)` to have the base problems' guesses computed only when a
+    lane falls back to them (warm-started batches); with
     `return_factors`, the last factors of the Jacobian come back too (a sixth
     element), for a `Warm` start of the next phase. `eval_cap` (traced int): stop
     after this many residual evaluations even though the budget is not spent (the
@@ -940,11 +947,15 @@ def continuation_solve(
         return _params_at(cfg, params, s, gravity_from_start)
 
     scales, x_direct, x_easy = cold_start_points(cfg, params) if points is None else points
+    # `points = (scales, None, None)`: the base problems' guesses are computed only when
+    # some lane falls back to them (a warm-started batch rarely does; measured, eagerly
+    # they cost ~4.4 ms per 24-lane evaluation of the fit's model).
+    lazy_guesses = x_direct is None
     needs_continuation = (params.G > 0.0) | (theta_target > 0.0) | (params.delta > delta_easy)
     # Stage 0 solves the target itself unless the edge law is stick (slip and rounded:
     # `theta = 0` throughout, and stage 0 has the target's gravity and depth).
     direct_is_target = theta_target == 0.0
-    m = x_direct.shape[0]
+    m = cfg.n_unknowns
     lam_min = 1e-3
     max_evals = 2 * cfg.newton_max_iter
     total_evals = cfg.max_continuation_steps * max_evals
@@ -1026,7 +1037,15 @@ def continuation_solve(
         # Stage -1 (warm start of the target): success ends, failure goes to stage 0.
         stage_new = jnp.where(ok & (stage <= 0), 2, jnp.minimum(stage + 1, 2))
         s_try = jnp.where(stage_new < 2, 0.0, jnp.minimum(1.0, s_new + ds))
-        x_next = jnp.where(stage_new == 1, x_easy, jnp.where(stage_new == 0, x_direct, x_base))
+        if lazy_guesses:
+            guesses = jax.lax.cond(
+                _any(active & done & (stage_new < 2), axis_name),
+                lambda: start_guesses(cfg, params, scales),
+                lambda: (jnp.zeros(m), jnp.zeros(m)),
+            )
+        else:
+            guesses = (x_direct, x_easy)
+        x_next = jnp.where(stage_new == 1, guesses[1], jnp.where(stage_new == 0, guesses[0], x_base))
         gravity_try = jnp.where(stage_new == 1, False, jnp.where(stage_new == 0, True, gravity_on))
 
         def pick(after_solve, during):

@@ -31,13 +31,13 @@ from ._shooting import (
     _any,
     check_state,
     cold_start_points,
+    cold_start_scales,
     continuation_solve,
     dense_states,
     forces,
     residual,
     root_sensitivities,
     scale_vector,
-    start_guesses,
     two_phase_solve,
     unpack,
 )
@@ -157,10 +157,16 @@ def _solve_sequence(cfg: ShootingConfig, a, delta, G, axis_name: str | None = No
         # the two phases (in a batch of sequences: when any lane needs a cold start,
         # all take the two phases, the warm ones warm-started in both).
         cold = _any(have < 1, axis_name)
+
+        def warm_solve():
+            # The cold start's guesses only if the warm start fails (`continuation_solve`).
+            points = (cold_start_scales(cfg, params), None, None)
+            return continuation_solve(cfg, params, axis_name, warm, points=points)
+
         x, conv, evals, _, scales = jax.lax.cond(
             cold,
             lambda: two_phase_solve(cfg, params, axis_name, None if axis_name is None else warm),
-            lambda: continuation_solve(cfg, params, axis_name, warm),
+            warm_solve,
         )
         new = (x, x1, params.delta, d1, have + 1)
         carry = jax.tree_util.tree_map(lambda n, o: jnp.where(conv, n, o), new, carry)
@@ -378,8 +384,8 @@ def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G
         params = _params(cfg, a, delta, G)
         use = use & jnp.all(jnp.isfinite(x_w))
         # The warm start's scales (its factors belong to them); the cold-start
-        # fallback's guesses are packed in them.
-        points = (scales_w, *start_guesses(cfg, params, scales_w))
+        # fallback's guesses are packed in them, computed only if a lane falls back.
+        points = (scales_w, None, None)
         axes = _LANES if outer_axis is None else (outer_axis, _LANES)
         x, conv, evals, _, _ = continuation_solve(cfg, params, axes, Warm(x_w, use, factors), points=points)
         return _curve_point(cfg, verify, params, x, conv, evals, scales_w)
@@ -409,8 +415,8 @@ CHUNK = 128
 # Stragglers. In a batch of 64 segments or more (`_CAP_MIN_SEGMENTS`, where one
 # evaluation costs 10-100x that at 16 segments), a lane's cold start (both phases
 # together) may take at most `STRAGGLER_CAP` residual evaluations (the full budget is
-# `ShootingConfig.max_continuation_steps * 2 * newton_max_iter + 12`, 252 by
-# default); the lanes stopped by that cap are then re-solved, from the cold start and
+# `ShootingConfig.max_continuation_steps * 2 * newton_max_iter + _WARM_EVALS`, 252
+# with the defaults); the lanes stopped by that cap are then re-solved, from the cold start and
 # with the full budget, in a batch of their own (a few lanes: each evaluation costs
 # a fraction of the full batch's). A lane that finished below the cap never saw it,
 # and a capped one is solved again in full, so the cap changes no outcome (slip lanes
@@ -420,6 +426,8 @@ CHUNK = 128
 # 8 s warm in lockstep).
 STRAGGLER_CAP = 64
 _CAP_MIN_SEGMENTS = 64
+# "No cap" as a value, not `None`: capped and uncapped batches run the same compiled
+# program (`eval_cap` is traced; `None` would compile a second one).
 _NO_CAP = np.int32(2**30)
 
 

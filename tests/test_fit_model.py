@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import membrane_jax as mj
 import numpy as np
 import pytest
 from membrane_jax import _fit, _shooting
 from membrane_jax._fit import fit, fit_batch
-from membrane_jax._solve import RESULTS, _params, _solve_sequence, make_config
+from membrane_jax._solve import RESULTS, _params, _solve_sequence, curve_batch, make_config
 
 H0, A, RE, RHO, G = 1e-3, 5.5e-3, 0.05, 1000.0, 9.81
 DEPTH = np.linspace(0.5e-3, 6e-3, 24)
@@ -100,6 +101,9 @@ def test_noisy_gravity_fit_stops_at_the_same_optimum_from_two_starts():
     assert r1.iterations <= 8
     assert r1.E == pytest.approx(r2.E, rel=5e-8)
     assert r1.E == pytest.approx(E, rel=0.05)
+    # The fitted forces are those of the returned modulus (not of the step before it).
+    for r in (r1, r2):
+        np.testing.assert_allclose(r.fitted_force, solve_forces(r.E), rtol=1e-9)
 
 
 @pytest.mark.slow
@@ -120,3 +124,24 @@ def test_vectorized_gravity_batch_matches_single_fits():
         assert b.E[i] == pytest.approx(single.E, rel=5e-8)
         assert b.E_stderr[i] == pytest.approx(single.E_stderr, rel=1e-6)
         assert b.E[i] == pytest.approx(Ei, rel=0.05)
+
+
+def test_warm_batch_lanes_that_fall_back_to_the_cold_start(anchor):
+    # The warm batch computes the cold start's guesses only when a lane falls back to
+    # them. Lanes: a good warm start, no warm start (the refined guess), and a garbage
+    # warm start that must fail and go on to the cold start's base problems (its
+    # evaluations exceed the warm budget). Each must give `solve`'s force.
+    cfg, (out_a, delta_a, G_a) = anchor
+    pick = np.array([3, 10, 20])
+    x_w = np.asarray(out_a.x)[pick].copy()
+    x_w[2] = 5.0 * x_w[2] + 1.0
+    scales, factors = jax.tree_util.tree_map(lambda v: np.asarray(v)[pick], (out_a.scales, out_a.factors))
+    use = jnp.asarray([True, False, True])
+    ones = np.ones(3)
+    out = curve_batch(cfg, True, False, jnp.asarray(A / RE * ones), jnp.asarray(np.asarray(delta_a)[pick]),
+                      jnp.asarray(float(G_a) * ones), (jnp.asarray(x_w), scales, factors, use))
+    assert np.all(np.asarray(out.result) == RESULTS.successful)
+    assert int(np.asarray(out.evals)[2]) > _shooting._WARM_EVALS
+    C = E * H0 / 3
+    ref = np.asarray(mj.solve(E, H0, DEPTH[pick], "stick", A, RE, RHO, G, n_segments=16).force)
+    np.testing.assert_allclose(C * RE * np.asarray(out.F), ref, rtol=1e-9)

@@ -241,6 +241,23 @@ def test_vmap_matches_loop():
     assert not sol.success[h.I_FOLD] and np.all(sol.success[: h.I_FOLD])
 
 
+def spy_via_stick(monkeypatch):
+    """Record the result codes of every call of `_solve._slip_batch_via_stick` (the
+    start from stick of failed slip lanes) in the list returned."""
+    from membrane_jax import _solve
+
+    calls = []
+    route = _solve._slip_batch_via_stick
+
+    def spy(*args):
+        out = route(*args)
+        calls.append(np.asarray(out.result))
+        return out
+
+    monkeypatch.setattr(_solve, "_slip_batch_via_stick", spy)
+    return calls
+
+
 # ~3 min per law (two more compiled programs each): slow since session 12, when the
 # default run came near the CI limit on a slow day (`_rescue`'s logic is tested by
 # `test_rescue_order_of_second_attempts` in the default run).
@@ -260,15 +277,7 @@ def test_stragglers_are_resolved_apart(monkeypatch, contact):
     base = h.default_batch(contact)
     monkeypatch.setattr(_solve, "STRAGGLER_CAP", 4)
     monkeypatch.setattr(_solve, "_CAP_MIN_SEGMENTS", h.SEGMENTS)
-    via_stick = []
-    route = _solve._slip_batch_via_stick
-
-    def spy(*args):
-        out = route(*args)
-        via_stick.append(np.asarray(out.result))
-        return out
-
-    monkeypatch.setattr(_solve, "_slip_batch_via_stick", spy)
+    via_stick = spy_via_stick(monkeypatch)
     capped = h.batch_solve(contact, h.BATCH_CASES)
     assert np.array_equal(capped.result, base.result)
     if contact == "slip":
@@ -341,17 +350,7 @@ def test_slip_from_stick_thin_layer_matches_reference(monkeypatch):
     evaluations; measured, session 11): the second attempt is taken, converges, and
     its force, P0 and R0 agree with SciPy solve_bvp (tol 1e-10) to 1e-8 relative.
     Compiles the 128-segment slip and stick programs (~3 min): slow."""
-    from membrane_jax import _solve
-
-    via_stick = []
-    route = _solve._slip_batch_via_stick
-
-    def spy(*args):
-        out = route(*args)
-        via_stick.append(np.asarray(out.result))
-        return out
-
-    monkeypatch.setattr(_solve, "_slip_batch_via_stick", spy)
+    via_stick = spy_via_stick(monkeypatch)
     a, ratio = 5.5e-3, float(np.geomspace(0.05, 0.3, 4)[2])  # the box's a/Re = 0.165
     c = h.case(3e3, 0.1e-3, h0=float(np.geomspace(0.2e-3, 3e-3, 4)[1]), a=a, Re=a / ratio)
     sol = membrane_jax.solve(c["E"], c["h0"], c["depth"], "slip", c["a"], c["Re"], c["rho"], c["g"],
