@@ -96,6 +96,8 @@ _STEPS_PER_ANCHOR = 8
 _GUESS_POINTS = 4
 
 HUBER_DELTA = 1.345  # 95 % efficiency at the normal distribution
+# Diagnostics: with MEMBRANE_JAX_FIT_VERBOSE set (at import), every Levenberg-Marquardt
+# step and every model evaluation (warm batch or sequence, Newton evaluations) is printed.
 _VERBOSE = bool(os.environ.get("MEMBRANE_JAX_FIT_VERBOSE"))
 
 
@@ -476,7 +478,12 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_of
         near_G = (jnp.abs(log_G) <= _NEAR_LOG_G) | ((G == 0.0) & (G_a == 0.0))
         near = near_G & jnp.all(jnp.abs(delta - delta_a) <= _NEAR_DEPTH * delta_a)
         near = near & jnp.all(out_a.result == RESULTS.successful)
-        return jax.lax.cond(_all(near, outer_axis), warm_batch, sequence, None)
+        near = _all(near, outer_axis)
+        out = jax.lax.cond(near, warm_batch, sequence, None)
+        if _VERBOSE:
+            jax.debug.print("model at theta {t}: warm batch {w}, residual evaluations max {m} sum {s}",
+                            t=theta, w=near, m=jnp.max(out.evals), s=jnp.sum(out.evals))
+        return out
 
     if theta_a is None:
         out = evaluate(None)
@@ -498,12 +505,18 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
     tolerance on `theta`. optimistix tests convergence only on accepted steps; at the
     noise floor of the forward solves (~1e-11 relative) the predicted reduction of a
     tiny step is below the loss's noise, trial steps are rejected without end, and
-    the fit ran to `max_steps` (measured: 21 evaluations where 5 had converged)."""
+    the fit ran to `max_steps` (measured: 21 evaluations where 5 had converged).
+
+    The step is measured from the last accepted point, which `fn` returns as the last
+    element of its aux (the solver state's aux is that point's): optimistix passes
+    `terminate` the point *before* the last step, and measured from there the test
+    came one evaluation late (a fit of 4-5 evaluations took one more)."""
 
     def terminate(self, fn, y, args, options, state, tags):
         done, result = super().terminate(fn, y, args, options, state, tags)
+        accepted = {"theta": state.aux[-1]}
         trial = jax.tree_util.tree_map(
-            lambda t, v: jnp.abs(t - v) / (self.atol + self.rtol * jnp.abs(v)), state.y_eval, y
+            lambda t, v: jnp.abs(t - v) / (self.atol + self.rtol * jnp.abs(v)), state.y_eval, accepted
         )
         small = self.norm(trial) < 1.0
         return done | ((state.num_steps > 0) & small), result
@@ -522,14 +535,14 @@ def _lm_core(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, 
         F, J, aux = _model(logE, jax.lax.stop_gradient(theta), anchor, depth, h0, a, Re, rho, g, dscale,
                            cfg=cfg, use_offset=use_offset, theta_a=theta0, outer_axis=outer_axis)
         F_lin = F + J @ (theta - jax.lax.stop_gradient(theta))
-        return sw * (F_lin - force), (F, J, aux)
+        return sw * (F_lin - force), (F, J, aux, jax.lax.stop_gradient(theta))
 
     solver = _LevenbergMarquardt(rtol=tol, atol=tol, verbose=_VERBOSE)
     out = optx.least_squares(fn, solver, {"theta": theta0}, has_aux=True, max_steps=max_steps, throw=False)
     # The aux of the returned point is the solver state's: optimistix's `out.aux` is
     # that of the accepted point before it (its `step` returns the previous aux), so
     # the forces, Jacobian and anchor would lag one accepted step behind `E`.
-    F, J, (curve, delta, G) = out.state.aux
+    F, J, (curve, delta, G), _ = out.state.aux
     codes = curve_check(cfg, a / Re * jnp.ones_like(delta), delta, G * jnp.ones_like(delta), curve)
     curve = eqx.tree_at(lambda c: c.result, curve, codes)
     return out.value["theta"], F, J, (curve, delta, G), out.result == optx.RESULTS.successful, out.stats["num_steps"]

@@ -609,7 +609,7 @@ def solve(
       about this, relative); the Newton tolerance follows it.
     - `solver`: diffrax solver: "dopri8" (default), "tsit5", "dopri5" or "kvaerno5".
     - `material`: strain-energy law, `NeoHookean()` by default.
-    - `sequential`: solve the cases one after another in order of `(a/Re, G, depth)`,
+    - `sequential`: solve the cases one after another in order of `(a/Re, depth, G)`,
       each Newton solve started from its neighbour's solution (extrapolated in depth),
       falling back to the cold start where that fails. Much faster for a force-depth
       curve (one geometry and material, many depths) than the default, where every
@@ -654,7 +654,7 @@ def solve(
         idx = np.nonzero(seg == N)[0]
         lanes = (a_nd, delta, G) if len(idx) == n else (a_nd[idx], delta[idx], G[idx])
         if sequential:
-            # Neighbours in (a, G, depth) order warm-start each other.
+            # Neighbours in (a, depth, G) order warm-start each other (lexsort: last key first).
             order = xp.lexsort(lanes[::-1] if concrete else jax.lax.stop_gradient(lanes[::-1]))
             lanes = tuple(v[order] for v in lanes)
         out = _solve_chunked(cfg, polish_tol, n_profile, not concrete, bool(sequential), *lanes)

@@ -248,7 +248,7 @@ def sweep(
     seconds); chunks are padded to the chunk size so all chunks of a configuration
     share it. By default every case starts cold, so the cases of a chunk are
     independent; `sequential=True` (passed on to `solve`) solves each chunk as one
-    warm-started sequence in `(a/Re, G, depth)` order, faster along depth curves.
+    warm-started sequence in `(a/Re, depth, G)` order, faster along depth curves.
 
     **Arguments:**
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import membrane_jax
 import numpy as np
 import pytest
+from membrane_jax._shooting import _WARM_EVALS
 
 import helpers as h
 
@@ -27,7 +28,10 @@ def _sequential(contact, cases, order):
 def test_sequence_of_unrelated_cases_matches_batch(contact):
     """The default batch's 13 unrelated cases (E 300 Pa to 1e8 Pa, two geometries, a
     folding lane) in a shuffled order: warm starts mostly fail and the cold start takes
-    over; every lane has the batch's result code and, where successful, its numbers."""
+    over; every lane has the batch's result code and, where successful, its numbers.
+    The cold start after a failed warm start is the lazy path (its guesses computed
+    only then): a successful lane that took more evaluations than the warm attempt's
+    budget went through it."""
     cases = h.BATCH_CASES
     order = np.random.default_rng(1).permutation(len(cases))
     seq = _sequential(contact, cases, order)
@@ -35,6 +39,15 @@ def test_sequence_of_unrelated_cases_matches_batch(contact):
     np.testing.assert_array_equal(seq["result"], np.asarray(ref.result))
     ok = np.asarray(ref.success)
     assert ok.sum() >= len(cases) - 1
+    # `solve` runs the sequence in (a/Re, depth, G) order (`np.lexsort`); lanes up
+    # to its first success are cold starts of their own, every later one a warm step.
+    # A warm step that succeeded past the warm budget went through the fallback.
+    x = h.arrays(cases)
+    G = x["rho"] * x["g"] * x["Re"] ** 2 / (x["E"] * x["h0"] / 3.0)
+    run = np.lexsort((G, x["depth"] / x["Re"], x["a"] / x["Re"]))
+    warm_step = np.zeros(len(cases), bool)
+    warm_step[run[np.argmax(ok[run]) + 1:]] = True
+    assert np.any(warm_step & ok & (seq["iterations"] > _WARM_EVALS)), (seq["iterations"], run)
     for f in ("force", "pressure", "R0"):
         assert np.max(h.rel(seq[f][ok], np.asarray(getattr(ref, f))[ok])) < 1e-9, f
     assert np.all(np.isnan(seq["force"][~ok]))
