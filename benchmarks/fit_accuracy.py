@@ -39,6 +39,8 @@ def coverage(curve, seeds, E, **kw):
         hits += r.E_ci95[0] <= E <= r.E_ci95[1]
         z.append((r.E - E) / r.E_stderr)
     z = np.asarray(z)
+    if len(z) < len(seeds):
+        print(f"  {len(seeds) - len(z)} of {len(seeds)} fits failed (left out of the coverage)", flush=True)
     return hits, len(z), float(np.std(z)), float(np.mean(z)), time.perf_counter() - t
 
 
