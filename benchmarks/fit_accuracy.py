@@ -17,6 +17,7 @@ import time
 import membrane_jax as mj
 import numpy as np
 from membrane_jax._fit import fit
+from membrane_jax._process import release_if_crowded
 
 H0 = 1e-3
 DEPTH = np.linspace(0.5e-3, 6e-3, 24)
@@ -67,6 +68,9 @@ def main() -> None:
     print("\n## Gravity on (rho = 1000): noise-free recovery, and starts off by 10x", flush=True)
     cases = [("stick", 1e6)] if args.quick else [(c, E) for c in ("stick", "slip") for E in moduli]
     for contact, E in cases:
+        # This loop compiles many programs; without this the process once died with
+        # `LLVM ERROR: Unable to allocate section memory` (see `membrane_jax._process`).
+        release_if_crowded()
         F = forward(E, contact, rho=1000.0, n_segments=None)
         for E0 in (None, 10.0 * E, 0.1 * E) if E == 1e6 and contact == "stick" else (None,):
             t = time.perf_counter()

@@ -29,3 +29,18 @@ def _release_compiled_programs():
     import jax
 
     jax.clear_caches()
+
+
+# Within a module: the slow fit tests compile several large programs per test (a fit
+# with gravity compiles three, each segment count its own), and one module of them
+# alone crossed the limit (segmentation fault in the 4th of 17 slow fit tests, session
+# 15). So the caches are also dropped after any test that leaves more than
+# `MAPPINGS_HIGH` (30,000) mappings; the default suite, ~20,000 at its peak per module,
+# rarely triggers it.
+@pytest.fixture(autouse=True)
+def _release_compiled_programs_when_crowded():
+    """Drop JAX's compiled programs after a test that left many mappings (see above)."""
+    yield
+    from membrane_jax._process import release_if_crowded
+
+    release_if_crowded()
