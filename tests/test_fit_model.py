@@ -149,20 +149,22 @@ def test_warm_batch_lanes_that_fall_back_to_the_cold_start(anchor):
 
 @pytest.mark.slow
 def test_fit_in_short_rounds_returns_the_forces_of_its_modulus(monkeypatch):
-    # Rounds of 3 LM steps re-anchor often. The fitted forces (and each round's anchor)
+    # Rounds of 2 LM steps re-anchor often. The fitted forces (and each round's anchor)
     # must be those of the modulus the fit returns: optimistix's `Solution.aux` lags one
     # accepted step behind `Solution.value`; read from it, the fitted forces here were
     # 6.2e-8 from `solve` at the returned E (measured, session 13), now ~1e-12.
-    # Compiles a 3-step LM program (~3 min): slow.
+    # (Rounds of 3 until session 15: since the LM stop of session 14 this fit takes 3
+    # steps, one round, and the test no longer re-anchored.)
+    # Compiles a 2-step LM program (~3 min): slow.
     depth = np.linspace(0.5e-3, 6e-3, 20)
     F = np.asarray(mj.solve(E, H0, depth, "stick", rho=RHO).force)
     Fn = F * (1 + 0.02 * np.random.default_rng(0).standard_normal(F.size))
     r8 = fit(depth, Fn, H0, "stick", rho=RHO, sigma=F)
-    monkeypatch.setattr(_fit, "_STEPS_PER_ANCHOR", 3)
-    r3 = fit(depth, Fn, H0, "stick", rho=RHO, sigma=F)
-    assert r8.success and r3.success, (r8.message, r3.message)
-    assert r3.iterations > 3  # more than one round
-    for r in (r8, r3):
+    monkeypatch.setattr(_fit, "_STEPS_PER_ANCHOR", 2)
+    r2 = fit(depth, Fn, H0, "stick", rho=RHO, sigma=F)
+    assert r8.success and r2.success, (r8.message, r2.message)
+    assert r2.iterations > 2  # more than one round
+    for r in (r8, r2):
         ref = np.asarray(mj.solve(r.E, H0, depth, "stick", rho=RHO).force)
         np.testing.assert_allclose(r.fitted_force, ref, rtol=1e-9)
-    assert r3.E == pytest.approx(r8.E, rel=5e-8)
+    assert r2.E == pytest.approx(r8.E, rel=5e-8)
