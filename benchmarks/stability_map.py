@@ -17,8 +17,8 @@ depth, many ODE steps, with a soft deep case, many Newton iterations, costs thei
 product), short chunks padded to the same shape, so each configuration compiles once. (The
 expected segment count comes from `membrane_jax._solve.segments_for`, read-only, for
 grouping only; without it the script still runs, with more compilations.) Chunks run in
-one solver subprocess, easiest (deepest) first; a chunk that runs past `--chunk-timeout`
-is stopped (its lanes are `timed_out`, a numerical failure: too slow) and a fresh
+one solver subprocess, cheapest first (by segment count, then deepest first); a chunk that
+runs past `--chunk-timeout` (times N/128 above 128 segments) is stopped (its lanes are `timed_out`, a numerical failure: too slow) and a fresh
 subprocess takes the rest; after `--budget` minutes the remaining chunks are `not_run`.
 
 Per case (CSV): parameters, success, result code, name and message, class
@@ -366,9 +366,11 @@ def solve_all(g, args):
             run = sorted(run, key=lambda i: (G[i], a_nd[i]))
             for start in range(0, len(run), size):
                 chunks.append((key, size, np.array(run[start : start + size])))
-    # easy chunks first across all groups (the worker keeps every compiled configuration),
-    # so that slow chunks, and the restarts their time limit causes, come last
-    chunks.sort(key=lambda c: -np.min(delta[c[2]]))
+    # cheap chunks first: by segment count (0 = not attempted, answered at once; the cost of
+    # an evaluation grows with the count), deepest first within a count. Slow chunks, and
+    # the restarts their time limit causes, come last, and a restart only has to recompile
+    # the configuration at hand; a --budget that runs out leaves the costliest unrun.
+    chunks.sort(key=lambda c: (c[0][1], -np.min(delta[c[2]])))
     log(
         f"{n} cases, {len(solve_idx)} distinct solves ({n - len(solve_idx)} copies of an identical "
         f"nondimensional problem), {len(groups)} (contact, segments) groups, {len(chunks)} chunks "
@@ -392,7 +394,9 @@ def solve_all(g, args):
             allowance = args.compile_allowance
             if shape_key in first_call_s:  # recompiling after a restart: known cost
                 allowance = min(allowance, 1.5 * first_call_s[shape_key])
-            limit = args.chunk_timeout + (allowance if fresh else 0.0)
+            # an evaluation at N segments costs ~N/128 times one at 128 (the march is linear
+            # in N): the time limit grows with it, so a limit means "too slow" at any N
+            limit = args.chunk_timeout * max(1.0, N / 128.0) + (allowance if fresh else 0.0)
             status, payload, dt = worker.run(shape_key, contact, kw, limit)
             if status == "ok" and fresh:
                 first_call_s.setdefault(shape_key, dt)
@@ -619,7 +623,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
         ),
         "",
         f"Chunks: {stats['chunks']} (one solver subprocess; a chunk past {args.chunk_timeout:g} s "
-        f"(+{args.compile_allowance:g} s when it compiles) is stopped and all its lanes are "
+        f"x max(1, N/128) at N segments (+{args.compile_allowance:g} s when it compiles) is stopped and all its lanes are "
         f"`timed_out`): {stats['timed_out']} cases timed out, {stats['restarts']} subprocess "
         f"restarts, {stats['not_run']} cases not run (budget {args.budget:g} min).",
         "",
@@ -816,7 +820,7 @@ def main(argv=None) -> int:
         "--chunk-timeout",
         type=float,
         default=30.0,
-        help="s per chunk before its subprocess is stopped (<= 0: solve in this process, no limit)",
+        help="s per chunk (x N/128 above 128 segments) before its subprocess is stopped (<= 0: solve in this process, no limit)",
     )
     parser.add_argument(
         "--compile-allowance", type=float, default=240.0, help="extra s for a chunk that compiles"
