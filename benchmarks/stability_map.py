@@ -18,7 +18,9 @@ product), short chunks padded to the same shape, so each configuration compiles 
 expected segment count comes from `membrane_jax._solve.segments_for`, read-only, for
 grouping only; without it the script still runs, with more compilations.) Chunks run in
 one solver subprocess, cheapest first (by segment count, then deepest first); a chunk that
-runs past `--chunk-timeout` (times N/128 above 128 segments) is stopped (its lanes are `timed_out`, a numerical failure: too slow) and a fresh
+runs past `--chunk-timeout` (times N/128 above 128 segments) is run again warm (its first
+call may have compiled one of `solve`'s second attempts, and gets `--compile-allowance`
+more), and if that run is past the limit too it is stopped (its lanes are `timed_out`, a numerical failure: too slow) and a fresh
 subprocess takes the rest; after `--budget` minutes the remaining chunks are `not_run`.
 
 Per case (CSV): parameters, success, result code, name and message, class
@@ -379,6 +381,7 @@ def solve_all(g, args):
     worker = Worker(in_process=args.chunk_timeout <= 0)
     group_times = collections.defaultdict(float)
     first_call_s: dict = {}
+    stats_rerun = [0]
     t_start = time.perf_counter()
     done = 0
     try:
@@ -396,10 +399,17 @@ def solve_all(g, args):
                 allowance = min(allowance, 1.5 * first_call_s[shape_key])
             # an evaluation at N segments costs ~N/128 times one at 128 (the march is linear
             # in N): the time limit grows with it, so a limit means "too slow" at any N
-            limit = args.chunk_timeout * max(1.0, N / 128.0) + (allowance if fresh else 0.0)
-            status, payload, dt = worker.run(shape_key, contact, kw, limit)
+            limit = args.chunk_timeout * max(1.0, N / 128.0)
+            # Every chunk may compile: `solve`'s second attempts (slip from stick, stragglers
+            # re-solved apart) compile their programs on first use, inside the call. So the
+            # call gets the compile allowance; one that runs past `limit` is run again, warm,
+            # in the same worker, and only that run's time counts (past `limit`: timed_out).
+            status, payload, dt = worker.run(shape_key, contact, kw, limit + allowance)
             if status == "ok" and fresh:
                 first_call_s.setdefault(shape_key, dt)
+            if status == "ok" and dt > limit:
+                status, payload, dt = worker.run(shape_key, contact, kw, limit)
+                stats_rerun[0] += 1
             if status == "ok":
                 for key in FIELDS:
                     out[key][part] = np.asarray(payload[key])[:m]
@@ -437,7 +447,7 @@ def solve_all(g, args):
         verify_rows.append((int(i), int(r), bool(same), diff))
     stats = dict(
         distinct=len(solve_idx), chunks=len(chunks), restarts=worker.restarts,
-        timed_out=int((out["result"] == TIMEOUT).sum()),
+        timed_out=int((out["result"] == TIMEOUT).sum()), reruns=stats_rerun[0],
         not_run=int((out["result"] == NOT_RUN).sum()), verify=verify_rows,
         group_times=sorted((c, N, len(groups[(c, N)]), t) for (c, N), t in group_times.items()),
     )  # fmt: skip
@@ -622,10 +632,11 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
             else ""
         ),
         "",
-        f"Chunks: {stats['chunks']} (one solver subprocess; a chunk past {args.chunk_timeout:g} s "
-        f"x max(1, N/128) at N segments (+{args.compile_allowance:g} s when it compiles) is stopped and all its lanes are "
-        f"`timed_out`): {stats['timed_out']} cases timed out, {stats['restarts']} subprocess "
-        f"restarts, {stats['not_run']} cases not run (budget {args.budget:g} min).",
+        f"Chunks: {stats['chunks']} (one solver subprocess; a chunk gets {args.chunk_timeout:g} s "
+        f"x max(1, N/128) at N segments, +{args.compile_allowance:g} s as it may compile; one "
+        f"past the first limit is run again warm ({stats['reruns']} were), and past it again "
+        f"all its lanes are `timed_out`): {stats['timed_out']} cases timed out, "
+        f"{stats['restarts']} subprocess restarts, {stats['not_run']} cases not run (budget {args.budget:g} min).",
         "",
         "**Classification.** `edge_folded` (code 3: the meridian angle reaches pi/2, the membrane "
         "folds over the punch) is the model's own limit. **Every other failure is numerical** (a "
