@@ -52,14 +52,15 @@ def main(argv=None) -> int:
     parser.add_argument("--limit", type=float, default=30.0, help="the map's --chunk-timeout (s)")
     parser.add_argument("--batch", type=int, default=4, help="the map's --batch")
     parser.add_argument("--budget", type=float, default=0.0, help="minutes (0: no limit); rest not run")
+    parser.add_argument("--names", nargs="+", default=["timed_out"], help="outcomes to re-solve")
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "stability_retry.md"))
     args = parser.parse_args(argv)
     with open(args.csv, newline="") as f:
         rows = list(csv.DictReader(f))
     # representatives only (a copy has the outcome of the case it was solved as)
-    timed = [i for i, r in enumerate(rows) if r["result_name"] == "timed_out" and int(r["solved_as"]) == i]
-    copies = collections.Counter(int(r["solved_as"]) for r in rows if r["result_name"] == "timed_out")
-    log(f"{len(timed)} timed-out distinct cases ({sum(copies.values())} cases with their copies) in {args.csv}")
+    timed = [i for i, r in enumerate(rows) if r["result_name"] in args.names and int(r["solved_as"]) == i]
+    copies = collections.Counter(int(r["solved_as"]) for r in rows if r["result_name"] in args.names)
+    log(f"{len(timed)} distinct cases ({', '.join(args.names)}) ({sum(copies.values())} cases with their copies) in {args.csv}")
     groups = collections.defaultdict(list)
     for i in timed:
         groups[(rows[i]["contact"], int(rows[i]["segments_expected"]), rows[i]["depth"])].append(i)
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
                 + ", ".join(name_of(results[i]["code"]) for i in part)
             )
     lines = [
-        "# Stability map: the timed-out cases solved again without a time limit",
+        f"# Stability map: the {', '.join(args.names)} cases solved again without a time limit",
         "",
         f"- from: `{os.path.relpath(args.csv, ROOT)}`; command: `python benchmarks/stability_retry.py "
         f"{' '.join(sys.argv[1:] if argv is None else argv)}`",
@@ -105,8 +106,8 @@ def main(argv=None) -> int:
         "the map's limit for its segment count (a numerical failure: too slow); otherwise the "
         "map stopped the chunk only while it compiled, and the outcome below is the case's own.",
         "",
-        "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | segments | copies | outcome | evaluations | first-integral error | first call (s) | warm (s) | limit (s) | verdict |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | segments | copies | map | outcome | evaluations | first-integral error | first call (s) | warm (s) | limit (s) | verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     tally = collections.Counter()
     for i in timed:
@@ -114,7 +115,7 @@ def main(argv=None) -> int:
         head = (
             f"| {r['contact']} | {r['gravity']} | {float(r['E']):.3g} | {float(r['depth']):.3g} | "
             f"{float(r['h0']):.3g} | {float(r['a_over_Re']):.3g} | {r['segments_expected']} | "
-            f"{copies[i]} |"
+            f"{copies[i]} | {r['result_name']} |"
         )
         if res is None:
             lines.append(head + " not run (budget) | | | | | | |")
