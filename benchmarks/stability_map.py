@@ -36,7 +36,7 @@ by reason with parameter ranges), stability_map.png (E against depth per contact
 gravity, colour = most frequent failure reason over h0 x a/Re, text = successes/cases).
 
 Usage:
-  python benchmarks/stability_map.py              # default grid, ~15 min on 2 CPU cores
+  python benchmarks/stability_map.py              # default grid; stops after --budget (12 min); the whole grid needs > 75 min on 2 cores
   python benchmarks/stability_map.py --quick      # smoke run: 16 cases, 2 cross-checks
   options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4)
            --chunk-timeout S (30) --budget MIN (12; 0 = run everything) --check K (30)
@@ -644,8 +644,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
         "convergence "
         "while the edge angle approached pi/2: probably near the fold, but not shown to be outside "
         "the model) and `boundary_layer_too_thin` (not attempted: the gravity boundary layer is "
-        "too "
-        "thin for 128 shooting segments).",
+        "too thin for the segment ladder: k (Re - a)/Re > 600, beyond 1024 segments).",
         "",
         f"Overall: **{ok.sum()}/{n} successful ({ok.mean():.1%})**, {folded.sum()} folded (model "
         f"limit), **{numerical.sum()} numerical failures**; success within the model (folded cases "
