@@ -5,6 +5,13 @@ volume divided by the shear modulus `mu = E/3`, and line tensions are divided by
 `C = mu * h0 = E h0 / 3` (model.md, "Constitutive law"). Tensions and their
 derivatives come from the strain energy by JAX autodiff, so a new material is one
 small class with a `strain_energy` method.
+
+The solver calls the tensions with the strains `e = lam - 1` (`tensions_from_strains`),
+not the stretches: at an indentation depth `d` the strains are `~(d/Re)^2`, so at
+`d/Re = 2e-5` they are ~1e-10, and a tension formed from `lam = 1 + e` keeps only about
+six of its digits. `NeoHookean` evaluates its tensions from the strains with no
+cancellation; the generic (autodiff) path rounds `1 + e` and is accurate to a relative
+`~1e-16 / |e|`.
 """
 
 from __future__ import annotations
@@ -52,6 +59,22 @@ class AbstractMaterial(eqx.Module):
         d_s, d_phi = jax.grad(T_s, argnums=(0, 1))(lam_s, lam_phi)
         return value, d_s, d_phi
 
+    def tensions_from_strains(self, e_s: Scalar, e_phi: Scalar) -> tuple[Scalar, Scalar]:
+        """`tensions` at the strains `e_s = lam_s - 1`, `e_phi = lam_phi - 1`.
+
+        Generic version: `tensions(1 + e_s, 1 + e_phi)`, accurate to a relative
+        `~1e-16 / |e|` at small strain. Override with a cancellation-free form where
+        strains below ~1e-8 matter (`NeoHookean` does).
+        """
+        return self.tensions(1.0 + e_s, 1.0 + e_phi)
+
+    def tension_s_derivatives_from_strains(
+        self, e_s: Scalar, e_phi: Scalar
+    ) -> tuple[Scalar, Scalar, Scalar]:
+        """`tension_s_derivatives` at the strains `e = lam - 1` (derivatives are still
+        with respect to the stretches)."""
+        return self.tension_s_derivatives(1.0 + e_s, 1.0 + e_phi)
+
 
 class NeoHookean(AbstractMaterial):
     """Incompressible neo-Hookean material (the paper's eq. 3; the default).
@@ -78,6 +101,24 @@ class NeoHookean(AbstractMaterial):
             1.0 / lam_phi + 3.0 * inv / lam_s,
             -lam_s / lam_phi**2 + 3.0 * inv / lam_phi,
         )
+
+    # From the strains with no cancellation: `T_s = (lam_s^4 lam_phi^2 - 1) / (lam_s
+    # lam_phi)^3`, and `lam^2 - 1 = e (2 + e)`, `lam^4 - 1 = (lam^2 - 1)(lam^2 + 1)`,
+    # `(1 + p)(1 + q) - 1 = p + q + p q` carry every digit of a small strain.
+    def tensions_from_strains(self, e_s: Scalar, e_phi: Scalar) -> tuple[Scalar, Scalar]:
+        s2 = e_s * (2.0 + e_s)
+        p2 = e_phi * (2.0 + e_phi)
+        s4 = s2 * (2.0 + s2)
+        p4 = p2 * (2.0 + p2)
+        inv = 1.0 / ((1.0 + e_s) * (1.0 + e_phi)) ** 3
+        return (s4 + p2 + s4 * p2) * inv, (p4 + s2 + p4 * s2) * inv
+
+    def tension_s_derivatives_from_strains(
+        self, e_s: Scalar, e_phi: Scalar
+    ) -> tuple[Scalar, Scalar, Scalar]:
+        T_s, _ = self.tensions_from_strains(e_s, e_phi)
+        _, d_s, d_phi = self.tension_s_derivatives(1.0 + e_s, 1.0 + e_phi)
+        return T_s, d_s, d_phi
 
 
 class MooneyRivlin(AbstractMaterial):

@@ -49,8 +49,8 @@ def rhs_R(
     lam_s = 1.0 + e_s
     lam_phi = 1.0 + e_phi
     r = R * lam_phi
-    T_s, dTs_dlam_s, dTs_dlam_phi = material.tension_s_derivatives(lam_s, lam_phi)
-    _, T_phi = material.tensions(lam_s, lam_phi)
+    T_s, dTs_dlam_s, dTs_dlam_phi = material.tension_s_derivatives_from_strains(e_s, e_phi)
+    _, T_phi = material.tensions_from_strains(e_s, e_phi)
     sin_a = jnp.sin(alpha)
     cos_a = jnp.cos(alpha)
     # lam_s cos(alpha) - lam_phi, written so that no O(1) terms cancel.

@@ -623,9 +623,8 @@ def unpack(cfg: ShootingConfig, x: Array, params: Params, scales: Scales):
 
 def corner_balance(material: AbstractMaterial, edge: EdgeState) -> Array:
     """A4: equibiaxial tension under the punch = `T_s(R0+) cos(alpha)` (divided by C)."""
-    lam_phi = 1.0 + edge.e_phi
-    T_under, _ = material.tensions(lam_phi, lam_phi)
-    T_s, _ = material.tensions(1.0 + edge.e_s, lam_phi)
+    T_under, _ = material.tensions_from_strains(edge.e_phi, edge.e_phi)
+    T_s, _ = material.tensions_from_strains(edge.e_s, edge.e_phi)
     return T_under - T_s * jnp.cos(edge.alpha)
 
 
@@ -651,7 +650,7 @@ def residual(x: Array, args) -> Array:
 
 def forces(cfg: ShootingConfig, edge: EdgeState, params: Params):
     """Nondimensional `(F, Fm, Fp)` (divided by `C Re`), eqs. 11–12."""
-    T_s, _ = cfg.material.tensions(1.0 + edge.e_s, 1.0 + edge.e_phi)
+    T_s, _ = cfg.material.tensions_from_strains(edge.e_s, edge.e_phi)
     Fm = 2.0 * jnp.pi * params.a * T_s * jnp.sin(edge.alpha)
     Fp = jnp.pi * params.a**2 * (edge.P0 + params.G * params.delta)
     return Fm + Fp, Fm, Fp
@@ -1218,9 +1217,8 @@ def check_state(cfg: ShootingConfig, x, params, scales, per_segment: int = 9) ->
     edge, _ = unpack(cfg, x, params, scales)
     F, _, _ = forces(cfg, edge, params)
     R, y, W = dense_states(cfg, x, params, scales, per_segment)
-    lam_s, lam_phi = 1.0 + y[:, 0], 1.0 + y[:, 1]
-    T_s, T_phi = jax.vmap(cfg.material.tensions)(lam_s, lam_phi)
-    r = R * lam_phi
+    T_s, T_phi = jax.vmap(cfg.material.tensions_from_strains)(y[:, 0], y[:, 1])
+    r = R * (1.0 + y[:, 1])
     p = edge.P0 - params.G * y[:, 3]
     Q = 2.0 * jnp.pi * r * T_s * jnp.sin(y[:, 2]) + jnp.pi * p * r**2
     err = jnp.max(jnp.abs(Q + W - F)) / jnp.abs(F)

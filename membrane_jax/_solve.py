@@ -203,7 +203,7 @@ def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, con
         polished = jnp.array(True)
     edge, _ = unpack(cfg, x, params, scales)
     F, Fm, Fp = forces(cfg, edge, params)
-    T_s0, _ = cfg.material.tensions(1.0 + edge.e_s, 1.0 + edge.e_phi)
+    T_s0, _ = cfg.material.tensions_from_strains(edge.e_s, edge.e_phi)
     checks = check_state(cfg, jax.lax.stop_gradient(x), jax.lax.stop_gradient(params), scales)
 
     folded = checks.max_alpha >= 0.5 * jnp.pi
@@ -535,11 +535,12 @@ def _profiles_si(cfg, out: _LaneOutput, a, Re, C, n_under: int = 16) -> Profiles
     """Profiles in SI on `0 <= R <= Re`, the flat part under the punch prepended."""
     R_nd, y, R0, e_phi0 = out.profile
     lam_s, lam_phi = 1.0 + y[..., 0], 1.0 + y[..., 1]
-    T_s, T_phi = jax.vmap(jax.vmap(cfg.material.tensions))(lam_s, lam_phi)
+    T_s, T_phi = jax.vmap(jax.vmap(cfg.material.tensions_from_strains))(y[..., 0], y[..., 1])
     t = jnp.linspace(0.0, 1.0, n_under, endpoint=False)
     R_under = R0[:, None] * t[None, :]
-    lam_under = jnp.broadcast_to((1.0 + e_phi0)[:, None], R_under.shape)
-    T_under, _ = jax.vmap(jax.vmap(cfg.material.tensions))(lam_under, lam_under)
+    e_under = jnp.broadcast_to(e_phi0[:, None], R_under.shape)
+    T_under, _ = jax.vmap(jax.vmap(cfg.material.tensions_from_strains))(e_under, e_under)
+    lam_under = 1.0 + e_under
     z_under = y[:, :1, 3] * jnp.ones_like(R_under)
 
     def cat(under, over):

@@ -50,7 +50,7 @@ def label(c):
 
 
 # Representative subset cross-checked in the default run (all pick 16 segments):
-# E 1e4..1e8, depth 0.2..15 mm, gravity on/off, non-default a, Re, h0.
+# E 1e4..1e8, depth 1 um and 0.2..15 mm, gravity on/off, non-default a, Re, h0.
 DEFAULT_CASES = [
     case(1e6, 6e-3),  # the paper's case
     case(1e6, 0.2e-3),
@@ -62,6 +62,9 @@ DEFAULT_CASES = [
     case(1e8, 0.2e-3, rho=0.0),
     case(1e6, 2e-3, h0=H02, a=A2, Re=RE2),
     case(1e5, 6e-3, h0=H02, a=A2, Re=RE2),
+    # 1 um deep: strains ~1e-10, where tensions from `lam = 1 + e` kept ~6 digits and
+    # the Newton iteration did not converge (session-16 stability map).
+    case(1e6, 1e-6, rho=0.0),
 ]
 
 # Scaling partners (not cross-checked; compared with a DEFAULT_CASES entry):

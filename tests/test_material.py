@@ -3,6 +3,8 @@ Mooney-Rivlin / Gent limits, and the small-strain (plane-stress, nu = 1/2) law."
 
 from __future__ import annotations
 
+from fractions import Fraction
+
 import jax
 import jax.numpy as jnp
 import membrane_jax
@@ -92,3 +94,52 @@ def test_material_is_used_by_solve():
     other = membrane_jax.solve(*args, n_segments=16, throw=False, material=AutodiffNeoHookean())
     assert bool(other.success)
     np.testing.assert_allclose(other.force, base.force, rtol=1e-10)
+
+
+def _exact_neohookean(e_s, e_phi):
+    """Neo-Hookean tensions at the strains, in exact rational arithmetic (as floats)."""
+    ls, lp = 1 + Fraction(e_s), 1 + Fraction(e_phi)
+    inv = 1 / (ls * lp) ** 3
+    return float(ls / lp - inv), float(lp / ls - inv)
+
+
+STRAINS = [(1e-10, 0.0), (0.0, -3e-10), (2.5e-12, -1.25e-12), (-1e-9, 3e-9),
+           (7e-7, 1e-7), (1e-13, 1e-13), (0.2, -0.1), (1.0, 0.5), (-0.4, 0.3)]
+
+
+@pytest.mark.parametrize("e_s,e_phi", STRAINS)
+def test_neohookean_tensions_from_strains_full_precision(e_s, e_phi):
+    """At strains down to 1e-13 the strain form is accurate to a relative 1e-14 of the
+    exact value, or of the strains where the tension itself cancels to second order
+    (`T_phi = 4 e_phi + 2 e_s + O(e^2)`, zero at first order for e_s = -2 e_phi).
+    `tensions(1 + e_s, 1 + e_phi)` errs by ~1e-16 absolute, i.e. 1e-6 relative at 1e-10."""
+    nh = NeoHookean()
+    got = nh.tensions_from_strains(jnp.float64(e_s), jnp.float64(e_phi))
+    want = _exact_neohookean(e_s, e_phi)
+    atol = 1e-14 * (abs(e_s) + abs(e_phi))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(float(g), w, rtol=1e-14, atol=atol)
+    T_s, d_s, d_phi = nh.tension_s_derivatives_from_strains(jnp.float64(e_s), jnp.float64(e_phi))
+    np.testing.assert_allclose(float(T_s), want[0], rtol=1e-14, atol=atol)
+    _, d_s_ref, d_phi_ref = nh.tension_s_derivatives(jnp.float64(1 + e_s), jnp.float64(1 + e_phi))
+    np.testing.assert_allclose([d_s, d_phi], [d_s_ref, d_phi_ref], rtol=1e-12)
+
+
+def test_stretch_form_loses_digits_at_small_strain():
+    """The reason for the strain form: from `lam = 1 + 1e-10` the tension is off by
+    more than 1e-8 relative (so the check above can fail)."""
+    e_s, e_phi = 1e-10, 0.0
+    T_s, _ = NeoHookean().tensions(jnp.float64(1 + e_s), jnp.float64(1 + e_phi))
+    want, _ = _exact_neohookean(e_s, e_phi)
+    assert abs(float(T_s) / want - 1) > 1e-8
+
+
+@pytest.mark.parametrize("mat", [MooneyRivlin(beta=0.3), Gent(Jm=50.0)],
+                         ids=lambda m: type(m).__name__)
+def test_generic_tensions_from_strains(mat):
+    """The generic strain form is the stretch form at `1 + e` (and its derivatives)."""
+    e_s, e_phi = jnp.float64(0.03), jnp.float64(-0.01)
+    np.testing.assert_allclose(mat.tensions_from_strains(e_s, e_phi),
+                               mat.tensions(1 + e_s, 1 + e_phi), rtol=1e-15)
+    np.testing.assert_allclose(mat.tension_s_derivatives_from_strains(e_s, e_phi),
+                               mat.tension_s_derivatives(1 + e_s, 1 + e_phi), rtol=1e-15)

@@ -435,10 +435,13 @@ def test_profiles_under_punch(contact):
             lam = c["a"] / R0
             C = c["E"] * c["h0"] / 3.0
             T = C * (1.0 - (R0 / c["a"]) ** 6)
+            # R0 / a carries the strain only to ~1e-16 absolute: at 1 um depth
+            # (strain ~1e-10) this formula is good to ~1e-15 C, not to 1e-10 relative.
+            T_atol = 1e-14 * C
             np.testing.assert_allclose(p["lam_s"][under], lam, rtol=1e-12, atol=0)
             np.testing.assert_allclose(p["lam_phi"][under], lam, rtol=1e-12, atol=0)
-            np.testing.assert_allclose(p["T_s"][under], T, rtol=1e-10, atol=0)
-            np.testing.assert_allclose(p["T_phi"][under], T, rtol=1e-10, atol=0)
+            np.testing.assert_allclose(p["T_s"][under], T, rtol=1e-10, atol=T_atol)
+            np.testing.assert_allclose(p["T_phi"][under], T, rtol=1e-10, atol=T_atol)
             np.testing.assert_allclose(p["r"][under], lam * p["R"][under], rtol=1e-12, atol=0)
 
 
