@@ -14,7 +14,8 @@ too slow) or was stopped only for compiling (its outcome is then the case's real
 
 Usage:
   python benchmarks/stability_retry.py [--csv benchmarks/results/stability_map.csv]
-      [--limit 30] [--budget MIN] [--out benchmarks/results/stability_retry.md]
+      [--limit 30] [--budget MIN] [--names timed_out ...] [--gravity on|off]
+      [--max-depth M] [--out benchmarks/results/stability_retry.md]
 """
 
 from __future__ import annotations
@@ -53,13 +54,22 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=4, help="the map's --batch")
     parser.add_argument("--budget", type=float, default=0.0, help="minutes (0: no limit); rest not run")
     parser.add_argument("--names", nargs="+", default=["timed_out"], help="outcomes to re-solve")
+    parser.add_argument("--gravity", choices=("on", "off"), help="only cases with / without gravity")
+    parser.add_argument("--max-depth", type=float, help="only cases at most this deep (m)")
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "stability_retry.md"))
     args = parser.parse_args(argv)
     with open(args.csv, newline="") as f:
         rows = list(csv.DictReader(f))
     # representatives only (a copy has the outcome of the case it was solved as)
-    timed = [i for i, r in enumerate(rows) if r["result_name"] in args.names and int(r["solved_as"]) == i]
-    copies = collections.Counter(int(r["solved_as"]) for r in rows if r["result_name"] in args.names)
+    def wanted(r):
+        return (
+            r["result_name"] in args.names
+            and (args.gravity is None or r["gravity"] == args.gravity)
+            and (args.max_depth is None or float(r["depth"]) <= args.max_depth)
+        )
+
+    timed = [i for i, r in enumerate(rows) if wanted(r) and int(r["solved_as"]) == i]
+    copies = collections.Counter(int(r["solved_as"]) for r in rows if wanted(r))
     log(f"{len(timed)} distinct cases ({', '.join(args.names)}) ({sum(copies.values())} cases with their copies) in {args.csv}")
     groups = collections.defaultdict(list)
     for i in timed:
