@@ -4,7 +4,8 @@
   Runge-Kutta steps per segment, for the accurate and the coarse phase) are compared with the exact Jacobian of the residual
   (`jax.jacfwd` through `propagate`'s accurate custom JVP) at a converged state: a
   wrong column order or a missing sensitivity would show as an O(1) difference. The
-  residual it returns must be the accurate one, bit for bit.
+  residual it returns must be the accurate one, bit for bit (the coarse one: to
+  rounding, 1e-14).
 - `solve` splits batches into chunks of `CHUNK` lanes (padding the last one); with a
   chunk of 2, a 3-case batch must give the single solves' results (to the solver
   tolerance: a batch takes its own Newton path) and keep the lanes in order.
@@ -41,7 +42,10 @@ def test_newton_jacobian_matches_exact(contact, coarse, bound):
     if coarse:
         # The coarse residual is another discretisation: near the accurate one only.
         r_coarse = jax.jit(lambda v: sh.coarse_residual(v, args))(x)
-        np.testing.assert_array_equal(np.asarray(r_approx), np.asarray(r_coarse))
+        # Same arithmetic in two XLA programs (with and without tangents), fused
+        # differently: equal to rounding (measured 8.9e-16 since the strain-form
+        # tensions), far below the 1e-9-level gap to the accurate residual.
+        np.testing.assert_allclose(np.asarray(r_approx), np.asarray(r_coarse), rtol=0, atol=1e-14)
         assert float(jnp.max(jnp.abs(r_coarse - r_exact))) < 1e-7
         J_coarse = jax.jit(jax.jacfwd(lambda v: sh.coarse_residual(v, args)))(x)
         own = float(jnp.max(jnp.abs(J_approx - J_coarse)) / jnp.max(jnp.abs(J_coarse)))
