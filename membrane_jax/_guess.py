@@ -282,7 +282,8 @@ def refine_profile(R, z, a, delta, G, theta, material, passes: int = 2):
     P0 = np.zeros(())
     for _ in range(passes):
         e_s, e_phi, _ = inplane_strains(R, np.gradient(z, R), a, theta)
-        T, _ = material.tensions_from_strains(e_s, e_phi)
+        # vmap: a generic material's autodiff tensions take scalars
+        T, _ = jax.vmap(material.tensions_from_strains)(e_s, e_phi)
         z, P0 = variable_tension_profile(R, np.maximum(T, 1e-3 * np.max(T)), a, delta, G)
     e_s, e_phi, alpha = inplane_strains(R, np.gradient(z, R), a, theta)
     return e_s, e_phi, alpha, z, P0
