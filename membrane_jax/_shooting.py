@@ -133,11 +133,27 @@ def _controller(cfg: ShootingConfig, norm=optx.rms_norm):
     )
 
 
+_TANGENT_TOLERANCE_FACTOR = 1e-2
+
+
 def _integrate_segments(cfg: ShootingConfig, vector_field, Y0, args):
     """Integrate every segment k from u_k to u_{k+1} (vmapped), end states only."""
     u = _node_u(cfg)
     solver = _SOLVERS[cfg.solver]()
-    norm = optx.rms_norm if not isinstance(Y0, tuple) else (lambda e: optx.rms_norm(e[0]))
+    if isinstance(Y0, tuple):
+        # With the variational equations, the step control follows the flow map's
+        # tangents too (its state columns; the P0, R0, G columns are forced
+        # responses): in flat gravity layers the state allows long steps over which
+        # the tangents grow like exp(k h) unresolved (measured: the Jacobian became
+        # singular, cond 5e19, at 512 segments in a case with k h up to 10.6).
+        # The tangents get a 100x looser tolerance than the state (derivatives to
+        # ~1e-8 at the default rtol 1e-10): measured on four 16-segment cases
+        # (E 1e4-1e8 Pa, stick and slip, gravity), 49-75 steps per pass, as with the
+        # state alone (+2 in one case); at equal tolerance 35-57 % more.
+        def norm(e):
+            return jnp.maximum(optx.rms_norm(e[0]), _TANGENT_TOLERANCE_FACTOR * optx.rms_norm(e[1][:, :5]))
+    else:
+        norm = optx.rms_norm
 
     def one(u0, u1, y0):
         sol = diffrax.diffeqsolve(
@@ -263,6 +279,34 @@ def coarse_propagate(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     return jax.vmap(one)(u[:-1], u[1:], Y0)
 
 
+# Fixed steps of the approximate Jacobian: at most this decay rate times step length
+# per step (Dopri8 follows exp(kh) to ~1e-4 at kh = 1.5), and at most this many steps
+# per segment. Measured (E = 3 kPa, h0 0.2 mm, depth 0.1 mm, a 5.5 mm, Re 110 mm,
+# stick, gravity; k = 413 at the punch, 4070 at the clamp): with one step per
+# segment, the Newton iteration started from solve_bvp's solution (residual 1e-7)
+# diverged at 512 segments (the tangents span k h up to 10.6); with 8 steps it
+# converged in 2 evaluations to a force 8e-14 from solve_bvp's.
+_JACOBIAN_KH = 1.5
+_JACOBIAN_MAX_SUBSTEPS = 32
+
+
+def jacobian_substeps_needed(cfg: ShootingConfig, Y0, R0, G, scales):
+    """Fixed steps per segment for `approximate_sensitivities`, shape (n_segments,):
+    `cfg.jacobian_substeps`, or more where a segment spans more than `_JACOBIAN_KH`
+    gravity decay lengths (rate `k = sqrt(G lam_s^2 cos(alpha) / T_s)` at the
+    segment's two nodes; 0 without gravity)."""
+    y = Y0 * scales
+    e_s, e_phi, alpha = y[:, 0], y[:, 1], y[:, 2]
+    T_s, _ = jax.vmap(cfg.material.tensions_from_strains)(e_s, e_phi)
+    rate2 = G * (1.0 + e_s) ** 2 * jnp.abs(jnp.cos(alpha)) / jnp.maximum(T_s, 1e-300)
+    rate2 = jnp.where(jnp.isfinite(rate2), rate2, 0.0)
+    k = jnp.sqrt(jnp.maximum(rate2, jnp.concatenate([rate2[1:], rate2[-1:]])))
+    g, _ = mesh_map(_node_u(cfg), cfg.mesh_cluster)
+    width = (1.0 - R0) * jnp.diff(g)
+    need = jnp.ceil(jnp.minimum(k * width / _JACOBIAN_KH, _JACOBIAN_MAX_SUBSTEPS))
+    return jnp.clip(need, cfg.jacobian_substeps, max(cfg.jacobian_substeps, _JACOBIAN_MAX_SUBSTEPS))
+
+
 def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply.
 
@@ -272,9 +316,17 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     vector (no right-hand side depends on `V`). An approximate Jacobian only slows
     Newton's convergence from quadratic to fast linear; the residual itself, and every
     derivative the caller sees (`propagate`'s JVP), come from the accurate pass.
+
+    Where gravity confines the deformation to thin boundary layers, a segment can span
+    several decay lengths `1/k` (`k^2 = G lam_s^2 cos(alpha) / T_s`, largest where the
+    tension is smallest, often at the clamp) and one fixed step no longer follows the
+    tangents' growth `exp(k h)`. Each segment therefore takes at least
+    `cfg.jacobian_substeps` steps and enough for `k h <= _JACOBIAN_KH` per step
+    (`jacobian_substeps_needed`), at most `_JACOBIAN_MAX_SUBSTEPS`.
     """
     n = Y0.shape[0]
     u = _node_u(cfg)
+    n_sub = jacobian_substeps_needed(cfg, Y0, R0, G, scales)
     # Always an explicit method: implicit ones (kvaerno5) refuse constant steps.
     solver = diffrax.Dopri8()
     nq = 2
@@ -295,22 +347,22 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
 
     S0 = jnp.broadcast_to(jnp.concatenate([jnp.eye(5)[:, :4], jnp.zeros((5, nq))], axis=1), (n, 5, 4 + nq))
 
-    def one(u0, u1, y0, s0):
+    def one(u0, u1, y0, s0, m):
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(vf),
             solver,
             t0=u0,
             t1=u1,
-            dt0=(u1 - u0) / cfg.jacobian_substeps,
+            dt0=(u1 - u0) / m,
             y0=(y0, s0),
             saveat=diffrax.SaveAt(t1=True),
             stepsize_controller=diffrax.ConstantStepSize(),
-            max_steps=cfg.jacobian_substeps + 1,
+            max_steps=max(cfg.jacobian_substeps, _JACOBIAN_MAX_SUBSTEPS) + 1,
             throw=False,
         )
         return sol.ys[1][-1]
 
-    S = jax.vmap(one)(u[:-1], u[1:], Y0, S0)
+    S = jax.vmap(one)(u[:-1], u[1:], Y0, S0, n_sub)
     e_V = jnp.broadcast_to(jnp.eye(5)[:, 4:], (n, 5, 1))
     return jnp.concatenate([S[:, :, :4], e_V, S[:, :, 4:]], axis=2)
 
