@@ -644,7 +644,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
         "convergence "
         "while the edge angle approached pi/2: probably near the fold, but not shown to be outside "
         "the model) and `boundary_layer_too_thin` (not attempted: the gravity boundary layer is "
-        "too thin for the segment ladder: k (Re - a)/Re > 787 for stick, > 600 for slip).",
+        "too thin for the segment ladder: k (Re - a)/Re > 787, beyond 1024 segments).",
         "",
         f"Overall: **{ok.sum()}/{n} successful ({ok.mean():.1%})**, {folded.sum()} folded (model "
         f"limit), **{numerical.sum()} numerical failures**; success within the model (folded cases "

@@ -763,7 +763,9 @@ def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 3
     The profile comes from `profile_guess` (the Bessel-function membrane solution).
     Without `refined`, material points are taken to move vertically (`lam_s =
     1/cos(alpha)`), which is consistent with `e_phi = 0`; slip and rounded edges start
-    from a mean hoop strain at R0+ relaxed linearly to 0 at the clamp. With `refined`,
+    from a mean hoop strain at R0+ relaxed linearly to 0 at the clamp. In thin gravity
+    layers (`k (1 - a) > _THIN_LAYER_DECAY`) the strains are instead the uniform ones
+    of the guess's tension `T` (`e = T / (dT_s/dlam_s)` at rest). With `refined`,
     strains, angle, profile and `P0` come from `refine_profile` (in-plane
     displacement and variable tension; the edge law `theta` of `params`, or slip): far
     closer at large depth (measured: the stick target then converges directly in 5–9
@@ -777,7 +779,7 @@ def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 3
     beta = cfg.mesh_cluster
     g = u - beta * jnp.sin(2 * jnp.pi * u) / (2 * jnp.pi)
     R = a + (1.0 - a) * g
-    z, dz, e_mean, _, P0 = profile_guess(R, a, delta, G)
+    z, dz, e_mean, T_guess, P0 = profile_guess(R, a, delta, G)
     if refined:
         edge_law = 0.0 if cfg.contact == "slip" else theta[0, 0]
         e_s, e_phi, alpha, z, P0 = (
@@ -791,6 +793,18 @@ def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 3
         # Material points moved vertically only (u = 0) is kinematically consistent
         # with e_phi = 0 and lam_s = 1/cos(alpha); e_phi(R0+) is then relaxed to 0.
         e_s = 1.0 / cos_a - 1.0
+        # A thin gravity layer is the exception: there the membrane is drawn in towards
+        # the punch and its strains are set by the tension that gravity leaves
+        # (`T_guess`, nearly uniform), far below the slope's `alpha^2 / 2`. Measured
+        # (E = 1 MPa, h0 1 mm, depth 3 um, a/Re 0.5, k (1 - a) = 80): strains 7.7e-7
+        # at the edge, 4e-7 at the clamp, where `alpha^2 / 2` is 6e-5; from the slope's
+        # strains (and the scales taken from them) stick and slip did not converge (210
+        # and 422 evaluations), from these they do (24 and 19).
+        thin = (G[0, 0] > 0.0) & (jnp.sqrt(G[0, 0] / T_guess[0]) * (1.0 - a[0, 0]) > _THIN_LAYER_DECAY)
+        _, stiffness, _ = cfg.material.tension_s_derivatives_from_strains(jnp.zeros(()), jnp.zeros(()))
+        e_layer = T_guess[0] / stiffness
+        e_s = jnp.where(thin, jnp.full_like(e_s, e_layer), e_s)
+        e_phi0 = jnp.where(thin, e_layer * (1.0 if cfg.contact == "slip" else (1.0 - theta)), e_phi0)
         e_phi = e_phi0 * (1.0 - g)
     r = R * (1.0 + e_phi)
     dr = jnp.gradient(r, axis=1) / jnp.gradient(R, axis=1)
@@ -881,6 +895,11 @@ class Warm(eqx.Module):
     # `jax.scipy.linalg.lu_factor`, or `MarchFactors`): with them, the first
     # evaluation needs no Jacobian.
     factors: object = None
+
+
+# Gravity layers with more decay lengths than this in Re - a get the tension's strains
+# in the unrefined guess (`guess_nodes`), not the slope's.
+_THIN_LAYER_DECAY = 20.0
 
 
 # Evaluations the first attempt at the target (stage -1: the warm start, or the

@@ -32,8 +32,8 @@ class RESULTS:
         "(first integral) or the final Newton check",
         "invalid input: a parameter is non-finite or out of range",
         "not attempted: the gravity boundary layer (width Re/k, k = sqrt(rho g / T)) is "
-        "thinner than this solver resolves (k (Re - a) / Re > 787 for stick, > 600 for slip "
-        "and rounded; a numerical limit of this solver, not of the model; pass n_segments=... to force a try)",
+        "thinner than this solver resolves (k (Re - a) / Re > 787, beyond 1024 shooting "
+        "segments; a numerical limit of this solver, not of the model; pass n_segments=... to force a try)",
     )
 
     @classmethod

@@ -65,18 +65,17 @@ def _is_concrete(*values: Any) -> bool:
 # The vmap axis of a batch: lanes share the decision to evaluate a Jacobian.
 _LANES = "lanes"
 
-# Beyond this many boundary-layer widths in Re - a, cases are not attempted (per
-# contact law). Above 128 segments the Newton steps use the block march
-# (`_shooting.uses_march`), not a dense LU. Measured (E = 3 kPa, depth 0.1 mm,
-# gravity, stick): k = 131-550 converge with 256-1024 segments (7-66 evaluations).
-# k = 727 (h0 0.2 mm, a 5.5 mm, Re 110 mm) did not converge in 133 evaluations until
-# the Newton tangents followed the layer (`_shooting.jacobian_substeps_needed`, session
-# 18): now stick converges there in 13 evaluations at 1024 segments (58 at 512) and
-# matches solve_bvp to 1e-14 in the force, so stick goes up to the ladder's top
-# (1024 / _SEGMENTS_PER_DECAY = 787). Slip at k = 727 still fails (512 segments, 294
-# evaluations, although Newton converges in 2 from solve_bvp's solution: its cold
-# start does not get there), so slip and rounded stay at 600.
-MAX_DECAY_NUMBER = {"stick": 787.0, "slip": 600.0, "rounded": 600.0}
+# Beyond this many boundary-layer widths in Re - a, cases are not attempted: the
+# segment ladder's top (1024 / _SEGMENTS_PER_DECAY). Above 128 segments the Newton
+# steps use the block march (`_shooting.uses_march`), not a dense LU. Measured
+# (E = 3 kPa, depth 0.1 mm, gravity, stick): k = 131-550 converge with 256-1024
+# segments (7-66 evaluations). k = 727 (h0 0.2 mm, a 5.5 mm, Re 110 mm) did not
+# converge (133 evaluations) until session 18, when the Newton tangents followed the
+# layer (`_shooting.jacobian_substeps_needed`) and the unrefined guess took the
+# tension's strains in thin layers (`_shooting.guess_nodes`): at 1024 segments stick,
+# slip and rounded converge in 53, 62 and 51 evaluations, stick and slip 1e-13 and
+# 2e-14 from solve_bvp in the force (the limit was 600 before).
+MAX_DECAY_NUMBER = 1024 / _SEGMENTS_PER_DECAY
 
 
 def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray, contact: str = "stick") -> np.ndarray:
@@ -88,7 +87,7 @@ def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray, contact: str =
     """
     a = np.asarray(a, dtype=np.float64)
     k = decay_number(a, delta, G).reshape(np.shape(a))
-    thin = np.isfinite(k) & (k > MAX_DECAY_NUMBER[contact])
+    thin = np.isfinite(k) & (k > MAX_DECAY_NUMBER)
     need = _SEGMENTS_PER_DECAY * np.where(np.isfinite(k), k, 0.0)
     if contact != "slip":
         need = np.maximum(need, _SEGMENTS_PER_INVERSE_RADIUS * (1.0 - a) / a)

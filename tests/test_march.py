@@ -79,7 +79,7 @@ def test_ladder_reaches_1024_segments():
     a = np.full(5, 0.1)
     delta = np.full(5, 0.1e-3 / 0.055)
     # Gravity numbers chosen for decay numbers ~ 50, 150, 300, 550 and beyond the limit.
-    k_target = np.array([50.0, 150.0, 300.0, 550.0, 2.0 * MAX_DECAY_NUMBER["slip"]])
+    k_target = np.array([50.0, 150.0, 300.0, 550.0, 2.0 * MAX_DECAY_NUMBER])
     G = np.array([1.0])
     ks = []
     Gs = []
@@ -118,21 +118,23 @@ def test_thin_boundary_layer_matches_reference(contact):
 
 
 @pytest.mark.slow
-def test_thinnest_box_layer_matches_reference():
+@pytest.mark.parametrize("contact", ["stick", "slip"])
+def test_thinnest_box_layer_matches_reference(contact):
     # The box's thinnest gravity layer (issue 2: E = 3 kPa, h0 0.2 mm, depth 0.1 mm,
     # a/Re 0.05, k (Re - a)/Re = 727; the tension falls towards the clamp, where the
     # local k reaches ~4000). Until the Newton tangents followed the layer
-    # (`jacobian_substeps_needed`) it did not converge (82 evaluations, 1024 segments).
+    # (`jacobian_substeps_needed`) and the guess took the tension's strains, it did
+    # not converge (stick: 82 evaluations at 1024 segments; slip: 294 at 512).
     from reference_scipy import reference_solve
 
     E, h0, depth, a, Re = 3e3, 2e-4, 0.1e-3, 5.5e-3, 0.11
     G = 1000.0 * 9.81 * Re**2 / (E * h0 / 3.0)
     k = decay_number(np.array([a / Re]), np.array([depth / Re]), np.array([G]))[0]
-    assert 700.0 < k < MAX_DECAY_NUMBER["stick"]
-    assert segments_for(np.array([a / Re]), np.array([depth / Re]), np.array([G]), "stick")[0] == 1024
-    sol = membrane_jax.solve(E=E, h0=h0, depth=depth, contact="stick", a=a, Re=Re, throw=False)
+    assert 700.0 < k < MAX_DECAY_NUMBER
+    assert segments_for(np.array([a / Re]), np.array([depth / Re]), np.array([G]), contact)[0] == 1024
+    sol = membrane_jax.solve(E=E, h0=h0, depth=depth, contact=contact, a=a, Re=Re, throw=False)
     assert bool(sol.success), membrane_jax.RESULTS.message(int(sol.result))
-    ref = reference_solve(E, h0, depth, "stick", a, Re, 1000.0, 9.81, tol=1e-9)
+    ref = reference_solve(E, h0, depth, contact, a, Re, 1000.0, 9.81, tol=1e-9)
     assert ref["success"] and ref["tol_met"] <= 1e-9, ref["tol_met"]
     assert abs(float(sol.force) / ref["force"] - 1.0) < 1e-8
     assert abs(float(sol.pressure) / ref["pressure"] - 1.0) < 1e-8

@@ -1,0 +1,30 @@
+"""Thin gravity layers at small depth: cold starts that failed until the unrefined
+guess took its strains from the tension (`_shooting.guess_nodes`), cross-checked
+against SciPy `solve_bvp`.
+
+At 3 um depth on a stiff membrane (E = 1 MPa, h0 1 mm, a/Re 0.5, Re 50 mm, gravity)
+the deformation sits in layers ~80 times thinner than Re - a, and the membrane is drawn
+in towards the punch: its strains (~5e-7) are a hundred times below the slope's
+`alpha^2 / 2`. From the slope's strains, stick and slip ended in `no_convergence`
+after 210 and 422 evaluations (the stability map's gravity failures at <= 6 um).
+"""
+
+from __future__ import annotations
+
+import membrane_jax
+import pytest
+from reference_scipy import reference_solve
+
+CASE = dict(E=1e6, h0=1e-3, depth=3e-6, a=0.025, Re=0.05, rho=1000.0, g=9.81)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("contact", ["stick", "slip"])
+def test_small_depth_gravity_layer_matches_reference(contact):
+    sol = membrane_jax.solve(contact=contact, throw=False, **CASE)
+    assert bool(sol.success), membrane_jax.RESULTS.message(int(sol.result))
+    ref = reference_solve(CASE["E"], CASE["h0"], CASE["depth"], contact, CASE["a"], CASE["Re"],
+                          CASE["rho"], CASE["g"], tol=1e-10)
+    assert ref["success"], ref["tol_met"]
+    assert abs(float(sol.force) / ref["force"] - 1.0) < 1e-8
+    assert abs(float(sol.pressure) / ref["pressure"] - 1.0) < 1e-8
