@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import membrane_jax
 import pytest
+
 from reference_scipy import reference_solve
 
 CASE = dict(E=1e6, h0=1e-3, depth=3e-6, a=0.025, Re=0.05, rho=1000.0, g=9.81)
