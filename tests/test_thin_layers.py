@@ -29,3 +29,19 @@ def test_small_depth_gravity_layer_matches_reference(contact):
     assert ref["success"], ref["tol_met"]
     assert abs(float(sol.force) / ref["force"] - 1.0) < 1e-8
     assert abs(float(sol.pressure) / ref["pressure"] - 1.0) < 1e-8
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("contact", ["slip", "stick"])
+def test_soft_wide_punch_layer_matches_reference(contact):
+    # Outside issue 2's box (a = 15 mm, Re = 50 mm; E = 3 kPa, h0 0.2 mm, depth 0.1 mm,
+    # k (1 - a) = 167, 256 segments): slip ended in no_convergence at 64-256 segments
+    # until session 18 (measured after: slip 20 evaluations, stick 11).
+    case = dict(E=3e3, h0=2e-4, depth=1e-4, a=0.015, Re=0.05, rho=1000.0, g=9.81)
+    sol = membrane_jax.solve(contact=contact, throw=False, **case)
+    assert bool(sol.success), membrane_jax.RESULTS.message(int(sol.result))
+    ref = reference_solve(case["E"], case["h0"], case["depth"], contact, case["a"], case["Re"],
+                          case["rho"], case["g"], tol=1e-10)
+    assert ref["success"], ref["tol_met"]
+    assert abs(float(sol.force) / ref["force"] - 1.0) < 1e-8
+    assert abs(float(sol.pressure) / ref["pressure"] - 1.0) < 1e-8
