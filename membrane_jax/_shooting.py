@@ -307,7 +307,7 @@ def jacobian_substeps_needed(cfg: ShootingConfig, Y0, R0, G, scales):
     return jnp.clip(need, cfg.jacobian_substeps, max(cfg.jacobian_substeps, _JACOBIAN_MAX_SUBSTEPS))
 
 
-def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
+def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, thin=True):
     """`d(end)/d(start, P0, R0)` of all segments, shape (n_segments, 5, 7), cheaply.
 
     The Jacobian of the accurate phase (and of its cold-start fallback): the tangents
@@ -326,7 +326,11 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     """
     n = Y0.shape[0]
     u = _node_u(cfg)
-    n_sub = jacobian_substeps_needed(cfg, Y0, R0, G, scales)
+    # Only in lanes whose guess is a thin layer (`thin_layer`): elsewhere one step per
+    # segment as before (measured: with substeps everywhere, the fold case of the
+    # default test batch, E = 300 Pa, k (1 - a) = 13, ended `no_convergence` instead of
+    # `no_convergence_steep`).
+    n_sub = jnp.where(thin, jacobian_substeps_needed(cfg, Y0, R0, G, scales), cfg.jacobian_substeps)
     # Always an explicit method: implicit ones (kvaerno5) refuse constant steps.
     solver = diffrax.Dopri8()
     nq = 2
@@ -446,7 +450,7 @@ def _ends_and_sensitivities(cfg: ShootingConfig, x: Array, args, coarse: bool):
         S = coarse_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
     else:
         end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-        S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+        S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state, thin_layer(params))
     return residual_from_ends(cfg, x, params, scales, end), end, S
 
 
@@ -800,7 +804,7 @@ def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 3
         # at the edge, 4e-7 at the clamp, where `alpha^2 / 2` is 6e-5; from the slope's
         # strains (and the scales taken from them) stick and slip did not converge (210
         # and 422 evaluations), from these they do (24 and 19).
-        thin = (G[0, 0] > 0.0) & (jnp.sqrt(G[0, 0] / T_guess[0]) * (1.0 - a[0, 0]) > _THIN_LAYER_DECAY)
+        thin = _thin_from_guess(a[0, 0], G[0, 0], T_guess[0])
         _, stiffness, _ = cfg.material.tension_s_derivatives_from_strains(jnp.zeros(()), jnp.zeros(()))
         e_layer = T_guess[0] / stiffness
         e_s = jnp.where(thin, jnp.full_like(e_s, e_layer), e_s)
@@ -898,8 +902,23 @@ class Warm(eqx.Module):
 
 
 # Gravity layers with more decay lengths than this in Re - a get the tension's strains
-# in the unrefined guess (`guess_nodes`), not the slope's.
+# in the unrefined guess (`guess_nodes`), not the slope's, and the Newton tangents'
+# substeps (`approximate_sensitivities`).
 _THIN_LAYER_DECAY = 20.0
+
+
+def _thin_from_guess(a, G, T_guess):
+    return (G > 0.0) & (jnp.sqrt(G / T_guess) * (1.0 - a) > _THIN_LAYER_DECAY)
+
+
+def thin_layer(params: Params) -> Array:
+    """Whether the guess of `params` (one lane) is a thin gravity layer,
+    `k (1 - a) > _THIN_LAYER_DECAY` with the guess's tension."""
+    p = jax.lax.stop_gradient(params)
+    a, delta, G = (jnp.reshape(jnp.asarray(v, jnp.float64), (1,)) for v in (p.a, p.delta, p.G))
+    R = a[:, None] + (1.0 - a[:, None]) * jnp.linspace(0.0, 1.0, 2)[None, :]
+    _, _, _, T, _ = profile_guess(R, a, delta, G)
+    return _thin_from_guess(a[0], G[0], T[0])
 
 
 # Evaluations the first attempt at the target (stage -1: the warm start, or the
