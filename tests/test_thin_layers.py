@@ -22,10 +22,15 @@ CASE = dict(E=1e6, h0=1e-3, depth=3e-6, a=0.025, Re=0.05, rho=1000.0, g=9.81)
 @pytest.mark.slow
 @pytest.mark.parametrize("contact", ["stick", "slip"])
 def test_small_depth_gravity_layer_matches_reference(contact):
-    sol = membrane_jax.solve(contact=contact, throw=False, **CASE)
+    _matches_reference(contact, CASE)
+
+
+def _matches_reference(contact, case):
+    """The cold start succeeds and agrees with solve_bvp (tol 1e-10) to 1e-8 in F and P0."""
+    sol = membrane_jax.solve(contact=contact, throw=False, **case)
     assert bool(sol.success), membrane_jax.RESULTS.message(int(sol.result))
-    ref = reference_solve(CASE["E"], CASE["h0"], CASE["depth"], contact, CASE["a"], CASE["Re"],
-                          CASE["rho"], CASE["g"], tol=1e-10)
+    ref = reference_solve(case["E"], case["h0"], case["depth"], contact, case["a"], case["Re"],
+                          case["rho"], case["g"], tol=1e-10)
     assert ref["success"], ref["tol_met"]
     assert abs(float(sol.force) / ref["force"] - 1.0) < 1e-8
     assert abs(float(sol.pressure) / ref["pressure"] - 1.0) < 1e-8
@@ -38,10 +43,4 @@ def test_soft_wide_punch_layer_matches_reference(contact):
     # k (1 - a) = 167, 256 segments): slip ended in no_convergence at 64-256 segments
     # until session 18 (measured after: slip 20 evaluations, stick 11).
     case = dict(E=3e3, h0=2e-4, depth=1e-4, a=0.015, Re=0.05, rho=1000.0, g=9.81)
-    sol = membrane_jax.solve(contact=contact, throw=False, **case)
-    assert bool(sol.success), membrane_jax.RESULTS.message(int(sol.result))
-    ref = reference_solve(case["E"], case["h0"], case["depth"], contact, case["a"], case["Re"],
-                          case["rho"], case["g"], tol=1e-10)
-    assert ref["success"], ref["tol_met"]
-    assert abs(float(sol.force) / ref["force"] - 1.0) < 1e-8
-    assert abs(float(sol.pressure) / ref["pressure"] - 1.0) < 1e-8
+    _matches_reference(contact, case)
