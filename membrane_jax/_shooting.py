@@ -322,7 +322,9 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, thin=T
     tension is smallest, often at the clamp) and one fixed step no longer follows the
     tangents' growth `exp(k h)`. Each segment therefore takes at least
     `cfg.jacobian_substeps` steps and enough for `k h <= _JACOBIAN_KH` per step
-    (`jacobian_substeps_needed`), at most `_JACOBIAN_MAX_SUBSTEPS`.
+    (`jacobian_substeps_needed`), at most `_JACOBIAN_MAX_SUBSTEPS`; only where `thin`
+    (traced bool: the lane's guess is a thin layer, `thin_layer`), else
+    `cfg.jacobian_substeps` steps everywhere.
     """
     n = Y0.shape[0]
     u = _node_u(cfg)
