@@ -185,11 +185,14 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
     return z, dz, e[:, 0], T[:, 0], P0[:, 0]
 
 
-@jax.jit
-def _decay_number(a, delta, G):
+def traced_decay_number(a, delta, G):
+    """`k (1 - a)` of the guess (`decay_number`), traceable; 1-D inputs of one shape."""
     R = a[:, None] + (1.0 - a[:, None]) * np.linspace(0.0, 1.0, 2)[None, :]
     _, _, _, T, _ = profile_guess(R, a, delta, G)
     return np.sqrt(G / T) * (1.0 - a)
+
+
+_decay_number = jax.jit(traced_decay_number)
 
 
 def decay_number(a, delta, G) -> onp.ndarray:

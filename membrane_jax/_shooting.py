@@ -32,7 +32,7 @@ import jax.scipy.linalg as jsl
 import optimistix as optx
 
 from ._custom_types import Array
-from ._guess import profile_guess, refine_profile
+from ._guess import profile_guess, refine_profile, traced_decay_number
 from ._material import AbstractMaterial, NeoHookean
 from ._ode import mesh_map, rhs_u
 
@@ -109,10 +109,12 @@ class Params(eqx.Module):
 
 
 class Scales(eqx.Module):
-    """Fixed magnitudes of the state components and of `P0` (not differentiated)."""
+    """Fixed magnitudes of the state components and of `P0`, and whether the lane's
+    guess is a thin gravity layer (`thin_layer`); fixed per solve, not differentiated."""
 
     state: Array  # (5,): e_s, e_phi, alpha, z, V
     P0: Array
+    thin: Array  # bool: more Newton tangent substeps (`approximate_sensitivities`)
 
 
 # ---------------------------------------------------------------------------------
@@ -452,7 +454,7 @@ def _ends_and_sensitivities(cfg: ShootingConfig, x: Array, args, coarse: bool):
         S = coarse_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
     else:
         end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-        S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state, thin_layer(params))
+        S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state, scales.thin)
     return residual_from_ends(cfg, x, params, scales, end), end, S
 
 
@@ -833,7 +835,7 @@ def scales_from_guess(params: Params, nodes: Array, P0: Array) -> Scales:
     delta = params.delta
     state = jnp.stack([e, e, alpha, delta, jnp.pi * params.a**2 * delta])
     P_scale = jnp.maximum(jnp.abs(P0), alpha**3)
-    return jax.lax.stop_gradient(Scales(state=state, P0=P_scale))
+    return jax.lax.stop_gradient(Scales(state=state, P0=P_scale, thin=thin_layer(params)))
 
 
 def make_scales(cfg: ShootingConfig, params: Params) -> Scales:
@@ -910,17 +912,21 @@ _THIN_LAYER_DECAY = 20.0
 
 
 def _thin_from_guess(a, G, T_guess):
-    return (G > 0.0) & (jnp.sqrt(G / T_guess) * (1.0 - a) > _THIN_LAYER_DECAY)
+    return _is_thin(jnp.sqrt(G / T_guess) * (1.0 - a), G)
+
+
+def _is_thin(decay, G):
+    return (G > 0.0) & (decay > _THIN_LAYER_DECAY)
 
 
 def thin_layer(params: Params) -> Array:
     """Whether the guess of `params` (one lane) is a thin gravity layer,
-    `k (1 - a) > _THIN_LAYER_DECAY` with the guess's tension."""
+    `k (1 - a) > _THIN_LAYER_DECAY` with the guess's tension (`_guess.decay_number`).
+    Computed once per solve, with its `Scales` (`scales_from_guess`), not at every
+    Jacobian: the guess runs a fixed-point iteration."""
     p = jax.lax.stop_gradient(params)
     a, delta, G = (jnp.reshape(jnp.asarray(v, jnp.float64), (1,)) for v in (p.a, p.delta, p.G))
-    R = a[:, None] + (1.0 - a[:, None]) * jnp.linspace(0.0, 1.0, 2)[None, :]
-    _, _, _, T, _ = profile_guess(R, a, delta, G)
-    return _thin_from_guess(a[0], G[0], T[0])
+    return _is_thin(traced_decay_number(a, delta, G)[0], G[0])
 
 
 # Evaluations the first attempt at the target (stage -1: the warm start, or the

@@ -81,7 +81,7 @@ def test_fixed_step_root_sensitivities_close_to_exact():
     assert bool(np.all(conv))
     for i in range(3):
         params = _params(cfg, a[i], delta[i], Gn[i])
-        sc = _shooting.Scales(state=scales.state[i], P0=scales.P0[i])
+        sc = jax.tree.map(lambda v: v[i], scales)
         exact, _ = _shooting.root_sensitivities(cfg, x[i], params, sc, exact=True)
         approx, _ = _shooting.root_sensitivities(cfg, x[i], params, sc, exact=False)
         err = np.max(np.abs(np.asarray(exact - approx))) / np.max(np.abs(np.asarray(exact)))
