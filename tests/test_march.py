@@ -118,7 +118,7 @@ def test_thin_boundary_layer_matches_reference(contact):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("contact", ["stick", "slip"])
+@pytest.mark.parametrize("contact", ["stick", "slip", "rounded"])
 def test_thinnest_box_layer_matches_reference(contact):
     # The box's thinnest gravity layer (issue 2: E = 3 kPa, h0 0.2 mm, depth 0.1 mm,
     # a/Re 0.05, k (Re - a)/Re = 727; the tension falls towards the clamp, where the

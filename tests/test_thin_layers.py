@@ -11,8 +11,13 @@ after 210 and 422 evaluations (the stability map's gravity failures at <= 6 um).
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import membrane_jax
+import numpy as np
 import pytest
+from membrane_jax._guess import decay_number
+from membrane_jax._solve import segments_for
 
 from reference_scipy import reference_solve
 
@@ -42,5 +47,40 @@ def test_soft_wide_punch_layer_matches_reference(contact):
     # Outside issue 2's box (a = 15 mm, Re = 50 mm; E = 3 kPa, h0 0.2 mm, depth 0.1 mm,
     # k (1 - a) = 167, 256 segments): slip ended in no_convergence at 64-256 segments
     # until session 18 (measured after: slip 20 evaluations, stick 11).
-    case = dict(E=3e3, h0=2e-4, depth=1e-4, a=0.015, Re=0.05, rho=1000.0, g=9.81)
-    _matches_reference(contact, case)
+    _matches_reference(contact, WIDE_PUNCH)
+
+
+WIDE_PUNCH = dict(E=3e3, h0=2e-4, depth=1e-4, a=0.015, Re=0.05, rho=1000.0, g=9.81)
+
+
+@pytest.mark.slow
+def test_gradient_in_a_thin_layer_matches_finite_differences():
+    # The implicit-differentiation gradient where the Newton tangents take substeps
+    # (`_shooting.thin_layer`) and the exact sensitivities control their steps on the
+    # tangents: jax.grad of the force in E, h0 and depth against central differences
+    # of batched solves (relative step 1e-5), all at the segment count the concrete
+    # default picks, to a relative 1e-6.
+    c = WIDE_PUNCH
+    a, delta = c["a"] / c["Re"], c["depth"] / c["Re"]
+    G = c["rho"] * c["g"] * c["Re"] ** 2 / (c["E"] * c["h0"] / 3.0)
+    assert decay_number(np.array([a]), np.array([delta]), np.array([G]))[0] > 100.0
+    n = int(segments_for(np.array([a]), np.array([delta]), np.array([G]), "stick")[0])
+
+    def force(E, h0, depth):
+        return membrane_jax.solve(E, h0, depth, "stick", c["a"], c["Re"], c["rho"], c["g"],
+                                  throw=False, n_segments=n).force
+
+    x0 = np.array([c["E"], c["h0"], c["depth"]])
+    F, grad = jax.value_and_grad(force, argnums=(0, 1, 2))(*(jnp.asarray(v) for v in x0))
+    step = 1e-5
+    lanes = [x0] + [x0 * (1.0 + sign * step * np.eye(3)[i]) for i in range(3) for sign in (1.0, -1.0)]
+    lanes = np.array(lanes)
+    sol = membrane_jax.solve(lanes[:, 0], lanes[:, 1], lanes[:, 2], "stick", c["a"], c["Re"], c["rho"],
+                             c["g"], throw=False, n_segments=n)
+    assert np.all(np.asarray(sol.success)), sol.message
+    Fb = np.asarray(sol.force)
+    assert abs(float(F) / Fb[0] - 1.0) < 1e-10
+    for i, name in enumerate(("E", "h0", "depth")):
+        fd = (Fb[1 + 2 * i] - Fb[2 + 2 * i]) / (2.0 * step * x0[i])
+        err = abs(float(grad[i]) / fd - 1.0)
+        assert err < 1e-6, f"dF/d{name}: grad {float(grad[i])!r} vs FD {fd!r} (rel {err:.2e})"
