@@ -15,7 +15,7 @@ too slow) or was stopped only for compiling (its outcome is then the case's real
 Usage:
   python benchmarks/stability_retry.py [--csv benchmarks/results/stability_map.csv]
       [--limit 30] [--budget MIN] [--names timed_out ...] [--gravity on|off]
-      [--max-depth M] [--out benchmarks/results/stability_retry.md]
+      [--max-depth M] [--skip EARLIER.md ...] [--out benchmarks/results/stability_retry.md]
 """
 
 from __future__ import annotations
@@ -56,14 +56,28 @@ def main(argv=None) -> int:
     parser.add_argument("--names", nargs="+", default=["timed_out"], help="outcomes to re-solve")
     parser.add_argument("--gravity", choices=("on", "off"), help="only cases with / without gravity")
     parser.add_argument("--max-depth", type=float, help="only cases at most this deep (m)")
+    parser.add_argument("--skip", nargs="+", default=[], metavar="MD",
+                        help="earlier outputs of this script: cases they ran are not re-solved")
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "stability_retry.md"))
     args = parser.parse_args(argv)
+    done = set()
+    for path in args.skip:
+        with open(path) as f:
+            for line in f:
+                cells = [c.strip() for c in line.split("|")[1:-1]]
+                if len(cells) == 16 and cells[9] not in ("outcome", "not run (budget)") and cells[0] != "---":
+                    done.add(tuple(cells[:6]))
     with open(args.csv, newline="") as f:
         rows = list(csv.DictReader(f))
     # representatives only (a copy has the outcome of the case it was solved as)
+    def key(r):
+        return (r["contact"], r["gravity"], f"{float(r['E']):.3g}", f"{float(r['depth']):.3g}",
+                f"{float(r['h0']):.3g}", f"{float(r['a_over_Re']):.3g}")
+
     def wanted(r):
         return (
             r["result_name"] in args.names
+            and key(r) not in done
             and (args.gravity is None or r["gravity"] == args.gravity)
             and (args.max_depth is None or float(r["depth"]) <= args.max_depth)
         )
