@@ -92,3 +92,22 @@ def test_one_tangent_step_without_gravity():
     cfg, Y0, P0, R0, _, scales = _flat_layer(8.0)
     n_sub = np.asarray(jax.jit(lambda Y: sh.jacobian_substeps_needed(cfg, Y, R0, jnp.asarray(0.0), scales))(Y0))
     np.testing.assert_array_equal(n_sub, np.ones(N_SEG))
+
+
+def test_thin_flag_is_fixed_per_solve_from_the_target():
+    # The Newton tangents' substeps are switched on by `Scales.thin`, computed once per
+    # solve from the target's guess: on in the box's thinnest layer (k (1 - a) = 727),
+    # off in the default case, in the default batch's fold case (E = 300 Pa,
+    # k (1 - a) = 13: substeps there turned its `no_convergence_steep` into
+    # `no_convergence`) and without gravity.
+    from membrane_jax._solve import make_config
+
+    def flag(E, h0, depth, a, Re, rho=1000.0, g=9.81):
+        G = rho * g * Re**2 / (E * h0 / 3.0)
+        p = sh.Params(jnp.asarray(a / Re), jnp.asarray(depth / Re), jnp.asarray(G), jnp.asarray(1.0))
+        return bool(sh.cold_start_scales(make_config("stick", 16), p).thin)
+
+    assert flag(3e3, 2e-4, 1e-4, 5.5e-3, 0.11)
+    assert not flag(1e6, 1e-3, 6e-3, 5.5e-3, 0.05)
+    assert not flag(300.0, 1e-3, 6e-3, 5.5e-3, 0.05)
+    assert not flag(3e3, 2e-4, 1e-4, 5.5e-3, 0.11, rho=0.0)

@@ -1,0 +1,49 @@
+"""`benchmarks/stability_tally.py`: re-solves override the map, later ones win, copies
+follow their representative, and cases a re-solve did not run keep the map's outcome."""
+
+from __future__ import annotations
+
+import csv
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+
+import stability_tally  # noqa: E402
+
+FIELDS = ("contact", "gravity", "E", "depth", "h0", "a_over_Re", "solved_as", "result_name")
+HEAD = ("| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | segments | copies | map | outcome | "
+        "evaluations | first-integral error | first call (s) | warm (s) | limit (s) | verdict |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+
+
+def _retry(path, rows):
+    with open(path, "w") as f:
+        f.write(HEAD)
+        for contact, E, outcome in rows:
+            f.write(f"| {contact} | on | {E} | 1e-06 | 0.001 | 0.1 | 16 | 1 | timed_out | {outcome} |"
+                    " 7 | 1e-12 | 1.0 | 1.0 | 30 | compile only |\n")
+
+
+def test_later_re_solves_win_and_copies_follow(tmp_path):
+    rows = [  # 0: fails in the map, 1: a copy of 0, 2: folded, 3: fails, never re-solved
+        ("stick", "on", "1000", "1e-06", "0.001", "0.1", "0", "timed_out"),
+        ("slip", "on", "1000", "1e-06", "0.001", "0.1", "0", "timed_out"),
+        ("stick", "on", "2000", "1e-06", "0.001", "0.1", "2", "edge_folded"),
+        ("stick", "on", "3000", "1e-06", "0.001", "0.1", "3", "no_convergence"),
+    ]
+    path = tmp_path / "map.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(FIELDS)
+        w.writerows(rows)
+    _retry(tmp_path / "r1.md", [("stick", "1e+03", "no_convergence"), ("stick", "3e+03", "not run (budget)")])
+    _retry(tmp_path / "r2.md", [("stick", "1e+03", "successful")])
+    out = tmp_path / "tally.md"
+    stability_tally.main(["--csv", str(path), str(tmp_path / "r1.md"), str(tmp_path / "r2.md"), "--out", str(out)])
+    text = out.read_text()
+    assert "**2 of 4 successful (50.0 %)**, 1 folded" in text
+    assert "| `no_convergence` | 1 | 1 | 0 |" in text  # row 3 keeps the map's outcome
+    # with only the first re-solve, rows 0 and 1 take its no_convergence
+    stability_tally.main(["--csv", str(path), str(tmp_path / "r1.md"), "--out", str(out)])
+    assert "| `no_convergence` | 3 | 1 | 2 |" in out.read_text()
