@@ -43,7 +43,7 @@ from ._shooting import (
 )
 from ._solution import RESULTS, Profiles, Solution
 
-SEGMENT_LADDER = (16, 32, 64, 128, 256, 512, 1024)
+SEGMENT_LADDER = (16, 32, 64, 128, 256, 512, 1024, 2048)
 # Segments per unit of k (Re - a), k = sqrt(rho g / T) the inverse boundary-layer
 # width of the guess: measured, 16 segments fail beyond k (Re - a) ~ 15.
 _SEGMENTS_PER_DECAY = 1.3
@@ -66,7 +66,7 @@ def _is_concrete(*values: Any) -> bool:
 _LANES = "lanes"
 
 # Beyond this many boundary-layer widths in Re - a, cases are not attempted: the
-# segment ladder's top (1024 / _SEGMENTS_PER_DECAY). Above 128 segments the Newton
+# segment ladder's top (2048 / _SEGMENTS_PER_DECAY = 1575). Above 128 segments the Newton
 # steps use the block march (`_shooting.uses_march`), not a dense LU. Measured
 # (E = 3 kPa, depth 0.1 mm, gravity, stick): k = 131-550 converge with 256-1024
 # segments (7-66 evaluations). k = 727 (h0 0.2 mm, a 5.5 mm, Re 110 mm) did not
@@ -74,8 +74,10 @@ _LANES = "lanes"
 # layer (`_shooting.jacobian_substeps_needed`) and the unrefined guess took the
 # tension's strains in thin layers (`_shooting.guess_nodes`): at 1024 segments stick,
 # slip and rounded converge in 53, 62 and 51 evaluations, stick and slip 1e-13 and
-# 2e-14 from solve_bvp in the force (the limit was 600 before).
-MAX_DECAY_NUMBER = 1024 / _SEGMENTS_PER_DECAY
+# 2e-14 from solve_bvp in the force (the limit was 600 before). Session 20 added 2048
+# segments (the limit was 787): k = 801 and 1536 converge at 2048 in 18-23 evaluations
+# (stick and slip), stick at k = 1536 within 2e-16 of solve_bvp in the force.
+MAX_DECAY_NUMBER = SEGMENT_LADDER[-1] / _SEGMENTS_PER_DECAY
 
 
 def segments_for(a: np.ndarray, delta: np.ndarray, G: np.ndarray, contact: str = "stick") -> np.ndarray:
@@ -536,6 +538,54 @@ def _rescue(cfg, polish_tol, n_profile, lanes, out: _LaneOutput, capped: bool) -
     return out
 
 
+def _climb_ladder(make_cfg, polish_tol, n_profile, outputs, a, delta, G):
+    """Third attempts (concrete inputs, segment counts from `segments_for`): a lane
+    whose Newton solve converged but failed verification (`verification_failed`: the
+    first integral or the final check missed) is solved again from the cold start with
+    the next segment count of `SEGMENT_LADDER`, and one rung further up while that
+    attempt also fails verification, up to the ladder's top. A new outcome is kept
+    when it is a success or a fold; otherwise the lane stays `verification_failed`.
+    Evaluations of all attempts are added up. Returns `outputs` with one group
+    `(idx, out, cfg)` appended per rung that kept a lane; a later group overrides an
+    earlier one where their lanes overlap (see `solve`'s `gather`)."""
+    top = SEGMENT_LADDER[-1]
+    rungs = np.asarray(SEGMENT_LADDER)
+    evals, last, home = {}, {}, {}  # per failed lane: evaluations, last segment count, group
+    for g, (idx, out, cfg) in enumerate(outputs):
+        codes, its = np.asarray(out.result), np.asarray(out.iterations)
+        for j in np.nonzero(codes == RESULTS.verification_failed)[0]:
+            evals[int(idx[j])], home[int(idx[j])] = int(its[j]), (g, j)
+            if cfg.n_segments < top:
+                last[int(idx[j])] = cfg.n_segments
+    while last:
+        lanes = np.fromiter(last, int)
+        up = rungs[np.searchsorted(rungs, [last[i] for i in lanes], side="right")]
+        last = {}
+        for N in np.unique(up):
+            idx = lanes[up == N]
+            cfg = make_cfg(int(N))
+            again = _solve_chunked(cfg, polish_tol, n_profile, False, False, a[idx], delta[idx], G[idx])
+            codes = np.asarray(again.result)
+            for i, e, c in zip(idx.tolist(), np.asarray(again.iterations).tolist(), codes.tolist()):
+                evals[i] += int(e)
+                if c == RESULTS.verification_failed and N < top:
+                    last[i] = int(N)
+            keep = np.isin(codes, (RESULTS.successful, RESULTS.edge_folded))
+            if keep.any():
+                kept = jax.tree_util.tree_map(lambda v: np.asarray(v)[keep], again)
+                total = np.array([evals[i] for i in idx[keep].tolist()])
+                outputs.append((idx[keep], eqx.tree_at(lambda o: o.iterations, kept, total), cfg))
+                for i in idx[keep].tolist():
+                    home.pop(i)
+    # Lanes still failed: their first group's entry counts every attempt.
+    for i, (g, j) in home.items():
+        idx, out, cfg = outputs[g]
+        iterations = np.array(out.iterations)
+        iterations[j] = evals[i]
+        outputs[g] = (idx, eqx.tree_at(lambda o: o.iterations, out, iterations), cfg)
+    return outputs
+
+
 def _profiles_si(cfg, out: _LaneOutput, a, Re, C, n_under: int = 16) -> Profiles:
     """Profiles in SI on `0 <= R <= Re`, the flat part under the punch prepended."""
     R_nd, y, R0, e_phi0 = out.profile
@@ -591,7 +641,11 @@ def solve(
     second attempts (concrete inputs only): slip cases from the stick solution of the
     same case, and in batches of 64 shooting segments or more, where a case stops
     after 64 residual evaluations so as not to hold up the others, from the cold
-    start again with the full budget, apart (see `STRAGGLER_CAP`). `jax.grad` / `jax.jacfwd` of
+    start again with the full budget, apart (see `STRAGGLER_CAP`). A case that
+    converged but failed verification (`verification_failed`) is solved again with the
+    next segment count of `SEGMENT_LADDER`, rung by rung while it keeps failing
+    verification (only when `n_segments` is not given; see `_climb_ladder`). Every
+    attempt's residual evaluations count in `iterations`. `jax.grad` / `jax.jacfwd` of
     the outputs with respect to any numeric parameter work (implicit differentiation
     of the shooting root); under such a transform the inputs are not validated.
 
@@ -610,7 +664,7 @@ def solve(
     - `n_profile_points`: approximate number of profile points on `R0 <= R <= Re`.
     - `throw`: raise `SolverError` if any case fails (use False for batches).
     - `n_segments`: shooting segments; default chosen per case from the expected
-      boundary-layer width (16 to 1024; cases beyond 1024 are reported, not tried).
+      boundary-layer width (16 to 2048; cases beyond 2048 are reported, not tried).
     - `rtol`: relative tolerance of the ODE integration (the force is accurate to
       about this, relative); the Newton tolerance follows it.
     - `solver`: diffrax solver: "dopri8" (default), "tsit5", "dopri5" or "kvaerno5".
@@ -668,6 +722,11 @@ def solve(
             inverse = xp.argsort(order)
             out = jax.tree_util.tree_map(lambda leaf, inv=inverse: leaf[inv], out)
         outputs.append((idx, out, cfg))
+    if concrete and n_segments is None:
+        outputs = _climb_ladder(
+            lambda N: make_config(contact, N, rtol, solver, material), polish_tol, n_profile, outputs,
+            a_nd, delta, G,
+        )
 
     def gather(field):
         if len(outputs) == 1 and not skipped.size:

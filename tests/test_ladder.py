@@ -1,0 +1,117 @@
+"""Third attempts: a case that converged but failed verification is solved again with the
+next segment count of the ladder (`membrane_jax._solve._climb_ladder`).
+
+A verification failure cannot be produced on demand in a cheap case, so the first
+attempt's outcome is overwritten for one lane (the solve itself is the real one). The
+slow test runs the case of the stability map that needs it.
+"""
+
+import equinox as eqx
+import membrane_jax as mj
+import numpy as np
+import pytest
+from membrane_jax._solution import RESULTS
+
+_FLOATS = ("F", "Fm", "Fp", "P0", "R0", "alpha0", "T_s0", "lam_s0", "lam_phi0", "min_T_phi")
+
+
+def _fail_lane(out, code):
+    """`out` with lane 0 reported as `code` and its numbers masked (as `_finish_lane` does)."""
+    for name in _FLOATS + ("result",):
+        v = np.array(getattr(out, name))
+        v[0] = code if name == "result" else np.nan
+        out = eqx.tree_at(lambda o, n=name: getattr(o, n), out, v)
+    return out
+
+
+def _patched(monkeypatch, overwrite):
+    """Patch `_solve_chunked` so that lane 0 of a batch at `N` segments gets outcome
+    `overwrite[N]`; returns the list of segment counts solved."""
+    real = mj._solve._solve_chunked
+    calls = []
+
+    def fake(cfg, *args):
+        out = real(cfg, *args)
+        calls.append(cfg.n_segments)
+        if cfg.n_segments in overwrite:
+            out = _fail_lane(out, overwrite[cfg.n_segments])
+        return out
+
+    monkeypatch.setattr(mj._solve, "_solve_chunked", fake)
+    return calls, real
+
+
+E = np.array([1e6, 2e6])
+
+
+def test_a_verification_failure_is_solved_again_one_rung_up(monkeypatch):
+    first = mj.solve(E, 1e-3, 6e-3, throw=False)  # unpatched: 16 segments, both succeed
+    assert np.all(np.asarray(first.success))
+    calls, _ = _patched(monkeypatch, {16: RESULTS.verification_failed})
+    sol = mj.solve(E, 1e-3, 6e-3, throw=False)
+    assert calls == [16, 32]
+    direct = mj.solve(E[0], 1e-3, 6e-3, n_segments=32)  # the rung the retry used
+    assert np.all(np.asarray(sol.success))
+    assert np.asarray(sol.force)[0] == pytest.approx(float(direct.force), rel=1e-13)
+    assert np.asarray(sol.pressure)[0] == pytest.approx(float(direct.pressure), rel=1e-13)
+    # The untouched lane is the first attempt's.
+    assert np.asarray(sol.force)[1] == np.asarray(first.force)[1]
+    # Evaluations of both attempts are counted.
+    assert int(np.asarray(sol.iterations)[0]) == int(np.asarray(first.iterations)[0]) + int(direct.iterations)
+    assert int(np.asarray(sol.iterations)[1]) == int(np.asarray(first.iterations)[1])
+
+
+def test_a_retry_that_fails_otherwise_leaves_the_verification_failure(monkeypatch):
+    first = mj.solve(E, 1e-3, 6e-3, throw=False)
+    direct = mj.solve(E[0], 1e-3, 6e-3, n_segments=32)
+    calls, _ = _patched(monkeypatch, {16: RESULTS.verification_failed, 32: RESULTS.no_convergence})
+    sol = mj.solve(E, 1e-3, 6e-3, throw=False)
+    assert calls == [16, 32]  # no_convergence at 32: no further rung
+    assert int(np.asarray(sol.result)[0]) == RESULTS.verification_failed
+    assert not bool(np.asarray(sol.success)[0]) and np.isnan(np.asarray(sol.force)[0])
+    assert int(np.asarray(sol.iterations)[0]) == int(np.asarray(first.iterations)[0]) + int(direct.iterations)
+    assert bool(np.asarray(sol.success)[1])
+
+
+def test_no_climb_when_the_segment_count_is_given(monkeypatch):
+    calls, _ = _patched(monkeypatch, {16: RESULTS.verification_failed})
+    sol = mj.solve(E, 1e-3, 6e-3, throw=False, n_segments=16)
+    assert calls == [16]
+    assert int(np.asarray(sol.result)[0]) == RESULTS.verification_failed
+
+
+@pytest.mark.slow
+def test_the_maps_verification_failure_succeeds_one_rung_up():
+    """Session 19's one `verification_failed` case of the stability map (slip, E 1 kPa,
+    h0 0.1 mm, depth 0.141 mm, a/Re 0.02, gravity; 512 segments by `segments_for`)
+    succeeds with the climb (1024 segments), and agrees with SciPy `solve_bvp`."""
+    from tests.reference_scipy import reference_solve
+
+    Re = 0.05
+    a, E_, h0, d = 0.02 * Re, 1e3, 1e-4, 1.41421e-4  # as in the map's CSV
+    seg = mj._solve.segments_for(np.array([0.02]), np.array([d / Re]),
+                                 np.array([1000 * 9.81 * Re**2 / (E_ * h0 / 3)]), "slip")
+    assert int(seg[0]) == 512
+    sol = mj.solve(E_, h0, d, "slip", a=a, Re=Re, throw=False)
+    assert bool(sol.success), RESULTS.message(int(sol.result))
+    # solve_bvp's default (tol 1e-10, 401 nodes) does not converge here; as for the
+    # thinnest box layer (tests/test_march.py): 1e-9 from 2001 nodes.
+    ref = reference_solve(E_, h0, d, "slip", a, Re, 1000.0, 9.81, tol=1e-9, n_nodes=2001)
+    assert ref["success"]
+    assert float(sol.force) == pytest.approx(ref["force"], rel=1e-8)
+    assert float(sol.pressure) == pytest.approx(ref["pressure"], rel=1e-8)
+
+
+def test_the_retried_lane_brings_its_profiles(monkeypatch):
+    direct = mj.solve(E[0], 1e-3, 6e-3, n_segments=32, profiles=True, n_profile_points=64)
+    first = mj.solve(E[1], 1e-3, 6e-3, n_segments=16, profiles=True, n_profile_points=64)
+    calls, _ = _patched(monkeypatch, {16: RESULTS.verification_failed})
+    sol = mj.solve(E, 1e-3, 6e-3, throw=False, profiles=True, n_profile_points=64)
+    assert calls == [16, 32]
+    for name in ("R", "r", "z", "T_s"):
+        got = np.asarray(getattr(sol.profiles, name))
+        want0 = np.asarray(getattr(direct.profiles, name))
+        want1 = np.asarray(getattr(first.profiles, name))
+        np.testing.assert_allclose(got[0, : want0.size], want0.ravel(), rtol=0, atol=1e-10 * np.abs(want0).max())
+        np.testing.assert_allclose(got[1, : want1.size], want1.ravel(), rtol=0, atol=1e-10 * np.abs(want1).max())
+        assert np.all(np.isnan(got[1, want1.size:]))  # the narrower lane is padded with NaN
