@@ -15,7 +15,8 @@ too slow) or was stopped only for compiling (its outcome is then the case's real
 Usage:
   python benchmarks/stability_retry.py [--csv benchmarks/results/stability_map.csv]
       [--limit 30] [--budget MIN] [--names timed_out ...] [--gravity on|off]
-      [--max-depth M] [--skip EARLIER.md ...] [--out benchmarks/results/stability_retry.md]
+      [--max-depth M] [--skip EARLIER.md ...] [--latest EARLIER.md ...]
+      [--out benchmarks/results/stability_retry.md]
 """
 
 from __future__ import annotations
@@ -40,6 +41,14 @@ def log(msg: str) -> None:
     print(f"[{time.perf_counter() - _T0:7.1f} s] {msg}", flush=True)
 
 
+def segments_now(r: dict) -> int:
+    """The segment count the current code picks for map row `r` (the map's CSV holds
+    its own run's)."""
+    E, h0, d, a, Re, rho, g = (float(r[k]) for k in ("E", "h0", "depth", "a", "Re", "rho", "g"))
+    G = rho * g * Re**2 / (E * h0 / 3.0)
+    return int(mj._solve.segments_for(np.array([a / Re]), np.array([d / Re]), np.array([G]), r["contact"])[0])
+
+
 def name_of(code: int) -> str:
     for k, v in vars(mj.RESULTS).items():
         if isinstance(v, int) and not isinstance(v, bool) and not k.startswith("_") and v == code:
@@ -58,6 +67,10 @@ def main(argv=None) -> int:
     parser.add_argument("--max-depth", type=float, help="only cases at most this deep (m)")
     parser.add_argument("--skip", nargs="+", default=[], metavar="MD",
                         help="earlier outputs of this script: cases they ran are not re-solved")
+    parser.add_argument("--latest", nargs="+", default=[], metavar="MD",
+                        help="match --names against the latest outcome of these earlier outputs "
+                             "(oldest first, later ones win, as stability_tally.py folds them) "
+                             "instead of the map's")
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "stability_retry.md"))
     args = parser.parse_args(argv)
     done = set()
@@ -74,9 +87,22 @@ def main(argv=None) -> int:
         return (r["contact"], r["gravity"], f"{float(r['E']):.3g}", f"{float(r['depth']):.3g}",
                 f"{float(r['h0']):.3g}", f"{float(r['a_over_Re']):.3g}")
 
+    latest = {}
+    if args.latest:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from stability_tally import retry_outcomes
+
+        for path in args.latest:
+            latest.update(retry_outcomes(path))
+
+    def outcome(r):
+        # a copy shares the outcome of the case it was solved as
+        rep = rows[int(r["solved_as"])]
+        return latest.get(key(rep), (rep["result_name"],))[0] if latest else r["result_name"]
+
     def wanted(r):
         return (
-            r["result_name"] in args.names
+            outcome(r) in args.names
             and key(r) not in done
             and (args.gravity is None or r["gravity"] == args.gravity)
             and (args.max_depth is None or float(r["depth"]) <= args.max_depth)
@@ -87,7 +113,7 @@ def main(argv=None) -> int:
     log(f"{len(timed)} distinct cases ({', '.join(args.names)}) ({sum(copies.values())} cases with their copies) in {args.csv}")
     groups = collections.defaultdict(list)
     for i in timed:
-        groups[(rows[i]["contact"], int(rows[i]["segments_expected"]), rows[i]["depth"])].append(i)
+        groups[(rows[i]["contact"], segments_now(rows[i]), rows[i]["depth"])].append(i)
     results = {}
     t_start = time.perf_counter()
     for (contact, N, _), idx in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
@@ -128,7 +154,8 @@ def main(argv=None) -> int:
         "Each chunk (the map's lanes, padded the same way) solved twice in one process: first "
         "call (compiles what it needs, and solves), then warm. `slow` = the warm call is past "
         "the map's limit for its segment count (a numerical failure: too slow); otherwise the "
-        "map stopped the chunk only while it compiled, and the outcome below is the case's own.",
+        "map stopped the chunk only while it compiled, and the outcome below is the case's own. "
+        "`segments`: the count the current code picks (the map ran with its own).",
         "",
         "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | segments | copies | map | outcome | evaluations | first-integral error | first call (s) | warm (s) | limit (s) | verdict |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -138,7 +165,7 @@ def main(argv=None) -> int:
         r, res = rows[i], results.get(i)
         head = (
             f"| {r['contact']} | {r['gravity']} | {float(r['E']):.3g} | {float(r['depth']):.3g} | "
-            f"{float(r['h0']):.3g} | {float(r['a_over_Re']):.3g} | {r['segments_expected']} | "
+            f"{float(r['h0']):.3g} | {float(r['a_over_Re']):.3g} | {segments_now(r)} | "
             f"{copies[i]} | {r['result_name']} |"
         )
         if res is None:
