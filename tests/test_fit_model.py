@@ -34,7 +34,9 @@ def anchor():
     return cfg, _fit._sequential_curve(cfg, DEPTH, E, H0, A, RE, RHO, G, verify=False)
 
 
-@pytest.mark.parametrize("theta", [0.0, 0.05, -0.2])
+@pytest.mark.parametrize(
+    "theta", [0.0, pytest.param(0.05, marks=pytest.mark.slow), pytest.param(-0.2, marks=pytest.mark.slow)]
+)
 def test_forces_and_jacobian_match_solve(anchor, theta):
     cfg, anc = anchor
     F, J, (out, _, _) = _fit._model(
@@ -88,6 +90,7 @@ def test_fixed_step_root_sensitivities_close_to_exact():
         assert err < 1e-6
 
 
+@pytest.mark.slow
 def test_noisy_gravity_fit_stops_at_the_same_optimum_from_two_starts():
     # At the noise floor of the forward solves Levenberg-Marquardt rejects every trial
     # step; the xtol stop must end the fit there (it ran to 21 steps before), and the

@@ -102,6 +102,7 @@ def test_the_maps_verification_failure_succeeds_one_rung_up():
     assert float(sol.pressure) == pytest.approx(ref["pressure"], rel=1e-8)
 
 
+@pytest.mark.slow
 def test_the_retried_lane_brings_its_profiles(monkeypatch):
     direct = mj.solve(E[0], 1e-3, 6e-3, n_segments=32, profiles=True, n_profile_points=64)
     first = mj.solve(E[1], 1e-3, 6e-3, n_segments=16, profiles=True, n_profile_points=64)

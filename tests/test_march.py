@@ -56,7 +56,7 @@ def test_march_solve_matches_dense(contact, N):
     ) * 10
 
 
-@pytest.mark.parametrize("contact", ["stick", "slip"])
+@pytest.mark.parametrize("contact", ["stick", pytest.param("slip", marks=pytest.mark.slow)])
 def test_forced_march_reproduces_dense_path(contact, monkeypatch):
     cfg, params, _, _ = _state(contact, 16)
 

@@ -22,7 +22,7 @@ from membrane_jax import _shooting as sh
 from membrane_jax import _solve
 
 
-@pytest.mark.parametrize("contact", ["stick", "slip"])
+@pytest.mark.parametrize("contact", ["stick", pytest.param("slip", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("coarse, bound", [(False, 1e-6), (True, 1e-2)])
 def test_newton_jacobian_matches_exact(contact, coarse, bound):
     # Accurate phase (Dopri8 tangents): only a structural error (column order, a missing

@@ -24,7 +24,7 @@ def _sequential(contact, cases, order):
                                                               "success", "iterations")}
 
 
-@pytest.mark.parametrize("contact", ["stick", "slip"])
+@pytest.mark.parametrize("contact", ["stick", pytest.param("slip", marks=pytest.mark.slow)])
 def test_sequence_of_unrelated_cases_matches_batch(contact):
     """The default batch's 13 unrelated cases (E 300 Pa to 1e8 Pa, two geometries, a
     folding lane) in a shuffled order: warm starts mostly fail and the cold start takes
