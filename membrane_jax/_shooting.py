@@ -766,7 +766,16 @@ def root_sensitivities(cfg: ShootingConfig, x: Array, params: Params, scales: Sc
 
 
 def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 32, refined: bool = False):
-    """Physical node states `(n_segments + 1, 5)`, `P0` and `e_phi(R0+)` of the guess.
+    """Physical node states `(n_segments + 1, 5)`, `P0` and `e_phi(R0+)` of the guess
+    (`_guess_nodes_and_tension`, which also gives the guess's tension)."""
+    return _guess_nodes_and_tension(cfg, params, points_per_segment, refined)[:3]
+
+
+def _guess_nodes_and_tension(
+    cfg: ShootingConfig, params: Params, points_per_segment: int = 32, refined: bool = False
+):
+    """Physical node states `(n_segments + 1, 5)`, `P0`, `e_phi(R0+)` and the tension
+    `T` (/ C, the profile's uniform tension, independent of `refined`) of the guess.
 
     The profile comes from `profile_guess` (the Bessel-function membrane solution).
     Without `refined`, material points are taken to move vertically (`lam_s =
@@ -824,18 +833,20 @@ def guess_nodes(cfg: ShootingConfig, params: Params, points_per_segment: int = 3
     nodes = jnp.stack([e_s, e_phi, alpha, z, V], axis=2)[0, ::points_per_segment]
     if cfg.contact != "slip":
         nodes = nodes.at[0, 0].set(jnp.where(theta[0, 0] < 1.0, e_phi0[0, 0], nodes[0, 0]))
-    return nodes, P0[0], e_phi0[0, 0]
+    return nodes, P0[0], e_phi0[0, 0], T_guess[0]
 
 
-def scales_from_guess(params: Params, nodes: Array, P0: Array) -> Scales:
-    """Magnitudes of the state components and of `P0`, from guessed node states."""
+def scales_from_guess(params: Params, nodes: Array, P0: Array, thin: Array | None = None) -> Scales:
+    """Magnitudes of the state components and of `P0`, from guessed node states;
+    `thin` (`thin_layer(params)`, computed when not given) rides along."""
     tiny = 1e-300
     e = jnp.maximum(jnp.max(jnp.abs(nodes[:, :2])), tiny)
     alpha = jnp.maximum(jnp.max(jnp.abs(nodes[:, 2])), tiny)
     delta = params.delta
     state = jnp.stack([e, e, alpha, delta, jnp.pi * params.a**2 * delta])
     P_scale = jnp.maximum(jnp.abs(P0), alpha**3)
-    return jax.lax.stop_gradient(Scales(state=state, P0=P_scale, thin=thin_layer(params)))
+    thin = thin_layer(params) if thin is None else thin
+    return jax.lax.stop_gradient(Scales(state=state, P0=P_scale, thin=thin))
 
 
 def make_scales(cfg: ShootingConfig, params: Params) -> Scales:
@@ -966,18 +977,30 @@ def refined_start(cfg: ShootingConfig, params: Params, scales: Scales) -> Array:
     return pack_guess(cfg, guess_nodes(cfg, target, refined=True), scales)
 
 
+def _direct_guess_and_scales(cfg: ShootingConfig, params: Params):
+    # The direct base problem has the target's a, depth and G, so its guess's tension
+    # is the one `thin_layer(params)` would compute again (the guess's fixed point).
+    nodes, P0, e_phi0, T_guess = _guess_nodes_and_tension(cfg, _params_at(cfg, params, 0.0, True))
+    p = jax.lax.stop_gradient(params)
+    thin = _thin_from_guess(jnp.asarray(p.a, jnp.float64), jnp.asarray(p.G, jnp.float64), T_guess)
+    return (nodes, P0, e_phi0), scales_from_guess(params, nodes, P0, thin=thin)
+
+
 def cold_start_scales(cfg: ShootingConfig, params: Params) -> Scales:
     """The scales of `continuation_solve`'s unknowns: from the unrefined guess of the
     direct base problem."""
-    guess_direct = guess_nodes(cfg, _params_at(cfg, params, 0.0, True))
-    return scales_from_guess(params, guess_direct[0], guess_direct[1])
+    return _direct_guess_and_scales(cfg, params)[1]
 
 
 def cold_start_points(cfg: ShootingConfig, params: Params) -> tuple[Scales, Array, Array]:
     """`(scales, x_direct, x_easy)`: `cold_start_scales` and `start_guesses` in them
-    (computed once, shared by the coarse and accurate phases of `continuation_solve`)."""
-    scales = cold_start_scales(cfg, params)
-    return (scales, *start_guesses(cfg, params, scales))
+    (computed once, shared by the coarse and accurate phases of `continuation_solve`;
+    the direct base problem's guess, computed once, gives both its scales and
+    `x_direct`)."""
+    guess_direct, scales = _direct_guess_and_scales(cfg, params)
+    x_direct = pack_guess(cfg, guess_direct, scales)
+    x_easy = initial_guess(cfg, _params_at(cfg, params, 0.0, False), scales)
+    return scales, x_direct, x_easy
 
 
 def continuation_solve(
