@@ -1,0 +1,142 @@
+"""Cross-check the thinnest layers the solver claims against SciPy `solve_bvp`.
+
+The stability map's thin gravity layers beyond the old 1024-segment limit were solved
+one by one in session 20 (`stability_single.py`, 2048 segments, 34 successes); three
+of them had been checked against an independent reference. This script re-solves the
+successes listed in `stability_single.py` tables (cold start, the segment count the
+solver picks) and solves each with `tests/reference_scipy.py` (`solve_bvp`, tol 1e-9,
+4001 initial nodes, as `tests/test_march.py` does at 2048 segments), and writes the
+relative errors of the force and `P0`. The tables print inputs to 3 digits: they are
+snapped back to the map's grid (`stability_map.axis`). Rows are written as they finish
+(a stopped run keeps what it did).
+
+Usage:
+  python benchmarks/thin_crosscheck.py [--tables MD ...] [--segments 2048] [--limit N]
+      [--out benchmarks/results/thin_crosscheck.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+
+import membrane_jax as mj  # noqa: E402
+import stability_map  # noqa: E402  (the map's grid: RANGES, RE, axis)
+from reference_scipy import reference_solve  # noqa: E402
+from stability_retry import name_of  # noqa: E402
+
+RESULTS = os.path.join(ROOT, "benchmarks", "results")
+DEFAULT_TABLES = [os.path.join(RESULTS, f"stability_single_session20_{c}.md") for c in ("stick", "slip")]
+
+
+def snap(value: float, name: str) -> float:
+    """The map's grid point nearest `value` (3-digit table inputs; within 1 %)."""
+    grid = stability_map.axis(name, 7 if name in ("E", "depth") else 3)
+    near = grid[np.argmin(np.abs(np.log(grid / value)))]
+    if abs(near / value - 1.0) > 1e-2:
+        raise ValueError(f"{name} = {value:g} is not on the map's grid (nearest {near:g})")
+    return float(near)
+
+
+def read_cases(paths, segments):
+    cases = []
+    for path in paths:
+        with open(path) as f:
+            for line in f:
+                cells = [c.strip() for c in line.strip().strip("|").split("|")]
+                if len(cells) < 12 or cells[0] not in ("stick", "slip") or cells[9] != "successful":
+                    continue
+                if int(cells[6]) not in segments:
+                    continue
+                cases.append(dict(
+                    contact=cells[0], gravity=cells[1] == "on", E=snap(float(cells[2]), "E"),
+                    depth=snap(float(cells[3]), "depth"), h0=snap(float(cells[4]), "h0"),
+                    ratio=snap(float(cells[5]), "ratio"), segments=int(cells[6]), verdict=cells[-1],
+                ))
+    return cases
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tables", nargs="+", default=DEFAULT_TABLES)
+    parser.add_argument("--segments", nargs="+", type=int, default=[2048])
+    parser.add_argument("--limit", type=int, default=None, help="only the first N cases")
+    parser.add_argument("--out", default=os.path.join(RESULTS, "thin_crosscheck.md"))
+    args = parser.parse_args(argv)
+    cases = read_cases(args.tables, set(args.segments))[: args.limit]
+    print(f"{len(cases)} cases", flush=True)
+    head = [
+        "# Thin gravity layers: membrane_jax against SciPy `solve_bvp`",
+        "",
+        f"`python benchmarks/thin_crosscheck.py{' --limit ' + str(args.limit) if args.limit else ''}`; "
+        f"the successes at {', '.join(map(str, args.segments))} segments of "
+        + ", ".join(f"`{os.path.relpath(p, ROOT)}`" for p in args.tables)
+        + f"; Re = {stability_map.RE} m, rho = {stability_map.RHO} kg/m^3, g = {stability_map.G_ACC} m/s^2. "
+        "Reference: `tests/reference_scipy.py`, tol 1e-9, 4001 initial nodes. Times include compilation "
+        f"(the first case of each contact law compiles). jax {__import__('jax').__version__}.",
+        "",
+        "| contact | E (Pa) | depth (m) | h0 (m) | a/Re | k | segments | outcome | force error | P0 error "
+        "| membrane_jax (s) | solve_bvp (s) | ref. tol met |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    rows, errors = [], []
+
+    def write():
+        tail = [""]
+        if errors:
+            eF = np.array([e[0] for e in errors])
+            eP = np.array([e[1] for e in errors])
+            tail.append(f"- {len(errors)} compared (both successful): force error worst {eF.max():.1e}, "
+                        f"median {np.median(eF):.1e}; P0 worst {eP.max():.1e}; "
+                        f"{int((eF > 1e-8).sum())} above 1e-8 in the force")
+        tail.append(f"- {len(rows)} of {len(cases)} cases done")
+        with open(args.out, "w") as f:
+            f.write("\n".join(head + rows + tail) + "\n")
+
+    for c in cases:
+        a = c["ratio"] * stability_map.RE
+        rho = stability_map.RHO if c["gravity"] else 0.0
+        kw = dict(E=c["E"], h0=c["h0"], depth=c["depth"], a=a, Re=stability_map.RE, rho=rho, g=stability_map.G_ACC)
+        G = rho * stability_map.G_ACC * stability_map.RE**2 / (c["E"] * c["h0"] / 3.0)
+        k = float(mj._guess.decay_number(np.array([c["ratio"]]), np.array([c["depth"] / stability_map.RE]),
+                                         np.array([G]))[0])
+        segs = int(mj._solve.segments_for(np.array([c["ratio"]]), np.array([c["depth"] / stability_map.RE]),
+                                          np.array([G]), c["contact"])[0])
+        t0 = time.perf_counter()
+        sol = mj.solve(contact=c["contact"], throw=False, **kw)
+        ok = bool(sol.success)
+        t1 = time.perf_counter()
+        ref = reference_solve(contact=c["contact"], tol=1e-9, n_nodes=4001, **kw)
+        t2 = time.perf_counter()
+        outcome = name_of(int(sol.result))
+        if ok and ref["success"]:
+            eF = abs(float(sol.force) / ref["force"] - 1.0)
+            eP = abs(float(sol.pressure) / ref["pressure"] - 1.0)
+            errors.append((eF, eP))
+            err = f"{eF:.1e} | {eP:.1e}"
+        else:
+            err = "- | -" if ok else "failed | failed"
+            if ok:
+                outcome += " (no reference)"
+        rows.append(
+            f"| {c['contact']} | {c['E']:.3g} | {c['depth']:.3g} | {c['h0']:.3g} | {c['ratio']:.3g} | {k:.0f} | "
+            f"{segs} | {outcome} | {err} | {t1 - t0:.1f} | {t2 - t1:.1f} | {ref['tol_met']:.0e} |"
+        )
+        print(rows[-1], flush=True)
+        write()
+    write()
+    print(open(args.out).read())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
