@@ -10,15 +10,20 @@ relative errors of the force and `P0`. The tables print inputs to 3 digits: they
 snapped back to the map's grid (`stability_map.axis`). Rows are written as they finish
 (a stopped run keeps what it did).
 
+`solve_bvp` runs under a time limit per case (`--ref-timeout`, s): past it the row
+says so and the case counts as not compared. `--resume` keeps the rows already in
+`--out` and solves only the cases missing there.
+
 Usage:
   python benchmarks/thin_crosscheck.py [--tables MD ...] [--segments 2048] [--limit N]
-      [--out benchmarks/results/thin_crosscheck.md]
+      [--ref-timeout 600] [--resume] [--out benchmarks/results/thin_crosscheck.md]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 
@@ -30,6 +35,7 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 
 import membrane_jax as mj  # noqa: E402
+
 import stability_map  # noqa: E402  (the map's grid: RANGES, RE, axis)
 from reference_scipy import reference_solve  # noqa: E402
 from stability_retry import name_of  # noqa: E402
@@ -70,39 +76,74 @@ def main(argv=None) -> int:
     parser.add_argument("--tables", nargs="+", default=DEFAULT_TABLES)
     parser.add_argument("--segments", nargs="+", type=int, default=[2048])
     parser.add_argument("--limit", type=int, default=None, help="only the first N cases")
+    parser.add_argument("--ref-timeout", type=float, default=600.0, help="s per solve_bvp reference")
+    parser.add_argument("--resume", action="store_true", help="keep the rows already in --out")
+    parser.add_argument("--skip", nargs="+", type=int, default=[], metavar="I",
+                        help="leave out these cases (0-based, in the order of the tables)")
     parser.add_argument("--out", default=os.path.join(RESULTS, "thin_crosscheck.md"))
     args = parser.parse_args(argv)
     cases = read_cases(args.tables, set(args.segments))[: args.limit]
+    skipped = [cases[i] for i in args.skip]
+    cases = [c for i, c in enumerate(cases) if i not in args.skip]
     print(f"{len(cases)} cases", flush=True)
     head = [
         "# Thin gravity layers: membrane_jax against SciPy `solve_bvp`",
         "",
-        f"`python benchmarks/thin_crosscheck.py{' --limit ' + str(args.limit) if args.limit else ''}`; "
+        f"`python benchmarks/thin_crosscheck.py --ref-timeout {args.ref_timeout:g}"
+        f"{' --limit ' + str(args.limit) if args.limit else ''}{' --resume' if args.resume else ''}"
+        f"{' --skip ' + ' '.join(map(str, args.skip)) if args.skip else ''}`; "
         f"the successes at {', '.join(map(str, args.segments))} segments of "
         + ", ".join(f"`{os.path.relpath(p, ROOT)}`" for p in args.tables)
         + f"; Re = {stability_map.RE} m, rho = {stability_map.RHO} kg/m^3, g = {stability_map.G_ACC} m/s^2. "
         "Reference: `tests/reference_scipy.py`, tol 1e-9, 4001 initial nodes. Times include compilation "
         f"(the first case of each contact law compiles). jax {__import__('jax').__version__}.",
         "",
+        "`Fm/F` is the membrane's share of the force (the rest, `pi a^2 (P0 + rho g d)`, is the "
+        "liquid's): where it is small the force error says little about the membrane, so the "
+        "membrane force `Fm` and the edge angle are compared on their own.",
+        "",
         "| contact | E (Pa) | depth (m) | h0 (m) | a/Re | k | segments | outcome | force error | P0 error "
-        "| membrane_jax (s) | solve_bvp (s) | ref. tol met |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| Fm/F | Fm error | edge angle error | membrane_jax (s) | solve_bvp (s) | ref. tol met |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     rows, errors = [], []
+    done = set()
+    if args.resume and os.path.exists(args.out):
+        with open(args.out) as f:
+            for line in f:
+                cells = [c.strip() for c in line.strip().strip("|").split("|")]
+                if len(cells) == 16 and cells[0] in ("stick", "slip"):
+                    rows.append(line.rstrip("\n"))
+                    done.add(tuple(cells[:5]))
+                    if cells[7] == "successful":
+                        errors.append(tuple(float(cells[i]) for i in (8, 9, 11, 12)))
+        print(f"{len(rows)} rows kept from {args.out}", flush=True)
+
+    def timeout(signum, frame):
+        raise TimeoutError
 
     def write():
         tail = [""]
         if errors:
             eF = np.array([e[0] for e in errors])
             eP = np.array([e[1] for e in errors])
+            eM = np.array([e[2] for e in errors])
+            eA = np.array([e[3] for e in errors])
             tail.append(f"- {len(errors)} compared (both successful): force error worst {eF.max():.1e}, "
-                        f"median {np.median(eF):.1e}; P0 worst {eP.max():.1e}; "
-                        f"{int((eF > 1e-8).sum())} above 1e-8 in the force")
+                        f"median {np.median(eF):.1e}; P0 worst {eP.max():.1e}; membrane force Fm worst "
+                        f"{eM.max():.1e}, median {np.median(eM):.1e}; edge angle worst {eA.max():.1e}; "
+                        f"{int((eF > 1e-8).sum())} above 1e-8 in the force, {int((eM > 1e-8).sum())} in Fm")
         tail.append(f"- {len(rows)} of {len(cases)} cases done")
+        for c in skipped:
+            tail.append(f"- left out (`--skip`): {c['contact']}, E {c['E']:.3g} Pa, depth {c['depth']:.3g} m, "
+                        f"h0 {c['h0']:.3g} m, a/Re {c['ratio']:.3g} ({c['verdict']})")
         with open(args.out, "w") as f:
             f.write("\n".join(head + rows + tail) + "\n")
 
     for c in cases:
+        key = (c["contact"], f"{c['E']:.3g}", f"{c['depth']:.3g}", f"{c['h0']:.3g}", f"{c['ratio']:.3g}")
+        if key in done:
+            continue
         a = c["ratio"] * stability_map.RE
         rho = stability_map.RHO if c["gravity"] else 0.0
         kw = dict(E=c["E"], h0=c["h0"], depth=c["depth"], a=a, Re=stability_map.RE, rho=rho, g=stability_map.G_ACC)
@@ -115,18 +156,27 @@ def main(argv=None) -> int:
         sol = mj.solve(contact=c["contact"], throw=False, **kw)
         ok = bool(sol.success)
         t1 = time.perf_counter()
-        ref = reference_solve(contact=c["contact"], tol=1e-9, n_nodes=4001, **kw)
+        signal.signal(signal.SIGALRM, timeout)
+        signal.setitimer(signal.ITIMER_REAL, args.ref_timeout)
+        try:
+            ref = reference_solve(contact=c["contact"], tol=1e-9, n_nodes=4001, **kw)
+        except TimeoutError:
+            ref = dict(success=False, tol_met=float("nan"), timed_out=True)
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
         t2 = time.perf_counter()
         outcome = name_of(int(sol.result))
         if ok and ref["success"]:
             eF = abs(float(sol.force) / ref["force"] - 1.0)
             eP = abs(float(sol.pressure) / ref["pressure"] - 1.0)
-            errors.append((eF, eP))
-            err = f"{eF:.1e} | {eP:.1e}"
+            eM = abs(float(sol.force_membrane) / ref["force_membrane"] - 1.0)
+            eA = abs(float(sol.edge_angle) / ref["alpha0"] - 1.0)
+            errors.append((eF, eP, eM, eA))
+            err = f"{eF:.1e} | {eP:.1e} | {float(sol.force_membrane) / float(sol.force):.1e} | {eM:.1e} | {eA:.1e}"
         else:
-            err = "- | -" if ok else "failed | failed"
+            err = "- | - | - | - | -" if ok else "failed | failed | - | - | -"
             if ok:
-                outcome += " (no reference)"
+                outcome += " (solve_bvp past the time limit)" if ref.get("timed_out") else " (no reference)"
         rows.append(
             f"| {c['contact']} | {c['E']:.3g} | {c['depth']:.3g} | {c['h0']:.3g} | {c['ratio']:.3g} | {k:.0f} | "
             f"{segs} | {outcome} | {err} | {t1 - t0:.1f} | {t2 - t1:.1f} | {ref['tol_met']:.0e} |"
