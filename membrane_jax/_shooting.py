@@ -849,12 +849,6 @@ def scales_from_guess(params: Params, nodes: Array, P0: Array, thin: Array | Non
     return jax.lax.stop_gradient(Scales(state=state, P0=P_scale, thin=thin))
 
 
-def make_scales(cfg: ShootingConfig, params: Params) -> Scales:
-    """Scales from the guess at `params` (see `scales_from_guess`)."""
-    nodes, P0, _ = guess_nodes(cfg, params)
-    return scales_from_guess(params, nodes, P0)
-
-
 def pack_guess(cfg: ShootingConfig, guess, scales: Scales) -> Array:
     """Scaled unknowns from `guess_nodes` output."""
     nodes, P0, e_phi0 = guess
