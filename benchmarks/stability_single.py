@@ -13,7 +13,7 @@ compilation it triggers (the first case of each segment count compiles).
 Usage:
   python benchmarks/stability_single.py [--csv benchmarks/results/stability_map.csv]
       [--names boundary_layer_too_thin] [--contact stick slip] [--latest EARLIER.md ...]
-      [--max-k K] [--out benchmarks/results/stability_single.md]
+      [--min-k K] [--max-k K] [--out benchmarks/results/stability_single.md]
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ def main(argv=None) -> int:
     parser.add_argument("--latest", nargs="+", default=[], metavar="MD")
     parser.add_argument("--max-k", type=float, default=mj._solve.MAX_DECAY_NUMBER,
                         help="only cases up to this decay number (default: the solver's limit)")
+    parser.add_argument("--min-k", type=float, default=0.0, help="only cases above this decay number")
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "stability_single.md"))
     args = parser.parse_args(argv)
     t_start = time.perf_counter()
@@ -64,10 +65,10 @@ def main(argv=None) -> int:
         E, h0, d, a, Re, rho, g = (float(r[k]) for k in ("E", "h0", "depth", "a", "Re", "rho", "g"))
         G = rho * g * Re**2 / (E * h0 / 3.0)
         k = float(mj._solve.decay_number(np.array([a / Re]), np.array([d / Re]), np.array([G]))[0])
-        if k <= args.max_k:
+        if args.min_k < k <= args.max_k:
             todo.append((r["contact"], k, i, segments_now(r)))
     todo.sort()
-    print(f"{len(todo)} cases ({', '.join(args.names)}, k <= {args.max_k:.0f})", flush=True)
+    print(f"{len(todo)} cases ({', '.join(args.names)}, {args.min_k:.0f} < k <= {args.max_k:.0f})", flush=True)
     lines = [
         f"# Stability map: the {', '.join(args.names)} cases solved again one at a time",
         "",

@@ -47,6 +47,26 @@ _SOLVERS = {
 }
 
 
+# Step budget of one pass over all segments. The segments of a pass are integrated in
+# lockstep (one vmapped while loop), so a pass costs the steps of its slowest segment
+# times the number of segments: with a fixed cap per segment, one bad Newton iterate
+# at 2048 segments could cost 4096 x 2048 steps (measured: one case at k = 1392 ran
+# ~20 s per residual evaluation and did not finish in 20 min; its converged state
+# needs at most 6 steps per segment). The cap per segment therefore shrinks as the
+# segments get shorter, to `_PASS_STEPS / n_segments`, between `_MIN_SEGMENT_STEPS`
+# and `_MAX_SEGMENT_STEPS`. A segment that runs out of steps ends in NaN, which the
+# Newton loop treats as a failed trial point (damping), as before.
+_PASS_STEPS = 65536
+_MIN_SEGMENT_STEPS = 64
+_MAX_SEGMENT_STEPS = 4096
+
+
+def segment_max_steps(n_segments: int) -> int:
+    """ODE step cap per segment for `n_segments` segments: 4096 up to 16 segments,
+    `65536 / n_segments` above, at least 64 (see `_PASS_STEPS`)."""
+    return int(min(_MAX_SEGMENT_STEPS, max(_MIN_SEGMENT_STEPS, _PASS_STEPS // max(int(n_segments), 1))))
+
+
 @dataclasses.dataclass(frozen=True)
 class ShootingConfig:
     """Static numerical configuration (hashable; changing it recompiles).
@@ -58,7 +78,7 @@ class ShootingConfig:
     - `mesh_cluster`: node clustering `beta` in [0, 1) towards both ends.
     - `solver`: diffrax solver name (tsit5, dopri5, dopri8, kvaerno5).
     - `rtol`, `atol`: ODE tolerances on the scaled state.
-    - `max_steps`: ODE step cap per segment.
+    - `max_steps`: ODE step cap per segment (`solve` takes `segment_max_steps`).
     - `newton_tol`: convergence tolerance on the scaled Newton correction.
     - `newton_max_iter`: Newton iterations per continuation step; each Newton solve may
       take twice as many residual evaluations (trials included).

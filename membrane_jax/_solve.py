@@ -38,6 +38,7 @@ from ._shooting import (
     residual,
     root_sensitivities,
     scale_vector,
+    segment_max_steps,
     two_phase_solve,
     unpack,
 )
@@ -130,6 +131,7 @@ def make_config(contact: str, n_segments: int, rtol: float = 1e-10, solver: str 
         solver=solver,
         rtol=rtol,
         atol=rtol * 1e-2,
+        max_steps=segment_max_steps(n_segments),
         newton_tol=max(rtol * 10.0, 1e-10),
         material=material,
     )

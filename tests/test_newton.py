@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import membrane_jax
@@ -67,3 +69,34 @@ def test_chunked_batch_matches_single_solves(monkeypatch):
         for f in ("force", "pressure", "R0", "edge_angle"):
             a, b = float(getattr(one, f)), float(getattr(batch, f)[i])
             assert abs(a - b) <= 1e-9 * abs(a), (i, f, a, b)
+
+
+def test_segment_out_of_steps_is_a_failed_point_not_a_truncated_state():
+    # At many segments each segment's ODE step cap is small (`segment_max_steps`:
+    # the segments of a pass run in lockstep, so the cap bounds the cost of one bad
+    # Newton iterate). A segment that runs out of steps must come back as NaN (the
+    # Newton loop then rejects the trial point), never as the state where the
+    # integration stopped. Here: a converged 16-segment state, propagated with a cap
+    # of 1 step (too few at rtol 1e-10) and with the default cap.
+    cfg = _solve.make_config("stick", 16)
+    C = 1e6 * 1e-3 / 3.0
+    params = sh.Params(jnp.asarray(0.11), jnp.asarray(0.12), jnp.asarray(1000 * 9.81 * 0.05**2 / C), jnp.asarray(1.0))
+    x, converged, _, _, scales = jax.jit(lambda p: sh.continuation_solve(cfg, p))(params)
+    assert bool(converged)
+
+    def ends(c):
+        edge, Y = sh.unpack(c, x, params, scales)
+        end, steps = sh._integrate_segments(c, sh._primal_vf(c), Y, (edge.P0, edge.R0, params.G, scales.state))
+        return np.asarray(end), np.asarray(steps), np.asarray(sh.residual(x, (c, params, scales)))
+
+    end, steps, r = ends(cfg)
+    assert np.all(np.isfinite(end)) and np.max(np.abs(r)) < 1e-8
+    assert steps.max() > 1  # so that one step is too few
+
+    end1, steps1, r1 = ends(dataclasses.replace(cfg, max_steps=1))
+    short = steps > 1
+    assert np.all(np.isnan(end1[short])) and np.all(np.isfinite(end1[~short]))
+    assert not np.all(np.isfinite(r1))
+    # The caps `solve` uses: 4096 steps per segment at 16 segments, fewer as segments
+    # shorten, never below 64.
+    assert [sh.segment_max_steps(N) for N in _solve.SEGMENT_LADDER] == [4096, 2048, 1024, 512, 256, 128, 64, 64]
