@@ -86,6 +86,20 @@ def test_grad_exact_without_gravity(contact):
     assert np.isfinite(grad["rho"])
 
 
+
+@pytest.mark.slow
+def test_grad_exact_at_1024_segments():
+    """At 1024 segments the ODE step cap per segment is 64 (`segment_max_steps`); the
+    variational pass behind `jax.grad` (its steps follow the tangents too) must still
+    give finite, exact derivatives: dF/dE = F/E without gravity (measured 6.6e-15;
+    ~2 min here, mostly compilation)."""
+    def force(E):
+        return membrane_jax.solve(E=E, h0=1e-3, depth=6e-3, rho=0.0, throw=False, n_segments=1024).force
+
+    F = float(force(1e6))
+    dF = float(jax.jit(jax.grad(force))(1e6))
+    assert np.isfinite(F) and abs(dF * 1e6 / F - 1.0) < 1e-9, dF * 1e6 / F
+
 def test_jacfwd_over_depths():
     """jax.jacfwd over a batch of depths: diagonal = per-case grads, off-diagonal = 0."""
     depths = jnp.array([0.5e-3, 2e-3, 6e-3, 12e-3])
