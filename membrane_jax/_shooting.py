@@ -98,7 +98,7 @@ class ShootingConfig:
     solver: str = "dopri8"
     rtol: float = 1e-10
     atol: float = 1e-12
-    max_steps: int = 4096
+    max_steps: int = _MAX_SEGMENT_STEPS
     newton_tol: float = 1e-9
     newton_max_iter: int = 12
     max_continuation_steps: int = 10
