@@ -34,8 +34,10 @@ from ._shooting import (
     cold_start_scales,
     continuation_solve,
     dense_states,
+    factor_solve,
     forces,
     residual,
+    residual_and_factors,
     root_sensitivities,
     scale_vector,
     segment_max_steps,
@@ -115,6 +117,8 @@ class _LaneOutput(eqx.Module):
     result: Any
     iterations: Any
     profile: Any
+    x: Any  # the scaled unknowns of the root (unmasked) and their scales: for
+    scales: Any  # `_polish_batch` (`_LaneOutput`s of one segment count only)
 
 
 def _params(cfg: ShootingConfig, a, delta, G) -> Params:
@@ -186,6 +190,57 @@ def _solve_sequence(cfg: ShootingConfig, a, delta, G, axis_name: str | None = No
     return out
 
 
+# Full Newton steps (fresh Jacobian each) given to a converged lane whose first-integral
+# check failed, before that verdict is final (`_finish_lane`). Why: the Newton loop
+# stops when its correction is below `newton_tol` (scaled by the unknowns' fixed
+# magnitudes), possibly after a simplified step (old factors) that leaves continuity
+# jumps of that size at the nodes. Where the force is carried by the liquid's weight
+# over a flat part whose deflection is far below its scale (`d`), a jump `dz` enters
+# the first integral as `pi G r^2 dz`: measured, stick, E 10 kPa, h0 0.1 mm, depth
+# 5.21 um, a/Re 0.02, 2048 segments: converged with z jumps of 9e-10 (scaled), first
+# integral 6.4e-6 (> 1e-6), force 6.9e-12 from `solve_bvp`; one full step more: jumps
+# 1.1e-12, first integral 5.2e-8; two: 1.9e-8.
+_POLISH_STEPS = 2
+
+
+def _verified(cfg: ShootingConfig, checks):
+    """The first integral holds to about the integration accuracy on a true root (an
+    O(1) miss on a wrong one): 1e-6, or 100 rtol for loose tolerances."""
+    return checks.finite & (checks.first_integral_error < max(1e-6, 100.0 * cfg.rtol))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _polish_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G, x, scales):
+    """Lanes that converged but failed the first-integral check (`x`, `scales`: their
+    roots), given `_POLISH_STEPS` full Newton steps and checked again; the
+    `iterations` of the output count those steps only."""
+
+    def lane(a, delta, G, x, scales):
+        params = _params(cfg, a, delta, G)
+        args = (cfg, params, scales)
+        for _ in range(_POLISH_STEPS):
+            r, factors = residual_and_factors(cfg, x, args)
+            x = x - factor_solve(cfg, factors, r)
+        return _finish_lane(cfg, polish_tol, n_profile, False, params, x, jnp.array(True),
+                            jnp.array(_POLISH_STEPS), scales)
+
+    return jax.vmap(lane)(a, delta, G, x, scales)
+
+
+def _polish(cfg, polish_tol, n_profile, lanes, out: _LaneOutput) -> _LaneOutput:
+    """The lanes of a concrete batch (`out`, NumPy) that failed verification, polished
+    by `_polish_batch`; a lane takes the new outcome when it is a success or a fold."""
+    idx = np.nonzero(out.result == RESULTS.verification_failed)[0]
+    if not idx.size:
+        return out
+    size = _padded_size(idx.size)
+    sub = [_pad(v[idx], size, np) for v in (*lanes, out.x)]
+    scales = jax.tree_util.tree_map(lambda v: _pad(v[idx], size, np), out.scales)
+    again = jax.device_get(_polish_batch(cfg, polish_tol, n_profile, *sub, scales))
+    keep = np.isin(again.result[: idx.size], (RESULTS.successful, RESULTS.edge_folded))
+    return _merge(out, idx, again, keep)
+
+
 def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, converged, iterations, scales):
     """Polish (when differentiated), check and convert one lane's cold-start root."""
     x_cold = jax.lax.stop_gradient(x_cold)
@@ -210,15 +265,13 @@ def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, con
     else:
         x = x_cold
         polished = jnp.array(True)
+    checks = check_state(cfg, jax.lax.stop_gradient(x), jax.lax.stop_gradient(params), scales)
     edge, _ = unpack(cfg, x, params, scales)
     F, Fm, Fp = forces(cfg, edge, params)
     T_s0, _ = cfg.material.tensions_from_strains(edge.e_s, edge.e_phi)
-    checks = check_state(cfg, jax.lax.stop_gradient(x), jax.lax.stop_gradient(params), scales)
 
     folded = checks.max_alpha >= 0.5 * jnp.pi
-    # The first integral holds to about the integration accuracy on a true root (an
-    # O(1) miss on a wrong one): 1e-6, or 100 rtol for loose tolerances.
-    verified = checks.finite & (checks.first_integral_error < max(1e-6, 100.0 * cfg.rtol)) & polished
+    verified = _verified(cfg, checks) & polished
     steep = jnp.abs(edge.alpha) > 1.3
     result = jnp.where(
         ~converged,
@@ -251,6 +304,8 @@ def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, con
         result=result,
         iterations=iterations,
         profile=profile,
+        x=x,
+        scales=scales,
     )
 
 
@@ -472,6 +527,8 @@ def _solve_chunked(cfg, polish_tol, n_profile, differentiable, sequential, a, de
         out = jax.tree_util.tree_map(lambda leaf, m=stop - start: leaf[:m], out)
         if xp is np and not sequential:
             out = _rescue(cfg, polish_tol, n_profile, [v[:stop - start] for v in lanes], out, capped)
+        if xp is np:
+            out = _polish(cfg, polish_tol, n_profile, [v[:stop - start] for v in lanes], out)
         parts.append(out)
     if len(parts) == 1:
         return parts[0]
