@@ -13,7 +13,13 @@ compilation it triggers (the first case of each segment count compiles).
 Usage:
   python benchmarks/stability_single.py [--csv benchmarks/results/stability_map.csv]
       [--names boundary_layer_too_thin] [--contact stick slip] [--latest EARLIER.md ...]
-      [--min-k K] [--max-k K] [--out benchmarks/results/stability_single.md]
+      [--min-k K] [--max-k K] [--peer] [--out benchmarks/results/stability_single.md]
+
+With `--peer`, every case that does not succeed is also given to SciPy `solve_bvp`
+(`tests/reference_scipy.py`, tol 1e-10 from 401 nodes, test-only dependency), and the
+verdict column says what the peer found: a folded solution (|alpha| >= pi/2
+somewhere, the model's limit), an unfolded one (our failure is numerical), or no
+converged solution (then only the shape of its last iterate, which proves nothing).
 """
 
 from __future__ import annotations
@@ -44,8 +50,12 @@ def main(argv=None) -> int:
     parser.add_argument("--max-k", type=float, default=mj._solve.MAX_DECAY_NUMBER,
                         help="only cases up to this decay number (default: the solver's limit)")
     parser.add_argument("--min-k", type=float, default=0.0, help="only cases above this decay number")
+    parser.add_argument("--peer", action="store_true", help="solve_bvp on every case that fails")
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "stability_single.md"))
     args = parser.parse_args(argv)
+    if args.peer:
+        sys.path.insert(0, ROOT)
+        from tests.reference_scipy import reference_solve  # test-only dependency
     t_start = time.perf_counter()
     latest = {}
     for path in args.latest:
@@ -91,13 +101,27 @@ def main(argv=None) -> int:
         jax.block_until_ready(sol.force)
         dt = time.perf_counter() - t0
         name = name_of(int(sol.result))
+        verdict = f"single, k = {k:.0f}"
+        if args.peer and name != "successful":
+            t1 = time.perf_counter()
+            ref = reference_solve(contact=contact, **kw)
+            # `folded` and the numbers are those of solve_bvp's last iterate: a solution
+            # only where it converged at some tolerance (`tol_met`).
+            shape = "folded" if ref["folded"] else "unfolded"
+            if ref["tol_met"] is None:
+                found = f"not converged (last iterate {shape})"
+            elif ref["folded"]:
+                found = f"folded solution (tol {ref['tol_met']:g}), edge angle {ref['alpha0']:.2f} rad"
+            else:
+                found = f"unfolded solution (tol {ref['tol_met']:g}), F = {ref['force']:.6g} N"
+            verdict += f"; solve_bvp: {found}, {time.perf_counter() - t1:.0f} s"
         print(f"{contact:5s} k {k:7.1f} E {kw['E']:.3g} h0 {kw['h0']:.3g} depth {kw['depth']:.3g} "
               f"a/Re {float(r['a_over_Re']):.3g} ({seg} segments): {name}, {int(sol.iterations)} evaluations, "
-              f"first integral {float(sol.first_integral_error):.1e}, {dt:.1f} s", flush=True)
+              f"first integral {float(sol.first_integral_error):.1e}, {dt:.1f} s; {verdict}", flush=True)
         lines.append(
             f"| {contact} | {r['gravity']} | {kw['E']:.3g} | {kw['depth']:.3g} | {kw['h0']:.3g} | "
             f"{float(r['a_over_Re']):.3g} | {seg} | {copies[i]} | {r['result_name']} | {name} | "
-            f"{int(sol.iterations)} | {float(sol.first_integral_error):.1e} | {dt:.1f} | | | single, k = {k:.0f} |"
+            f"{int(sol.iterations)} | {float(sol.first_integral_error):.1e} | {dt:.1f} | | | {verdict} |"
         )
     lines += ["", f"Wall time {time.perf_counter() - t_start:.0f} s."]
     with open(args.out, "w") as fh:

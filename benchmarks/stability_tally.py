@@ -6,7 +6,10 @@ combines them without solving anything: each case of the map takes the outcome o
 the latest retry output (given in order, later ones win) that ran its representative
 (`solved_as`: copies share the outcome of the case they were solved as), else the
 map's own. It prints (and with --out writes) a markdown tally by outcome and by
-contact law and gravity, and the remaining failures.
+contact law and gravity, and the remaining failures, each with what SciPy `solve_bvp`
+found there where the re-solve that decided it asked (`stability_single.py --peer`): a
+failure at which the peer converges to a folded solution (|alpha| >= pi/2 somewhere)
+is counted apart, as the model's limit by the peer's evidence (not by ours).
 
 The result is *derived*: cases not re-solved keep the outcome the map measured with the
 code of its own run.
@@ -61,7 +64,7 @@ def main(argv=None) -> int:
     def key(r):
         return case_key(r["contact"], r["gravity"], r["E"], r["depth"], r["h0"], r["a_over_Re"])
 
-    outcome, origin, slow = [], [], 0
+    outcome, origin, verdicts, slow = [], [], [], 0
     for r in rows:
         rep = rows[int(r["solved_as"])]
         k = key(rep)
@@ -69,14 +72,22 @@ def main(argv=None) -> int:
             name, verdict = latest[k]
             outcome.append(name)
             origin.append(source[k])
+            verdicts.append(verdict)
             slow += name == "successful" and verdict == "slow"
         else:
             outcome.append(r["result_name"])
             origin.append("map")
+            verdicts.append("")
     n = len(rows)
     by_name = collections.Counter(outcome)
     ok = by_name["successful"]
     folded = sum(by_name[m] for m in MODEL_LIMIT)
+
+    def peer(verdict):
+        return verdict.split("solve_bvp: ", 1)[1] if "solve_bvp: " in verdict else ""
+
+    peer_folded = sum(1 for o, v in zip(outcome, verdicts, strict=True)
+                      if o != "successful" and o not in MODEL_LIMIT and peer(v).startswith("folded solution"))
     lines = [
         "# Stability map with later re-solves folded in (derived)",
         "",
@@ -89,6 +100,10 @@ def main(argv=None) -> int:
         f"{n - ok - folded} numerical failures; within the model: {ok} of {n - folded} "
         f"({100.0 * ok / max(n - folded, 1):.1f} %). {slow} successes came from chunks whose warm time was past "
         "the map's limit (`slow`).",
+        "",
+        f"Of the {n - ok - folded} numerical failures, {peer_folded} are cases where `solve_bvp` converges to a "
+        f"folded solution (the model's limit by the peer's evidence); counting those as the model's limit too, "
+        f"within the model: {ok} of {n - folded - peer_folded} ({100.0 * ok / max(n - folded - peer_folded, 1):.1f} %).",
         "",
         "| outcome | cases | from the map | from re-solves |",
         "|---|---|---|---|",
@@ -105,18 +120,18 @@ def main(argv=None) -> int:
         fo = sum(os_.count(m) for m in MODEL_LIMIT)
         lines.append(f"| {c} | {g} | {len(os_)} | {s} | {fo} | {len(os_) - s - fo} |")
     lines += ["", "Remaining numerical failures (distinct problems; copies counted):", "",
-              "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | outcome | from | copies |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | outcome | from | copies | solve_bvp |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     fails = collections.Counter()
     info = {}
-    for r, o, s in zip(rows, outcome, origin, strict=True):
+    for r, o, s, v in zip(rows, outcome, origin, verdicts, strict=True):
         if o == "successful" or o in MODEL_LIMIT:
             continue
         rep = rows[int(r["solved_as"])]
         fails[key(rep)] += 1
-        info[key(rep)] = (o, s)
+        info[key(rep)] = (o, s, peer(v) or "-")
     for k in sorted(fails, key=lambda k: (info[k][0], k)):
-        lines.append("| " + " | ".join(k) + f" | `{info[k][0]}` | {info[k][1]} | {fails[k]} |")
+        lines.append("| " + " | ".join(k) + f" | `{info[k][0]}` | {info[k][1]} | {fails[k]} | {info[k][2]} |")
     text = "\n".join(lines) + "\n"
     if args.out:
         with open(args.out, "w") as f:

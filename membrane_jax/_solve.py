@@ -117,8 +117,10 @@ class _LaneOutput(eqx.Module):
     result: Any
     iterations: Any
     profile: Any
-    x: Any  # the scaled unknowns of the root (unmasked) and their scales: for
-    scales: Any  # `_polish_batch` (`_LaneOutput`s of one segment count only)
+    # The scaled unknowns of the root (unmasked) and their scales, for `_polish_batch`
+    # (None in hand-made outputs of tests).
+    x: Any = None
+    scales: Any = None
 
 
 def _params(cfg: ShootingConfig, a, delta, G) -> Params:

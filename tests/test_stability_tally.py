@@ -47,3 +47,32 @@ def test_later_re_solves_win_and_copies_follow(tmp_path):
     # with only the first re-solve, rows 0 and 1 take its no_convergence
     stability_tally.main(["--csv", str(path), str(tmp_path / "r1.md"), "--out", str(out)])
     assert "| `no_convergence` | 3 | 1 | 2 |" in out.read_text()
+
+
+def test_failures_where_the_peer_folds_are_counted_apart(tmp_path):
+    rows = [  # 0, 1: fail in the map; 2: successful
+        ("stick", "on", "1000", "1e-06", "0.001", "0.1", "0", "no_convergence"),
+        ("stick", "on", "2000", "1e-06", "0.001", "0.1", "1", "no_convergence"),
+        ("stick", "on", "3000", "1e-06", "0.001", "0.1", "2", "successful"),
+    ]
+    path = tmp_path / "map.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(FIELDS)
+        w.writerows(rows)
+    folded = "single, k = 5; solve_bvp: folded solution (tol 1e-10), edge angle 2.00 rad, 3 s"
+    unconverged = "single, k = 5; solve_bvp: not converged (last iterate folded), 9 s"
+    with open(tmp_path / "r.md", "w") as f:
+        f.write(HEAD)
+        for E, verdict in (("1e+03", folded), ("2e+03", unconverged)):
+            f.write(f"| stick | on | {E} | 1e-06 | 0.001 | 0.1 | 16 | 1 | no_convergence | no_convergence_steep |"
+                    f" 190 | 0.5 | 1.0 | | | {verdict} |\n")
+    out = tmp_path / "tally.md"
+    stability_tally.main(["--csv", str(path), str(tmp_path / "r.md"), "--out", str(out)])
+    text = out.read_text()
+    assert "**1 of 3 successful (33.3 %)**, 0 folded" in text
+    # Only the converged folded peer solution counts; the unconverged iterate does not.
+    assert "Of the 2 numerical failures, 1 are cases where `solve_bvp` converges to a folded" in text
+    assert "within the model: 1 of 2 (50.0 %)." in text
+    assert "| `no_convergence_steep` | r.md | 1 | folded solution (tol 1e-10), edge angle 2.00 rad, 3 s |" in text
+    assert "| `no_convergence_steep` | r.md | 1 | not converged (last iterate folded), 9 s |" in text
