@@ -7,9 +7,12 @@ the latest retry output (given in order, later ones win) that ran its representa
 (`solved_as`: copies share the outcome of the case they were solved as), else the
 map's own. It prints (and with --out writes) a markdown tally by outcome and by
 contact law and gravity, and the remaining failures, each with what SciPy `solve_bvp`
-found there where the re-solve that decided it asked (`stability_single.py --peer`): a
-failure at which the peer converges to a folded solution (|alpha| >= pi/2 somewhere)
-is counted apart, as the model's limit by the peer's evidence (not by ours).
+found there where the re-solve that decided it asked (`stability_single.py --peer`),
+and the evidence that it is the model's limit where there is some: the peer converges
+to a folded solution (|alpha| >= pi/2 somewhere), or the case lies deeper than a fold
+(`edge_folded`) of the same column (contact law, gravity, E, h0, a/Re; the script
+checks that no column of the map has a success deeper than its shallowest fold).
+Those failures are counted apart, by that evidence, not by a solution of ours.
 
 The result is *derived*: cases not re-solved keep the outcome the map measured with the
 code of its own run.
@@ -86,8 +89,32 @@ def main(argv=None) -> int:
     def peer(verdict):
         return verdict.split("solve_bvp: ", 1)[1] if "solve_bvp: " in verdict else ""
 
-    peer_folded = sum(1 for o, v in zip(outcome, verdicts, strict=True)
-                      if o != "successful" and o not in MODEL_LIMIT and peer(v).startswith("folded solution"))
+    def column(r):
+        return (r["contact"], r["gravity"], f"{float(r['E']):.3g}", f"{float(r['h0']):.3g}",
+                f"{float(r['a_over_Re']):.3g}")
+
+    fold_depth = {}  # column -> shallowest folded depth
+    for r, o in zip(rows, outcome, strict=True):
+        if o in MODEL_LIMIT:
+            c = column(r)
+            fold_depth[c] = min(fold_depth.get(c, float("inf")), float(r["depth"]))
+    past_fold = sorted({column(r) for r, o in zip(rows, outcome, strict=True)
+                        if o == "successful" and float(r["depth"]) > fold_depth.get(column(r), float("inf"))})
+
+    def evidence(r, o, v):
+        """Why a numerical failure is the model's limit after all, or ''."""
+        if o == "successful" or o in MODEL_LIMIT:
+            return ""
+        if peer(v).startswith("folded solution"):
+            return "solve_bvp folds"
+        if not past_fold and float(r["depth"]) > fold_depth.get(column(r), float("inf")):
+            return f"deeper than the fold at {fold_depth[column(r)]:.3g} m"
+        return ""
+
+    reasons = [evidence(r, o, v) for r, o, v in zip(rows, outcome, verdicts, strict=True)]
+    by_peer = sum(e == "solve_bvp folds" for e in reasons)
+    by_column = sum(e.startswith("deeper") for e in reasons)
+    limit = by_peer + by_column
     lines = [
         "# Stability map with later re-solves folded in (derived)",
         "",
@@ -101,9 +128,13 @@ def main(argv=None) -> int:
         f"({100.0 * ok / max(n - folded, 1):.1f} %). {slow} successes came from chunks whose warm time was past "
         "the map's limit (`slow`).",
         "",
-        f"Of the {n - ok - folded} numerical failures, {peer_folded} are cases where `solve_bvp` converges to a "
-        f"folded solution (the model's limit by the peer's evidence); counting those as the model's limit too, "
-        f"within the model: {ok} of {n - folded - peer_folded} ({100.0 * ok / max(n - folded - peer_folded, 1):.1f} %).",
+        f"Of the {n - ok - folded} numerical failures, {by_peer} are cases where `solve_bvp` converges to a "
+        f"folded solution and {by_column} more lie deeper than a fold of the same column (contact, gravity, E, h0, "
+        f"a/Re; {len(fold_depth)} columns have a fold, "
+        + ("none has a success deeper than it" if not past_fold else
+           f"but {len(past_fold)} have a success deeper than it, so depth is not used as evidence")
+        + f"): the model's limit by that evidence. Counting them as such, within the model: {ok} of "
+        f"{n - folded - limit} ({100.0 * ok / max(n - folded - limit, 1):.1f} %).",
         "",
         "| outcome | cases | from the map | from re-solves |",
         "|---|---|---|---|",
@@ -120,18 +151,20 @@ def main(argv=None) -> int:
         fo = sum(os_.count(m) for m in MODEL_LIMIT)
         lines.append(f"| {c} | {g} | {len(os_)} | {s} | {fo} | {len(os_) - s - fo} |")
     lines += ["", "Remaining numerical failures (distinct problems; copies counted):", "",
-              "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | outcome | from | copies | solve_bvp |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | outcome | from | copies | solve_bvp | "
+              "model's limit? |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     fails = collections.Counter()
     info = {}
-    for r, o, s, v in zip(rows, outcome, origin, verdicts, strict=True):
+    for r, o, s, v, e in zip(rows, outcome, origin, verdicts, reasons, strict=True):
         if o == "successful" or o in MODEL_LIMIT:
             continue
         rep = rows[int(r["solved_as"])]
         fails[key(rep)] += 1
-        info[key(rep)] = (o, s, peer(v) or "-")
+        info[key(rep)] = (o, s, peer(v) or "-", e or "-")
     for k in sorted(fails, key=lambda k: (info[k][0], k)):
-        lines.append("| " + " | ".join(k) + f" | `{info[k][0]}` | {info[k][1]} | {fails[k]} | {info[k][2]} |")
+        o, s, p, e = info[k]
+        lines.append("| " + " | ".join(k) + f" | `{o}` | {s} | {fails[k]} | {p} | {e} |")
     text = "\n".join(lines) + "\n"
     if args.out:
         with open(args.out, "w") as f:

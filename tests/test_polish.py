@@ -15,9 +15,11 @@ from membrane_jax._shooting import check_state
 from membrane_jax._solution import RESULTS
 from membrane_jax._solve import _params, _polish, _solve_chunked, make_config
 
-Re, a, E, h0, d = 0.05, 5.5e-3, np.array([1e6, 2e6, 3e6]), 1e-3, 6e-3
+# The lanes of `solve(np.array([1e6, 2e6]), 1e-3, 6e-3)` (as in tests/test_ladder.py:
+# the same compiled program).
+Re, a, E, h0, d = 0.05, 5.5e-3, np.array([1e6, 2e6]), 1e-3, 6e-3
 C = E * h0 / 3.0
-LANES = (np.full(3, a / Re), np.full(3, d / Re), 1000.0 * 9.81 * Re**2 / C)
+LANES = (np.full(2, a / Re), np.full(2, d / Re), 1000.0 * 9.81 * Re**2 / C)
 CFG = make_config("stick", 16)
 POLISH_TOL = 1e-9
 
@@ -53,9 +55,9 @@ def test_a_perturbed_root_fails_the_check_and_is_polished_back():
     assert fixed.F[0] == pytest.approx(out.F[0], rel=1e-12)
     assert fixed.P0[0] == pytest.approx(out.P0[0], rel=1e-10)
     assert fixed.iterations[0] == out.iterations[0] + 2  # the two steps are counted
-    # The other lanes are untouched.
+    # The other lane is untouched.
     for name in ("F", "P0", "result", "iterations", "first_integral_error"):
-        np.testing.assert_array_equal(getattr(fixed, name)[1:], getattr(out, name)[1:])
+        assert getattr(fixed, name)[1] == getattr(out, name)[1], name
 
 
 def test_a_lane_the_steps_cannot_mend_stays_failed_with_nothing_half_written():

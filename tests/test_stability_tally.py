@@ -49,17 +49,22 @@ def test_later_re_solves_win_and_copies_follow(tmp_path):
     assert "| `no_convergence` | 3 | 1 | 2 |" in out.read_text()
 
 
-def test_failures_where_the_peer_folds_are_counted_apart(tmp_path):
-    rows = [  # 0, 1: fail in the map; 2: successful
-        ("stick", "on", "1000", "1e-06", "0.001", "0.1", "0", "no_convergence"),
-        ("stick", "on", "2000", "1e-06", "0.001", "0.1", "1", "no_convergence"),
-        ("stick", "on", "3000", "1e-06", "0.001", "0.1", "2", "successful"),
-    ]
-    path = tmp_path / "map.csv"
+def _write_map(path, rows):
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(FIELDS)
         w.writerows(rows)
+
+
+def test_failures_with_evidence_of_the_fold_are_counted_apart(tmp_path):
+    rows = [  # 0, 1: fail in the map (re-solved below); 2: successful; 3, 4: a column that folds
+        ("stick", "on", "1000", "1e-06", "0.001", "0.1", "0", "no_convergence"),
+        ("stick", "on", "2000", "1e-06", "0.001", "0.1", "1", "no_convergence"),
+        ("stick", "on", "3000", "1e-06", "0.001", "0.1", "2", "successful"),
+        ("stick", "on", "4000", "1e-06", "0.001", "0.1", "3", "edge_folded"),
+        ("stick", "on", "4000", "0.02", "0.001", "0.1", "4", "no_convergence_steep"),
+    ]
+    _write_map(tmp_path / "map.csv", rows)
     folded = "single, k = 5; solve_bvp: folded solution (tol 1e-10), edge angle 2.00 rad, 3 s"
     unconverged = "single, k = 5; solve_bvp: not converged (last iterate folded), 9 s"
     with open(tmp_path / "r.md", "w") as f:
@@ -68,11 +73,22 @@ def test_failures_where_the_peer_folds_are_counted_apart(tmp_path):
             f.write(f"| stick | on | {E} | 1e-06 | 0.001 | 0.1 | 16 | 1 | no_convergence | no_convergence_steep |"
                     f" 190 | 0.5 | 1.0 | | | {verdict} |\n")
     out = tmp_path / "tally.md"
-    stability_tally.main(["--csv", str(path), str(tmp_path / "r.md"), "--out", str(out)])
+    stability_tally.main(["--csv", str(tmp_path / "map.csv"), str(tmp_path / "r.md"), "--out", str(out)])
     text = out.read_text()
-    assert "**1 of 3 successful (33.3 %)**, 0 folded" in text
-    # Only the converged folded peer solution counts; the unconverged iterate does not.
-    assert "Of the 2 numerical failures, 1 are cases where `solve_bvp` converges to a folded" in text
+    assert "**1 of 5 successful (20.0 %)**, 1 folded" in text
+    # Row 0 by the peer's converged fold, row 4 by the fold above it in its column; row 1
+    # (the peer's unconverged iterate proves nothing) stays a numerical failure.
+    assert "Of the 3 numerical failures, 1 are cases where `solve_bvp` converges to a folded solution and 1 more" in text
+    assert "1 columns have a fold, none has a success deeper than it" in text
     assert "within the model: 1 of 2 (50.0 %)." in text
-    assert "| `no_convergence_steep` | r.md | 1 | folded solution (tol 1e-10), edge angle 2.00 rad, 3 s |" in text
-    assert "| `no_convergence_steep` | r.md | 1 | not converged (last iterate folded), 9 s |" in text
+    assert ("| stick | on | 1e+03 | 1e-06 | 0.001 | 0.1 | `no_convergence_steep` | r.md | 1 | folded solution "
+            "(tol 1e-10), edge angle 2.00 rad, 3 s | solve_bvp folds |") in text
+    assert "| `no_convergence_steep` | r.md | 1 | not converged (last iterate folded), 9 s | - |" in text
+    assert "| `no_convergence_steep` | map | 1 | - | deeper than the fold at 1e-06 m |" in text
+    # A success deeper than a fold anywhere on the map: depth is no evidence at all.
+    rows.append(("stick", "on", "4000", "0.01", "0.001", "0.1", "5", "successful"))
+    _write_map(tmp_path / "map.csv", rows)
+    stability_tally.main(["--csv", str(tmp_path / "map.csv"), str(tmp_path / "r.md"), "--out", str(out)])
+    text = out.read_text()
+    assert "but 1 have a success deeper than it, so depth is not used as evidence" in text
+    assert "| `no_convergence_steep` | map | 1 | - | - |" in text
