@@ -84,7 +84,11 @@ def test_no_climb_when_the_segment_count_is_given(monkeypatch):
 def test_the_maps_verification_failure_succeeds_one_rung_up():
     """Session 19's one `verification_failed` case of the stability map (slip, E 1 kPa,
     h0 0.1 mm, depth 0.141 mm, a/Re 0.02, gravity; 512 segments by `segments_for`)
-    succeeds with the climb (1024 segments), and agrees with SciPy `solve_bvp`."""
+    succeeds, and agrees with SciPy `solve_bvp`. Session 20 measured it succeed with
+    the climb (1024 segments, 132 evaluations); session 24 measured it succeed at 512
+    segments directly (61 evaluations, first integral 2.1e-7, no climb, no polish), so
+    this test no longer exercises the climb (the fast tests above do, on real
+    solves with overwritten outcomes); it keeps the case's cross-check."""
     from tests.reference_scipy import reference_solve
 
     Re = 0.05
