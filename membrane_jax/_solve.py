@@ -703,9 +703,11 @@ def solve(
     same case, and in batches of 64 shooting segments or more, where a case stops
     after 64 residual evaluations so as not to hold up the others, from the cold
     start again with the full budget, apart (see `STRAGGLER_CAP`). A case that
-    converged but failed verification (`verification_failed`) is solved again with the
-    next segment count of `SEGMENT_LADDER`, rung by rung while it keeps failing
-    verification (only when `n_segments` is not given; see `_climb_ladder`). Every
+    converged but failed verification (`verification_failed`) first gets two full
+    Newton steps more and the checks again (`_polish`, concrete inputs), and if it
+    still fails is solved again with the next segment count of `SEGMENT_LADDER`, rung
+    by rung while it keeps failing verification (only when `n_segments` is not given;
+    see `_climb_ladder`). Every
     attempt's residual evaluations count in `iterations`. `jax.grad` / `jax.jacfwd` of
     the outputs with respect to any numeric parameter work (implicit differentiation
     of the shooting root); under such a transform the inputs are not validated.
