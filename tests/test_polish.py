@@ -35,7 +35,8 @@ def _with_lane(out, j, **fields):
 def _first_integral(out, j):
     scales = jax.tree_util.tree_map(lambda v: v[j], out.scales)
     params = _params(CFG, *(v[j] for v in LANES))
-    return float(check_state(CFG, out.x[j], params, scales).first_integral_error)
+    check = jax.jit(check_state, static_argnums=0)  # eager diffrax would take minutes
+    return float(check(CFG, out.x[j], params, scales).first_integral_error)
 
 
 def test_a_perturbed_root_fails_the_check_and_is_polished_back():
