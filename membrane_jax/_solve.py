@@ -193,7 +193,7 @@ def _solve_sequence(cfg: ShootingConfig, a, delta, G, axis_name: str | None = No
 
 
 # Full Newton steps (fresh Jacobian each) given to a converged lane whose first-integral
-# check failed, before that verdict is final (`_finish_lane`). Why: the Newton loop
+# check failed, before that verdict is final (`_polish`, in `_solve_chunked`). Why: the Newton loop
 # stops when its correction is below `newton_tol` (scaled by the unknowns' fixed
 # magnitudes), possibly after a simplified step (old factors) that leaves continuity
 # jumps of that size at the nodes. Where the force is carried by the liquid's weight
