@@ -193,9 +193,9 @@ def _solve_sequence(cfg: ShootingConfig, a, delta, G, axis_name: str | None = No
 
 
 # Full Newton steps (fresh Jacobian each) given to a converged lane whose first-integral
-# check failed, before that verdict is final (`_polish`, in `_solve_chunked`). Why: the Newton loop
-# stops when its correction is below `newton_tol` (scaled by the unknowns' fixed
-# magnitudes), possibly after a simplified step (old factors) that leaves continuity
+# check failed, before that verdict is final (`_polish`, in `_solve_chunked`). Why: the
+# Newton loop stops when its correction is below `newton_tol` (scaled by the unknowns'
+# fixed magnitudes), possibly after a simplified step (old factors) that leaves continuity
 # jumps of that size at the nodes. Where the force is carried by the liquid's weight
 # over a flat part whose deflection is far below its scale (`d`), a jump `dz` enters
 # the first integral as `pi G r^2 dz`: measured, stick, E 10 kPa, h0 0.1 mm, depth
