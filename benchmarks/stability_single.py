@@ -123,6 +123,8 @@ def main(argv=None) -> int:
             f"{float(r['a_over_Re']):.3g} | {seg} | {copies[i]} | {r['result_name']} | {name} | "
             f"{int(sol.iterations)} | {float(sol.first_integral_error):.1e} | {dt:.1f} | | | {verdict} |"
         )
+        with open(args.out, "w") as fh:  # rows as they finish: a stopped run keeps them
+            fh.write("\n".join(lines) + "\n")
     lines += ["", f"Wall time {time.perf_counter() - t_start:.0f} s."]
     with open(args.out, "w") as fh:
         fh.write("\n".join(lines) + "\n")

@@ -32,7 +32,7 @@ class RESULTS:
         "(first integral) or the final Newton check",
         "invalid input: a parameter is non-finite or out of range",
         "not attempted: the gravity boundary layer (width Re/k, k = sqrt(rho g / T)) is "
-        "thinner than this solver resolves (k (Re - a) / Re > 1575, beyond 2048 shooting "
+        "thinner than this solver resolves (k (Re - a) / Re > 6302, beyond 8192 shooting "
         "segments; a numerical limit of this solver, not of the model; pass n_segments=... to force a try)",
     )
 

@@ -46,7 +46,7 @@ from ._shooting import (
 )
 from ._solution import RESULTS, Profiles, Solution
 
-SEGMENT_LADDER = (16, 32, 64, 128, 256, 512, 1024, 2048)
+SEGMENT_LADDER = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192)
 # Segments per unit of k (Re - a), k = sqrt(rho g / T) the inverse boundary-layer
 # width of the guess: measured, 16 segments fail beyond k (Re - a) ~ 15.
 _SEGMENTS_PER_DECAY = 1.3
@@ -69,7 +69,7 @@ def _is_concrete(*values: Any) -> bool:
 _LANES = "lanes"
 
 # Beyond this many boundary-layer widths in Re - a, cases are not attempted: the
-# segment ladder's top (2048 / _SEGMENTS_PER_DECAY = 1575). Above 128 segments the Newton
+# segment ladder's top (8192 / _SEGMENTS_PER_DECAY = 6302). Above 128 segments the Newton
 # steps use the block march (`_shooting.uses_march`), not a dense LU. Measured
 # (E = 3 kPa, depth 0.1 mm, gravity, stick): k = 131-550 converge with 256-1024
 # segments (7-66 evaluations). k = 727 (h0 0.2 mm, a 5.5 mm, Re 110 mm) did not
@@ -79,7 +79,10 @@ _LANES = "lanes"
 # slip and rounded converge in 53, 62 and 51 evaluations, stick and slip 1e-13 and
 # 2e-14 from solve_bvp in the force (the limit was 600 before). Session 20 added 2048
 # segments (the limit was 787): k = 801 and 1536 converge at 2048 in 18-23 evaluations
-# (stick and slip), stick at k = 1536 within 2e-16 of solve_bvp in the force.
+# (stick and slip), stick at k = 1536 within 2e-16 of solve_bvp in the force. Session
+# 25 added 4096 (the limit was 1575): of the stability map's 24 cases with k = 1680-3077
+# (stick and slip), 23 converge at 4096 in 11-99 evaluations (1.4-72 s each once
+# compiled); stick at k = 2544 (h0 3 mm, depth 1 um, a/Re 0.02) does not.
 MAX_DECAY_NUMBER = SEGMENT_LADDER[-1] / _SEGMENTS_PER_DECAY
 
 
@@ -599,22 +602,37 @@ def _rescue(cfg, polish_tol, n_profile, lanes, out: _LaneOutput, capped: bool) -
     return out
 
 
+# Thin layers whose Newton solve does not converge climb one rung too (`_climb_ladder`),
+# from this many segments on (the block march's counts, set by the boundary layer).
+# Measured (session 25, stability map, stick, E 10 kPa, h0 3 mm, depth 1 um, a/Re 0.02,
+# gravity, k = 1392): `no_convergence` at 2048 segments (95 evaluations), successful at
+# 4096 (47 evaluations; force 3.5824217e-8 N, `solve_bvp` 3.58242e-8 N at tol 1e-9).
+_CLIMB_NO_CONVERGENCE_FROM = 256
+
+
 def _climb_ladder(make_cfg, polish_tol, n_profile, outputs, a, delta, G):
     """Third attempts (concrete inputs, segment counts from `segments_for`): a lane
     whose Newton solve converged but failed verification (`verification_failed`: the
     first integral or the final check missed) is solved again from the cold start with
     the next segment count of `SEGMENT_LADDER`, and one rung further up while that
-    attempt also fails verification, up to the ladder's top. A new outcome is kept
-    when it is a success or a fold; otherwise the lane stays `verification_failed`.
-    Evaluations of all attempts are added up. Returns `outputs` with one group
-    `(idx, out, cfg)` appended per rung that kept a lane; a later group overrides an
-    earlier one where their lanes overlap (see `solve`'s `gather`)."""
+    attempt also fails verification, up to the ladder's top. A lane at
+    `_CLIMB_NO_CONVERGENCE_FROM` segments or more whose solve did not converge
+    (`no_convergence`; not `no_convergence_steep`, the sign of a fold) is solved
+    again one rung up in the same way (and climbs further only if that attempt fails
+    verification). A new outcome is kept when it is a success or a fold; otherwise
+    the lane keeps its first outcome. Evaluations of all attempts are added up.
+    Returns `outputs` with one group `(idx, out, cfg)` appended per rung that kept a
+    lane; a later group overrides an earlier one where their lanes overlap (see
+    `solve`'s `gather`)."""
     top = SEGMENT_LADDER[-1]
     rungs = np.asarray(SEGMENT_LADDER)
     evals, last, home = {}, {}, {}  # per failed lane: evaluations, last segment count, group
     for g, (idx, out, cfg) in enumerate(outputs):
         codes, its = np.asarray(out.result), np.asarray(out.iterations)
-        for j in np.nonzero(codes == RESULTS.verification_failed)[0]:
+        climbs = codes == RESULTS.verification_failed
+        if cfg.n_segments >= _CLIMB_NO_CONVERGENCE_FROM:
+            climbs |= codes == RESULTS.no_convergence
+        for j in np.nonzero(climbs)[0]:
             evals[int(idx[j])], home[int(idx[j])] = int(its[j]), (g, j)
             if cfg.n_segments < top:
                 last[int(idx[j])] = cfg.n_segments
@@ -706,8 +724,9 @@ def solve(
     converged but failed verification (`verification_failed`) first gets two full
     Newton steps more and the checks again (`_polish`, concrete inputs), and if it
     still fails is solved again with the next segment count of `SEGMENT_LADDER`, rung
-    by rung while it keeps failing verification (only when `n_segments` is not given;
-    see `_climb_ladder`). Every
+    by rung while it keeps failing verification; so is a case at 256 segments or more
+    (a thin gravity layer) that did not converge, one rung up (only when `n_segments`
+    is not given; see `_climb_ladder`). Every
     attempt's residual evaluations count in `iterations`. `jax.grad` / `jax.jacfwd` of
     the outputs with respect to any numeric parameter work (implicit differentiation
     of the shooting root); under such a transform the inputs are not validated.
@@ -727,7 +746,7 @@ def solve(
     - `n_profile_points`: approximate number of profile points on `R0 <= R <= Re`.
     - `throw`: raise `SolverError` if any case fails (use False for batches).
     - `n_segments`: shooting segments; default chosen per case from the expected
-      boundary-layer width (16 to 2048; cases beyond 2048 are reported, not tried).
+      boundary-layer width (16 to 8192; cases beyond 8192 are reported, not tried).
     - `rtol`: relative tolerance of the ODE integration (the force is accurate to
       about this, relative); the Newton tolerance follows it.
     - `solver`: diffrax solver: "dopri8" (default), "tsit5", "dopri5" or "kvaerno5".

@@ -1,5 +1,6 @@
-"""Third attempts: a case that converged but failed verification is solved again with the
-next segment count of the ladder (`membrane_jax._solve._climb_ladder`).
+"""Third attempts: a case that converged but failed verification, or a thin layer that did
+not converge, is solved again with the next segment count of the ladder
+(`membrane_jax._solve._climb_ladder`).
 
 A verification failure cannot be produced on demand in a cheap case, so the first
 attempt's outcome is overwritten for one lane (the solve itself is the real one). The
@@ -78,6 +79,67 @@ def test_no_climb_when_the_segment_count_is_given(monkeypatch):
     sol = mj.solve(E, 1e-3, 6e-3, throw=False, n_segments=16)
     assert calls == [16]
     assert int(np.asarray(sol.result)[0]) == RESULTS.verification_failed
+
+
+def test_a_thin_layer_that_does_not_converge_climbs_one_rung(monkeypatch):
+    # `no_convergence` climbs from `_CLIMB_NO_CONVERGENCE_FROM` segments on (256: thin
+    # layers); lowered here so that the cheap case exercises it.
+    monkeypatch.setattr(mj._solve, "_CLIMB_NO_CONVERGENCE_FROM", 16)
+    first = mj.solve(E, 1e-3, 6e-3, throw=False)
+    direct = mj.solve(E[0], 1e-3, 6e-3, n_segments=32)
+    calls, _ = _patched(monkeypatch, {16: RESULTS.no_convergence})
+    sol = mj.solve(E, 1e-3, 6e-3, throw=False)
+    assert calls == [16, 32]
+    assert np.all(np.asarray(sol.success))
+    assert np.asarray(sol.force)[0] == pytest.approx(float(direct.force), rel=1e-13)
+    assert np.asarray(sol.force)[1] == np.asarray(first.force)[1]
+    assert int(np.asarray(sol.iterations)[0]) == int(np.asarray(first.iterations)[0]) + int(direct.iterations)
+
+
+def test_no_convergence_climbs_once_and_only_in_thin_layers(monkeypatch):
+    first = mj.solve(E, 1e-3, 6e-3, throw=False)
+    direct = mj.solve(E[0], 1e-3, 6e-3, n_segments=32)
+    # Below the threshold (16 segments, the default threshold 256): no climb.
+    calls, real = _patched(monkeypatch, {16: RESULTS.no_convergence})
+    sol = mj.solve(E, 1e-3, 6e-3, throw=False)
+    assert calls == [16]
+    assert int(np.asarray(sol.result)[0]) == RESULTS.no_convergence
+    # From the threshold: one rung only, and a second `no_convergence` is kept.
+    monkeypatch.setattr(mj._solve, "_solve_chunked", real)
+    monkeypatch.setattr(mj._solve, "_CLIMB_NO_CONVERGENCE_FROM", 16)
+    calls, _ = _patched(monkeypatch, {16: RESULTS.no_convergence, 32: RESULTS.no_convergence})
+    sol = mj.solve(E, 1e-3, 6e-3, throw=False)
+    assert calls == [16, 32]
+    assert int(np.asarray(sol.result)[0]) == RESULTS.no_convergence
+    assert not bool(np.asarray(sol.success)[0]) and np.isnan(np.asarray(sol.force)[0])
+    assert int(np.asarray(sol.iterations)[0]) == int(np.asarray(first.iterations)[0]) + int(direct.iterations)
+    assert bool(np.asarray(sol.success)[1])
+    # `no_convergence_steep` (the sign of a fold) never climbs.
+    monkeypatch.setattr(mj._solve, "_solve_chunked", real)
+    calls, _ = _patched(monkeypatch, {16: RESULTS.no_convergence_steep})
+    sol = mj.solve(E, 1e-3, 6e-3, throw=False)
+    assert calls == [16]
+    assert int(np.asarray(sol.result)[0]) == RESULTS.no_convergence_steep
+
+
+@pytest.mark.slow
+def test_the_maps_thin_stick_case_converges_one_rung_up():
+    """The stability map's one numerical failure inside the solver's limit until session
+    25 (stick, E 10 kPa, h0 3 mm, depth 1 um, a/Re 0.02, gravity, k = 1392):
+    `no_convergence` at 2048 segments (95 evaluations), then solved one rung up (4096),
+    and it agrees with SciPy `solve_bvp` (session 24: tol 1e-9 met, F = 3.58242e-8 N)."""
+    from tests.reference_scipy import reference_solve
+
+    Re = 0.05
+    a, E_, h0, d = 0.02 * Re, 1e4, 3e-3, 1e-6
+    G = 1000 * 9.81 * Re**2 / (E_ * h0 / 3)
+    assert int(mj._solve.segments_for(np.array([0.02]), np.array([d / Re]), np.array([G]), "stick")[0]) == 2048
+    sol = mj.solve(E_, h0, d, "stick", a=a, Re=Re, throw=False)
+    assert bool(sol.success), RESULTS.message(int(sol.result))
+    ref = reference_solve(E_, h0, d, "stick", a, Re, 1000.0, 9.81, tol=1e-9, n_nodes=4001)
+    assert ref["success"]
+    assert float(sol.force) == pytest.approx(ref["force"], rel=1e-8)
+    assert float(sol.pressure) == pytest.approx(ref["pressure"], rel=1e-8)
 
 
 @pytest.mark.slow

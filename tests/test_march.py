@@ -75,11 +75,12 @@ def test_forced_march_reproduces_dense_path(contact, monkeypatch):
     np.testing.assert_allclose(dx_march, dx_dense, rtol=0, atol=1e-7 * np.max(np.abs(dx_dense)))
 
 
-def test_ladder_reaches_2048_segments():
-    a = np.full(6, 0.1)
-    delta = np.full(6, 0.1e-3 / 0.055)
-    # Gravity numbers chosen for decay numbers ~ 50, 150, 300, 550, 1200 and beyond the limit.
-    k_target = np.array([50.0, 150.0, 300.0, 550.0, 1200.0, 2.0 * MAX_DECAY_NUMBER])
+def test_ladder_reaches_8192_segments():
+    a = np.full(8, 0.1)
+    delta = np.full(8, 0.1e-3 / 0.055)
+    # Gravity numbers chosen for decay numbers ~ 50, 150, 300, 550, 1200, 2500, 5000 and
+    # beyond the limit.
+    k_target = np.array([50.0, 150.0, 300.0, 550.0, 1200.0, 2500.0, 5000.0, 2.0 * MAX_DECAY_NUMBER])
     G = np.array([1.0])
     ks = []
     Gs = []
@@ -96,8 +97,8 @@ def test_ladder_reaches_2048_segments():
     G = np.array(Gs)
     seg = segments_for(a, delta, G, "slip")
     np.testing.assert_allclose(ks, k_target, rtol=1e-3)
-    np.testing.assert_array_equal(seg, [128, 256, 512, 1024, 2048, 0])
-    assert 1500.0 < MAX_DECAY_NUMBER < 1600.0  # 2048 / 1.3
+    np.testing.assert_array_equal(seg, [128, 256, 512, 1024, 2048, 4096, 8192, 0])
+    assert 6250.0 < MAX_DECAY_NUMBER < 6350.0  # 8192 / 1.3
 
 
 @pytest.mark.parametrize("contact", ["stick"])
@@ -159,3 +160,25 @@ def test_a_layer_beyond_1024_segments_matches_reference():
     assert ref["success"] and ref["tol_met"] <= 1e-9, ref["tol_met"]
     assert abs(float(sol.force) / ref["force"] - 1.0) < 1e-8
     assert abs(float(sol.pressure) / ref["pressure"] - 1.0) < 1e-8
+
+
+@pytest.mark.slow
+def test_a_layer_beyond_2048_segments_matches_reference():
+    # A stability-map case beyond the session-20 limit (k (Re - a)/Re = 1575, 2048
+    # segments; boundary_layer_too_thin until session 25): slip, E = 100 kPa, h0 0.1 mm,
+    # depth 1 um, a/Re 0.1, k = 1707, 4096 segments (session 25, measured: 23
+    # evaluations; solve_bvp ~200 s).
+    from reference_scipy import reference_solve
+
+    E, h0, depth, a, Re = 1e5, 1e-4, 1e-6, 5e-3, 0.05
+    G = 1000.0 * 9.81 * Re**2 / (E * h0 / 3.0)
+    k = decay_number(np.array([a / Re]), np.array([depth / Re]), np.array([G]))[0]
+    assert 1600.0 < k < MAX_DECAY_NUMBER
+    assert segments_for(np.array([a / Re]), np.array([depth / Re]), np.array([G]), "slip")[0] == 4096
+    sol = membrane_jax.solve(E=E, h0=h0, depth=depth, contact="slip", a=a, Re=Re, throw=False)
+    assert bool(sol.success), membrane_jax.RESULTS.message(int(sol.result))
+    ref = reference_solve(E, h0, depth, "slip", a, Re, 1000.0, 9.81, tol=1e-9, n_nodes=4001)
+    assert ref["success"] and ref["tol_met"] <= 1e-9, ref["tol_met"]
+    assert abs(float(sol.force) / ref["force"] - 1.0) < 1e-8
+    assert abs(float(sol.pressure) / ref["pressure"] - 1.0) < 1e-8
+    assert abs(float(sol.force_membrane) / ref["force_membrane"] - 1.0) < 1e-8
