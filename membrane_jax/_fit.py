@@ -52,7 +52,7 @@ import optimistix as optx
 from . import _validate
 from ._shooting import _any
 from ._solution import RESULTS
-from ._solve import CURVES, SEGMENT_LADDER, curve_batch, curve_check, make_config, segments_for
+from ._solve import CURVES, curve_batch, curve_check, make_config, segments_for
 
 __all__ = [
     "FitResult",
@@ -600,6 +600,13 @@ def _failure_text(codes: np.ndarray, depth: np.ndarray) -> str:
     )
 
 
+# The fit climbs the segment ladder (doubling) while points fail, up to here: the
+# ladder's top before session 25. `solve`'s ladder goes on to 8192 for the thinnest
+# layers (1-5 um depths on soft membranes), where one compiled rung costs minutes; a
+# fit whose points fail for another reason (a fold) would pay that for nothing.
+_FIT_TOP_SEGMENTS = 2048
+
+
 def _segments(a, Re, depth, h0, E, rho, g, contact) -> int:
     C = E * h0 / 3.0
     G = rho * g * Re**2 / C
@@ -744,9 +751,9 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
             E_cur, delta = E_new, delta_new
             anchor = new_anchor
         if need > seg or not ok_lanes:
-            if seg >= SEGMENT_LADDER[-1] and need <= seg:
+            if seg >= _FIT_TOP_SEGMENTS and need <= seg:
                 break
-            seg = max(need, min(2 * seg, SEGMENT_LADDER[-1]))
+            seg = max(need, min(2 * seg, _FIT_TOP_SEGMENTS))
         elif not bool(conv) and (budget <= 0 or not (finite and ok_lanes)):
             break  # LM stalled with a valid model: report it
         # else: not converged within _STEPS_PER_ANCHOR steps; go on from the new anchor.
