@@ -20,6 +20,7 @@ code of its own run.
 Usage:
   python benchmarks/stability_tally.py [--csv benchmarks/results/stability_map.csv]
       RETRY.md [RETRY.md ...] [--out benchmarks/results/stability_tally.md]
+      [--png benchmarks/results/stability_tally.png]
 """
 
 from __future__ import annotations
@@ -50,11 +51,31 @@ def retry_outcomes(path: str) -> dict:
     return out
 
 
+def plot_tally(rows, outcome, path):
+    """Draw the derived outcomes with `stability_map.plot_map` (imports JAX through
+    membrane_jax for the result codes; solves nothing)."""
+    import numpy as np
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import stability_map
+
+    codes = {name: code for code, name in stability_map.NAMES.items()}
+    g = dict(
+        contact=np.array([r["contact"] for r in rows]),
+        gravity=np.array([r["gravity"] == "on" for r in rows]),
+        E=np.array([float(r["E"]) for r in rows]),
+        depth=np.array([float(r["depth"]) for r in rows]),
+    )
+    result = np.array([codes.get(o, stability_map.EXCEPTION) for o in outcome])
+    stability_map.plot_map(g, dict(result=result), path)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("retries", nargs="*", help="stability_retry.py outputs, oldest first")
     parser.add_argument("--csv", default=os.path.join(ROOT, "benchmarks", "results", "stability_map.csv"))
     parser.add_argument("--out")
+    parser.add_argument("--png", help="also draw the derived map (stability_map.py's figure)")
     args = parser.parse_args(argv)
     with open(args.csv, newline="") as f:
         rows = list(csv.DictReader(f))
@@ -165,6 +186,10 @@ def main(argv=None) -> int:
     for k in sorted(fails, key=lambda k: (info[k][0], k)):
         o, s, p, e = info[k]
         lines.append("| " + " | ".join(k) + f" | `{o}` | {s} | {fails[k]} | {p} | {e} |")
+    if args.png:
+        plot_tally(rows, outcome, args.png)
+        lines += ["", f"Figure: `{os.path.relpath(args.png, ROOT)}` (the derived outcomes, drawn as "
+                  "`stability_map.py` draws the map)."]
     text = "\n".join(lines) + "\n"
     if args.out:
         with open(args.out, "w") as f:

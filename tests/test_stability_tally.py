@@ -92,3 +92,34 @@ def test_failures_with_evidence_of_the_fold_are_counted_apart(tmp_path):
     text = out.read_text()
     assert "but 1 have a success deeper than it, so depth is not used as evidence" in text
     assert "| `no_convergence_steep` | map | 1 | - | - |" in text
+
+
+def test_the_derived_map_is_drawn(tmp_path, monkeypatch):
+    rows = [
+        ("stick", "on", "1000", "1e-06", "0.001", "0.1", "0", "boundary_layer_too_thin"),
+        ("stick", "on", "1000", "0.02", "0.001", "0.1", "1", "edge_folded"),
+        ("slip", "off", "1e+06", "1e-06", "0.001", "0.1", "2", "successful"),
+    ]
+    _write_map(tmp_path / "map.csv", rows)
+    _retry(tmp_path / "r1.md", [("stick", "1e+03", "successful")])
+    drawn = {}
+    import stability_map
+
+    real_plot = stability_map.plot_map
+
+    def spy(g, out, path):  # records what the figure gets, then draws it
+        drawn.update(g=g, result=out["result"], path=path)
+        real_plot(g, out, path)
+
+    monkeypatch.setattr(stability_map, "plot_map", spy)
+    png = tmp_path / "tally.png"
+    stability_tally.main(["--csv", str(tmp_path / "map.csv"), str(tmp_path / "r1.md"),
+                          "--out", str(tmp_path / "t.md"), "--png", str(png)])
+    import membrane_jax as mj
+
+    assert drawn["path"] == str(png)
+    assert list(drawn["result"]) == [mj.RESULTS.successful, mj.RESULTS.edge_folded, mj.RESULTS.successful]
+    assert list(drawn["g"]["gravity"]) == [True, True, False]
+    assert list(drawn["g"]["E"]) == [1000.0, 1000.0, 1e6]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "Figure:" in (tmp_path / "t.md").read_text()
