@@ -82,7 +82,9 @@ _LANES = "lanes"
 # (stick and slip), stick at k = 1536 within 2e-16 of solve_bvp in the force. Session
 # 25 added 4096 (the limit was 1575): of the stability map's 24 cases with k = 1680-3077
 # (stick and slip), 23 converge at 4096 in 11-99 evaluations (1.4-72 s each once
-# compiled); stick at k = 2544 (h0 3 mm, depth 1 um, a/Re 0.02) does not.
+# compiled); stick at k = 2544 (h0 3 mm, depth 1 um, a/Re 0.02) does not (it does at
+# 8192, through `_climb_ladder`); with 8192, 8 of the 10 with k = 3359-5985 converge
+# (22-96 evaluations), stick and slip at k = 5985 do not (`solve_bvp` does, tol 1e-8).
 MAX_DECAY_NUMBER = SEGMENT_LADDER[-1] / _SEGMENTS_PER_DECAY
 
 
@@ -606,7 +608,8 @@ def _rescue(cfg, polish_tol, n_profile, lanes, out: _LaneOutput, capped: bool) -
 # from this many segments on (the block march's counts, set by the boundary layer).
 # Measured (session 25, stability map, stick, E 10 kPa, h0 3 mm, depth 1 um, a/Re 0.02,
 # gravity, k = 1392): `no_convergence` at 2048 segments (95 evaluations), successful at
-# 4096 (47 evaluations; force 3.5824217e-8 N, `solve_bvp` 3.58242e-8 N at tol 1e-9).
+# 4096 (47 evaluations; force 3.5824217e-8 N, `solve_bvp` 3.58242e-8 N at tol 1e-9);
+# at E 1 kPa (k = 2544) `no_convergence` at 4096 (192), successful at 8192 (76).
 _CLIMB_NO_CONVERGENCE_FROM = 256
 
 
