@@ -762,6 +762,7 @@ def solve(
 
     **Returns:** a `Solution` (SI units; see its docstring).
     """
+    _validate.check_options(rtol=rtol, solver=solver, n_segments=n_segments, n_profile_points=n_profile_points)
     numeric = dict(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, g=g)
     concrete = _is_concrete(*numeric.values())
     if concrete:

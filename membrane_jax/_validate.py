@@ -144,6 +144,59 @@ def check_contact(contact: Any) -> str:
     raise ParameterError(f"contact must be one of {allowed}; got contact={contact!r}", "contact")
 
 
+# Solver options of `solve` (plain Python values, never traced).
+SOLVER_NAMES: tuple[str, ...] = ("dopri8", "tsit5", "dopri5", "kvaerno5")
+RTOL_RANGE: tuple[float, float] = (1e-14, 1e-3)
+MAX_SEGMENTS = 65536
+MAX_PROFILE_POINTS = 1_000_000
+
+
+def _is_integer(value: Any) -> bool:
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, (int, np.integer)):
+        return True
+    return isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer()
+
+
+def check_options(*, rtol: Any, solver: Any, n_segments: Any, n_profile_points: Any) -> None:
+    """Check `solve`'s solver options.
+
+    **Arguments:**
+
+    - `rtol`: relative ODE tolerance (-), a real number in `RTOL_RANGE` (1e-14 to 1e-3).
+    - `solver`: one of `SOLVER_NAMES`.
+    - `n_segments`: None (chosen per case) or an integer from 1 to `MAX_SEGMENTS`.
+    - `n_profile_points`: an integer from 2 to `MAX_PROFILE_POINTS`.
+
+    **Raises:**
+
+    `ParameterError` naming the option, its value and the allowed range.
+    """
+    lo, hi = RTOL_RANGE
+    try:
+        r = float(rtol)
+    except (TypeError, ValueError):
+        r = float("nan")
+    if isinstance(rtol, bool) or not (lo <= r <= hi):
+        raise ParameterError(f"rtol must be a number from {lo:g} to {hi:g}; got rtol={rtol!r}", "rtol")
+    if not isinstance(solver, str) or solver not in SOLVER_NAMES:
+        allowed = ", ".join(repr(s) for s in SOLVER_NAMES)
+        raise ParameterError(f"solver must be one of {allowed}; got solver={solver!r}", "solver")
+    if n_segments is not None and not (_is_integer(n_segments) and 1 <= n_segments <= MAX_SEGMENTS):
+        raise ParameterError(
+            f"n_segments must be None (chosen per case) or an integer from 1 to {MAX_SEGMENTS}; "
+            f"got n_segments={n_segments!r}",
+            "n_segments",
+        )
+    if not (_is_integer(n_profile_points) and 2 <= n_profile_points <= MAX_PROFILE_POINTS):
+        raise ParameterError(
+            f"n_profile_points must be an integer from 2 to {MAX_PROFILE_POINTS}; "
+            f"got n_profile_points={n_profile_points!r}",
+            "n_profile_points",
+        )
+
+
 def check_parameters(
     E: Any,
     h0: Any,

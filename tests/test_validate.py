@@ -310,3 +310,34 @@ def test_csv_suspicious_units_warn_with_row(tmp_path):
 def test_csv_accepts_str_path(tmp_path):
     path = write(tmp_path, "E\n1e6\n")
     assert read_cases_csv(str(path))[0]["E"] == 1e6
+
+
+@pytest.mark.parametrize(
+    ("kw", "fragment"),
+    [
+        (dict(rtol=-1.0), r"rtol must be a number from 1e-14 to 0\.001; got rtol=-1\.0"),
+        (dict(rtol=0.5), r"got rtol=0\.5"),
+        (dict(rtol="tight"), r"got rtol='tight'"),
+        (dict(solver="euler"), r"solver must be one of 'dopri8', 'tsit5', 'dopri5', 'kvaerno5'; got solver='euler'"),
+        (dict(n_segments=0), r"n_segments must be None \(chosen per case\) or an integer from 1 to 65536; got n_segments=0"),
+        (dict(n_segments=-3), r"got n_segments=-3"),
+        (dict(n_segments=2.5), r"got n_segments=2\.5"),
+        (dict(n_segments=True), r"got n_segments=True"),
+        (dict(n_profile_points=1), r"n_profile_points must be an integer from 2 to 1000000; got n_profile_points=1"),
+    ],
+)
+def test_bad_solver_options_are_named(kw, fragment):
+    # Before session 25, n_segments=0 came back as `boundary_layer_too_thin`, 2.5 was
+    # truncated to 2, and solver="euler" raised a bare KeyError.
+    import membrane_jax
+
+    with pytest.raises(ValueError, match=fragment) as info:
+        membrane_jax.solve(1e6, 1e-3, 6e-3, throw=False, **kw)
+    assert info.value.parameter == next(iter(kw))
+
+
+def test_integral_float_segments_and_numpy_integers_are_accepted():
+    from membrane_jax._validate import check_options
+
+    for n in (16, 16.0, np.int64(16), None):
+        check_options(rtol=1e-10, solver="dopri8", n_segments=n, n_profile_points=256)
