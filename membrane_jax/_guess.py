@@ -82,11 +82,15 @@ def k1e(x):
     return np.where(x <= 2.0, small, large)
 
 
-def _basis(R, R0, a, k):
+def _basis(grid, a, k):
     """Values, slopes and `int_R0^1 R f dR` of the decaying and growing solutions.
 
-    `R` has shape (B, M); `R0`, `a`, `k` shape (B, 1).
+    `grid` has shape (B, M) and starts with the columns `R0` (= `a`) and 1, where the
+    integrals need the functions (each Bessel function is evaluated once, on the whole
+    grid: the program is that much smaller); `a`, `k` have shape (B, 1).
     """
+    R = grid
+    R0 = grid[:, :1]
     small = k * (1.0 - a) < 1e-2
     k = np.where(small, 1.0, k)
     # G -> 0: log R and R^2.
@@ -95,16 +99,18 @@ def _basis(R, R0, a, k):
     i1_0 = -0.25 - (R0**2 / 2 * np.log(R0) - R0**2 / 4)
     i2_0 = (1.0 - R0**4) / 4
     # G > 0: K0(kR)/K0(ka) and I0(kR)/I0(k), scaled so nothing overflows.
+    x = k * R
+    K0, K1, I0, I1 = k0e(x), k1e(x), i0e(x), i1e(x)
+    K0_a, K1_a, I1_a = K0[:, :1], K1[:, :1], I1[:, :1]  # at R0 = a
+    K1_1, I0_1, I1_1 = K1[:, 1:2], I0[:, 1:2], I1[:, 1:2]  # at R = 1
     e1 = np.exp(-k * (R - a))
-    f1_g = k0e(k * R) / k0e(k * a) * e1
-    d1_g = -k * k1e(k * R) / k0e(k * a) * e1
+    f1_g = K0 / K0_a * e1
+    d1_g = -k * K1 / K0_a * e1
     e2 = np.exp(k * (R - 1.0))
-    f2_g = i0e(k * R) / i0e(k) * e2
-    d2_g = k * i1e(k * R) / i0e(k) * e2
-    i1_g = (R0 * k1e(k * R0) * np.exp(-k * (R0 - a)) - k1e(k) * np.exp(-k * (1.0 - a))) / (
-        k * k0e(k * a)
-    )
-    i2_g = (i1e(k) - R0 * i1e(k * R0) * np.exp(k * (R0 - 1.0))) / (k * i0e(k))
+    f2_g = I0 / I0_1 * e2
+    d2_g = k * I1 / I0_1 * e2
+    i1_g = (R0 * K1_a * np.exp(-k * (R0 - a)) - K1_1 * np.exp(-k * (1.0 - a))) / (k * K0_a)
+    i2_g = (I1_1 - R0 * I1_a * np.exp(k * (R0 - 1.0))) / (k * I0_1)
     pick = lambda x0, xg: np.where(small, x0, xg)
     return (
         (pick(f1_0, f1_g), pick(d1_0, d1_g), pick(i1_0, i1_g)),
@@ -116,7 +122,7 @@ def _profile(R, R0, a, delta, k):
     """`z`, `dz/dR` on `R` (B, M) and the constants `c` (B, 3) of the guess profile."""
     # One basis evaluation on [R0, 1, R...] (NumPy call overhead dominates here).
     grid = np.concatenate([R0 * np.ones_like(R[:, :1]), np.ones_like(R[:, :1]), R], axis=1)
-    (f1, d1, i1), (f2, d2, i2) = _basis(grid, R0, a, k)
+    (f1, d1, i1), (f2, d2, i2) = _basis(grid, a, k)
     one = np.ones_like(R0)
     A = np.stack(
         [
