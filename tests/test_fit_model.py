@@ -54,6 +54,9 @@ def test_forces_and_jacobian_match_solve(anchor, theta):
     assert np.max(np.abs(np.asarray(J)[:, 0] / np.asarray(F) - 1)) > 1e-3
 
 
+# Slow since session 26 (measured 276 s in the 2-worker CI run, most of it compilation). The offset is also
+# checked by test_fit.py::test_depth_offset_recovered (slow) and the CLI's offset checks.
+@pytest.mark.slow
 def test_offset_column_matches_solve():
     cfg = make_config("stick", 16)
     anc = _fit._sequential_curve(cfg, DEPTH, E, H0, A, RE, 0.0, G, verify=False)
@@ -73,6 +76,8 @@ def test_offset_column_matches_solve():
     np.testing.assert_allclose(np.asarray(J)[:, 1], fd, rtol=1e-5)
 
 
+# Slow since session 26 (measured 102 s in the 2-worker CI run, most of it compilation).
+@pytest.mark.slow
 def test_fixed_step_root_sensitivities_close_to_exact():
     cfg = make_config("stick", 16)
     C = E * H0 / 3
@@ -129,6 +134,8 @@ def test_vectorized_gravity_batch_matches_single_fits():
         assert b.E[i] == pytest.approx(Ei, rel=0.05)
 
 
+# Slow since session 26 (measured 120 s in the 2-worker CI run, most of it compilation).
+@pytest.mark.slow
 def test_warm_batch_lanes_that_fall_back_to_the_cold_start(anchor):
     # The warm batch computes the cold start's guesses only when a lane falls back to
     # them. Lanes: a good warm start, no warm start (the refined guess), and a garbage

@@ -26,7 +26,8 @@ POINTS = {
     "stick": [h.case(1e6, 6e-3), h.case(1e5, 2e-3)],
     "slip": [h.case(1e6, 6e-3)],
 }
-# The slip gradient compiles one more program (~1 min): slow.
+# The slip gradient compiles one more program (~1 min): slow; so is the second stick point
+# since session 26 (84-165 s each in the 2-worker CI run).
 _SLOW = {"slip": pytest.mark.slow}
 
 
@@ -60,8 +61,8 @@ def _finite_differences(contact, c):
 
 @pytest.mark.parametrize(
     "contact,c",
-    [pytest.param(k, c, id=f"{k}-{h.label(c)}", marks=_SLOW.get(k, ()))
-     for k, cs in POINTS.items() for c in cs],
+    [pytest.param(k, c, id=f"{k}-{h.label(c)}", marks=_SLOW.get(k, ()) if i == 0 else pytest.mark.slow)
+     for k, cs in POINTS.items() for i, c in enumerate(cs)],
 )
 def test_grad_vs_finite_differences(contact, c):
     F, grad = _grad(contact, c)

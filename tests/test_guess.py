@@ -69,7 +69,9 @@ def test_uniform_tension_profile_matches_closed_form():
     np.testing.assert_allclose(float(P0), -4.0 * T * c2, rtol=1e-4)
 
 
-@pytest.mark.parametrize("contact", ["stick", pytest.param("slip", marks=pytest.mark.slow)])
+# Slow since session 26 (stick: 119 s in the 2-worker CI run, most of it compilation).
+@pytest.mark.slow
+@pytest.mark.parametrize("contact", ["stick", "slip"])
 def test_refined_guess_is_closer_and_converges_fast(contact):
     cfg = sh.ShootingConfig(contact=contact)
     C = 1e6 * 1e-3 / 3.0
