@@ -21,10 +21,9 @@ import pytest  # noqa: E402
 # mappings at 45 % of the suite; the slow fit tests, which compile several large
 # programs per test, crossed it in one module, session 15). So JAX's compiled programs
 # are dropped after any test that leaves more than `MAPPINGS_HIGH` (30,000) mappings,
-# and only then: programs are shared across modules (the default 16-segment stick
-# program, for one, is used by most of them). Until session 26 they were also dropped
-# after every module, and each module compiled its programs again (a solve program
-# takes 20-40 s to trace and compile here).
+# and only then, so that modules that need the same program share it. Until session 26
+# they were also dropped after every module, and each module compiled its programs
+# again (one solve program takes ~50 s to trace and compile here, measured session 26).
 @pytest.fixture(autouse=True)
 def _release_compiled_programs_when_crowded():
     """Drop JAX's compiled programs after a test that left many mappings (see above)."""

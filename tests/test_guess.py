@@ -90,3 +90,28 @@ def test_refined_guess_is_closer_and_converges_fast(contact):
     # And through `solve`: both phases together.
     sol = membrane_jax.solve(E=1e6, h0=1e-3, depth=6e-3, contact=contact)
     assert bool(sol.success) and int(sol.iterations) <= 12, int(sol.iterations)
+
+
+@pytest.mark.parametrize("k", [0.5, 3.0, 40.0])
+def test_gravity_profile_matches_scipy_bessel_closed_form(k):
+    # With gravity the guess profile under a uniform tension is
+    # z = c0 + c1 K0(kR)/K0(ka) + c2 I0(kR)/I0(k) with z(a) = -delta, z(1) = 0 and
+    # int_a^1 R z dR = a^2 delta / 2; here from scipy.special and scipy.integrate.quad,
+    # against `_guess._profile` (Abramowitz & Stegun polynomials, relative error < 2e-7).
+    special = pytest.importorskip("scipy.special")
+    integrate = pytest.importorskip("scipy.integrate")
+    a, delta = 0.11, 0.12
+    R = _grid(a, n=401)
+    f1 = lambda r: special.k0e(k * r) / special.k0e(k * a) * np.exp(-k * (r - a))
+    f2 = lambda r: special.i0e(k * r) / special.i0e(k) * np.exp(k * (r - 1.0))
+    d1 = lambda r: -k * special.k1e(k * r) / special.k0e(k * a) * np.exp(-k * (r - a))
+    d2 = lambda r: k * special.i1e(k * r) / special.i0e(k) * np.exp(k * (r - 1.0))
+    quad = lambda f: integrate.quad(lambda r: r * f(r), a, 1.0, epsabs=0.0, epsrel=1e-12, limit=200)[0]
+    A = np.array([[1.0, f1(a), f2(a)], [1.0, f1(1.0), f2(1.0)], [(1 - a**2) / 2, quad(f1), quad(f2)]])
+    c = np.linalg.solve(A, [-delta, 0.0, a**2 * delta / 2])
+    z, dz, c_ours = jax.jit(_guess._profile)(R[None], jnp.full((1, 1), a), jnp.full((1, 1), a),
+                                             jnp.full((1, 1), delta), jnp.full((1, 1), k))
+    np.testing.assert_allclose(np.asarray(c_ours)[0], c, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(z)[0], c[0] + c[1] * f1(R) + c[2] * f2(R), rtol=0, atol=1e-6 * delta)
+    # The slope: relative 1e-6 (five times the polynomials' 2e-7), measured ~1.3e-7 at k = 0.5.
+    np.testing.assert_allclose(np.asarray(dz)[0], c[1] * d1(R) + c[2] * d2(R), rtol=1e-6, atol=1e-6 * delta)
