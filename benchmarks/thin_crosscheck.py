@@ -8,7 +8,10 @@ solver picks) and solves each with `tests/reference_scipy.py` (`solve_bvp`, tol 
 4001 initial nodes, as `tests/test_march.py` does at 2048 segments), and writes the
 relative errors of the force and `P0`. The tables print inputs to 3 digits: they are
 snapped back to the map's grid (`stability_map.axis`). Rows are written as they finish
-(a stopped run keeps what it did).
+(a stopped run keeps what it did). Where `solve_bvp` meets only a looser tolerance than
+1e-9 (then its numbers are those of its last converged, looser solution), the row shows
+the differences from that solution, marked `reference at tol X only`; they are
+summarised apart and not counted as compared.
 
 `solve_bvp` runs under a time limit per case (`--ref-timeout`, s): past it the row
 says so and the case counts as not compared. `--resume` keeps the rows already in
@@ -42,6 +45,16 @@ from stability_retry import name_of  # noqa: E402
 
 RESULTS = os.path.join(ROOT, "benchmarks", "results")
 DEFAULT_TABLES = [os.path.join(RESULTS, f"stability_single_session20_{c}.md") for c in ("stick", "slip")]
+
+
+def _errors(sol, ref) -> tuple[float, float, float, float]:
+    """Relative differences of force, P0, membrane force and edge angle."""
+    return (
+        abs(float(sol.force) / ref["force"] - 1.0),
+        abs(float(sol.pressure) / ref["pressure"] - 1.0),
+        abs(float(sol.force_membrane) / ref["force_membrane"] - 1.0),
+        abs(float(sol.edge_angle) / ref["alpha0"] - 1.0),
+    )
 
 
 def snap(value: float, name: str) -> float:
@@ -106,7 +119,7 @@ def main(argv=None) -> int:
         "| Fm/F | Fm error | edge angle error | membrane_jax (s) | solve_bvp (s) | ref. tol met |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    rows, errors = [], []
+    rows, errors, loose = [], [], []
     done = set()
     if args.resume and os.path.exists(args.out):
         with open(args.out) as f:
@@ -117,6 +130,8 @@ def main(argv=None) -> int:
                     done.add(tuple(cells[:5]))
                     if cells[7] == "successful":
                         errors.append(tuple(float(cells[i]) for i in (8, 9, 11, 12)))
+                    elif cells[7].startswith("successful (reference at tol"):
+                        loose.append(tuple(float(cells[i]) for i in (8, 9, 11, 12)))
         print(f"{len(rows)} rows kept from {args.out}", flush=True)
 
     def timeout(signum, frame):
@@ -133,6 +148,11 @@ def main(argv=None) -> int:
                         f"median {np.median(eF):.1e}; P0 worst {eP.max():.1e}; membrane force Fm worst "
                         f"{eM.max():.1e}, median {np.median(eM):.1e}; edge angle worst {eA.max():.1e}; "
                         f"{int((eF > 1e-8).sum())} above 1e-8 in the force, {int((eM > 1e-8).sum())} in Fm")
+        if loose:
+            e = np.array(loose)
+            tail.append(f"- {len(loose)} against a reference that met only a looser tolerance (column `ref. tol "
+                        f"met`; not counted as compared): force error worst {e[:, 0].max():.1e}, P0 worst "
+                        f"{e[:, 1].max():.1e}, Fm worst {e[:, 2].max():.1e}, edge angle worst {e[:, 3].max():.1e}")
         tail.append(f"- {len(rows)} of {len(cases)} cases done")
         for c in skipped:
             tail.append(f"- left out (`--skip`): {c['contact']}, E {c['E']:.3g} Pa, depth {c['depth']:.3g} m, "
@@ -167,19 +187,24 @@ def main(argv=None) -> int:
         t2 = time.perf_counter()
         outcome = name_of(int(sol.result))
         if ok and ref["success"]:
-            eF = abs(float(sol.force) / ref["force"] - 1.0)
-            eP = abs(float(sol.pressure) / ref["pressure"] - 1.0)
-            eM = abs(float(sol.force_membrane) / ref["force_membrane"] - 1.0)
-            eA = abs(float(sol.edge_angle) / ref["alpha0"] - 1.0)
-            errors.append((eF, eP, eM, eA))
+            eF, eP, eM, eA = errs = _errors(sol, ref)
+            errors.append(errs)
             err = f"{eF:.1e} | {eP:.1e} | {float(sol.force_membrane) / float(sol.force):.1e} | {eM:.1e} | {eA:.1e}"
+        elif ok and ref["tol_met"] is not None and np.isfinite(ref["tol_met"]) and not ref.get("folded", False):
+            # solve_bvp converged only at a looser tolerance: its numbers are those of that
+            # solution; shown, and summarised apart (not counted as compared).
+            eF, eP, eM, eA = errs = _errors(sol, ref)
+            loose.append(errs)
+            err = f"{eF:.1e} | {eP:.1e} | {float(sol.force_membrane) / float(sol.force):.1e} | {eM:.1e} | {eA:.1e}"
+            outcome += f" (reference at tol {ref['tol_met']:.0e} only)"
         else:
             err = "- | - | - | - | -" if ok else "failed | failed | - | - | -"
             if ok:
                 outcome += " (solve_bvp past the time limit)" if ref.get("timed_out") else " (no reference)"
+        met = "none" if ref["tol_met"] is None else f"{ref['tol_met']:.0e}"
         rows.append(
             f"| {c['contact']} | {c['E']:.3g} | {c['depth']:.3g} | {c['h0']:.3g} | {c['ratio']:.3g} | {k:.0f} | "
-            f"{segs} | {outcome} | {err} | {t1 - t0:.1f} | {t2 - t1:.1f} | {ref['tol_met']:.0e} |"
+            f"{segs} | {outcome} | {err} | {t1 - t0:.1f} | {t2 - t1:.1f} | {met} |"
         )
         print(rows[-1], flush=True)
         write()
