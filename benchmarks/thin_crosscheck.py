@@ -57,6 +57,12 @@ def _errors(sol, ref) -> tuple[float, float, float, float]:
     )
 
 
+def _cells(sol, errs) -> str:
+    """The table's five error columns (force, P0, Fm/F, Fm, edge angle)."""
+    eF, eP, eM, eA = errs
+    return f"{eF:.1e} | {eP:.1e} | {float(sol.force_membrane) / float(sol.force):.1e} | {eM:.1e} | {eA:.1e}"
+
+
 def snap(value: float, name: str) -> float:
     """The map's grid point nearest `value` (3-digit table inputs; within 1 %)."""
     grid = stability_map.axis(name, 7 if name in ("E", "depth") else 3)
@@ -187,15 +193,15 @@ def main(argv=None) -> int:
         t2 = time.perf_counter()
         outcome = name_of(int(sol.result))
         if ok and ref["success"]:
-            eF, eP, eM, eA = errs = _errors(sol, ref)
+            errs = _errors(sol, ref)
             errors.append(errs)
-            err = f"{eF:.1e} | {eP:.1e} | {float(sol.force_membrane) / float(sol.force):.1e} | {eM:.1e} | {eA:.1e}"
+            err = _cells(sol, errs)
         elif ok and ref["tol_met"] is not None and np.isfinite(ref["tol_met"]) and not ref.get("folded", False):
             # solve_bvp converged only at a looser tolerance: its numbers are those of that
             # solution; shown, and summarised apart (not counted as compared).
-            eF, eP, eM, eA = errs = _errors(sol, ref)
+            errs = _errors(sol, ref)
             loose.append(errs)
-            err = f"{eF:.1e} | {eP:.1e} | {float(sol.force_membrane) / float(sol.force):.1e} | {eM:.1e} | {eA:.1e}"
+            err = _cells(sol, errs)
             outcome += f" (reference at tol {ref['tol_met']:.0e} only)"
         else:
             err = "- | - | - | - | -" if ok else "failed | failed | - | - | -"
