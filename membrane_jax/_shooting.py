@@ -29,6 +29,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 import optimistix as optx
 
 from ._custom_types import Array
@@ -253,22 +254,29 @@ def _propagate_jvp(cfg, primals, tangents):
 def _explicit_rk_step(tableau, f, t0, h, y0):
     """One step of the explicit Runge–Kutta method of a diffrax `ButcherTableau`.
 
-    The stages are unrolled: straight-line code that XLA fuses, and that forward-mode
-    autodiff goes through at about the cost of the step (diffrax's own `step` runs its
-    stages in a loop built for error-controlled integration: measured 3-6x slower for
-    one fixed step here, 30 vs 110 us for 16 segments). The stage that only serves
-    FSAL (zero weight) is skipped.
+    The stages run in a `lax.fori_loop`, so the right-hand side is traced (and
+    compiled) once, not once per stage: unrolled, the coarse phase's Dopri8 step and
+    its tangents were 11 000 of the 27 000 operations of a solve program, and about a
+    third of its compile time. The stage that only serves FSAL (zero weight) is
+    skipped. Forward-mode autodiff goes through the loop at about the cost of the step
+    (the coarse phase's Jacobian, `coarse_sensitivities`, is its JVP).
     """
     n_stages = len(tableau.b_sol)
     if tableau.fsal and float(tableau.b_sol[-1]) == 0.0:
         n_stages -= 1
-    ks = [f(t0, y0)]
+    a = np.zeros((n_stages, n_stages))
     for i in range(1, n_stages):
-        a = [float(v) for v in tableau.a_lower[i - 1]]
-        incr = sum(a[j] * ks[j] for j in range(i) if a[j] != 0.0)
-        ks.append(f(t0 + float(tableau.c[i - 1]) * h, y0 + h * incr))
-    b = [float(v) for v in tableau.b_sol[:n_stages]]
-    return y0 + h * sum(b[j] * ks[j] for j in range(n_stages) if b[j] != 0.0)
+        a[i, :i] = np.asarray(tableau.a_lower[i - 1], dtype=float)[:i]
+    c = np.concatenate([[0.0], np.asarray(tableau.c, dtype=float)])[:n_stages]
+    b = np.asarray(tableau.b_sol, dtype=float)[:n_stages]
+    a, c, b = (jnp.asarray(v, dtype=jnp.result_type(y0)) for v in (a, c, b))
+
+    def stage(i, ks):
+        incr = jnp.tensordot(a[i], ks, axes=1)
+        return ks.at[i].set(f(t0 + c[i] * h, y0 + h * incr))
+
+    ks = jax.lax.fori_loop(0, n_stages, stage, jnp.zeros((n_stages,) + y0.shape, jnp.result_type(y0)))
+    return y0 + h * jnp.tensordot(b, ks, axes=1)
 
 
 def _fixed_steps(cfg: ShootingConfig, tableau, n_steps: int, u0, u1, y0, P0, R0, G, scales):
@@ -355,42 +363,40 @@ def approximate_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, thin=T
     # default test batch, E = 300 Pa, k (1 - a) = 13, ended `no_convergence` instead of
     # `no_convergence_steep`).
     n_sub = jnp.where(thin, jacobian_substeps_needed(cfg, Y0, R0, G, scales), cfg.jacobian_substeps)
-    # Always an explicit method: implicit ones (kvaerno5) refuse constant steps.
-    solver = diffrax.Dopri8()
+    # Dopri8 on a fixed grid, stages in `_explicit_rk_step` (a fixed-step
+    # `diffeqsolve` would bring its error-control machinery and a run-time check of
+    # `dt0`, a host callback that keeps the program out of JAX's compilation cache).
+    tableau = diffrax.Dopri8.tableau
     nq = 2
     tq = jnp.concatenate([jnp.zeros((4, nq)), jnp.eye(nq)], axis=0)  # (4 + nq, nq): P0, R0
 
     def f(t, y, q):
         return rhs_u(t, y, q[0], q[1], G, scales, cfg.mesh_cluster, cfg.material)
 
-    def vf(t, state, args):
-        y, S = state  # S: (5, 4 + nq) = 4 state columns (no V), P0, R0
+    def vf(t, Z):
+        # Z = [y | S]: the state and its tangents S (5, 4 + nq) = 4 state columns
+        # (no V), P0, R0.
+        y, S = Z[:, 0], Z[:, 1:]
         q = jnp.stack([P0, R0])
 
         def push(ty, tq_):
             return jax.jvp(lambda y_, q_: f(t, y_, q_), (y, q), (ty, tq_))
 
         fy, dS = jax.vmap(push, out_axes=(None, 1))(S.T, tq)
-        return fy, dS
+        return jnp.concatenate([fy[:, None], dS], axis=1)
 
-    S0 = jnp.broadcast_to(jnp.concatenate([jnp.eye(5)[:, :4], jnp.zeros((5, nq))], axis=1), (n, 5, 4 + nq))
+    S0 = jnp.concatenate([jnp.eye(5)[:, :4], jnp.zeros((5, nq))], axis=1)
+    n_max = max(cfg.jacobian_substeps, _JACOBIAN_MAX_SUBSTEPS)
 
-    def one(u0, u1, y0, s0, m):
-        sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(vf),
-            solver,
-            t0=u0,
-            t1=u1,
-            dt0=(u1 - u0) / m,
-            y0=(y0, s0),
-            saveat=diffrax.SaveAt(t1=True),
-            stepsize_controller=diffrax.ConstantStepSize(),
-            max_steps=max(cfg.jacobian_substeps, _JACOBIAN_MAX_SUBSTEPS) + 1,
-            throw=False,
-        )
-        return sol.ys[1][-1]
+    def one(u0, u1, y0, m):
+        # A non-finite trial point must not give a non-finite (or huge) trip count.
+        m = jnp.clip(jnp.nan_to_num(m, nan=1.0), 1, n_max).astype(jnp.int32)
+        h = (u1 - u0) / m
+        Z0 = jnp.concatenate([y0[:, None], S0], axis=1)
+        Z = jax.lax.fori_loop(0, m, lambda i, Z: _explicit_rk_step(tableau, vf, u0 + i * h, h, Z), Z0)
+        return Z[:, 1:]
 
-    S = jax.vmap(one)(u[:-1], u[1:], Y0, S0, n_sub)
+    S = jax.vmap(one)(u[:-1], u[1:], Y0, n_sub)
     e_V = jnp.broadcast_to(jnp.eye(5)[:, 4:], (n, 5, 1))
     return jnp.concatenate([S[:, :, :4], e_V, S[:, :, 4:]], axis=2)
 
@@ -401,8 +407,8 @@ def coarse_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales, solver: str
 
     The Jacobian of the coarse phase: per segment, the tangents of the
     `_COARSE_STEPS` fixed steps of `coarse_propagate` taken with
-    `cfg.tangent_solver`, stages unrolled (the derivative of an explicit Runge–Kutta
-    step is the same step applied to the variational equations). With Dopri8 (the
+    `cfg.tangent_solver` (`_explicit_rk_step`; the derivative of an explicit
+    Runge–Kutta step is the same step applied to the variational equations). With Dopri8 (the
     default, `coarse_propagate`'s own tableau) these are the exact derivatives of
     `coarse_propagate`, so the coarse phase is a true Newton method on its own
     discrete problem (tested). Tsit5 tangents are cheaper but only
@@ -467,15 +473,28 @@ def residual_and_jacobian(
 
 def _ends_and_sensitivities(cfg: ShootingConfig, x: Array, args, coarse: bool):
     """Residual, segment ends and Newton sensitivities at `x` (accurate or coarse)."""
+    r, end = residual_and_ends(cfg, x, args, coarse)
+    return r, end, _sensitivities(cfg, x, args, coarse)
+
+
+def residual_and_ends(cfg: ShootingConfig, x: Array, args, coarse: bool = False):
+    """Residual and segment end states at `x` (`propagate`, or with `coarse`
+    `coarse_propagate`)."""
+    _, params, scales = args
+    edge, Y = unpack(cfg, x, params, scales)
+    prop = coarse_propagate if coarse else propagate
+    end = prop(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    return residual_from_ends(cfg, x, params, scales, end), end
+
+
+def _sensitivities(cfg: ShootingConfig, x: Array, args, coarse: bool):
+    """The Newton sensitivities of the segments at `x` (`approximate_sensitivities`,
+    or with `coarse` `coarse_sensitivities`)."""
     _, params, scales = args
     edge, Y = unpack(cfg, x, params, scales)
     if coarse:
-        end = coarse_propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-        S = coarse_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-    else:
-        end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-        S = approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state, scales.thin)
-    return residual_from_ends(cfg, x, params, scales, end), end, S
+        return coarse_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
+    return approximate_sensitivities(cfg, Y, edge.P0, edge.R0, params.G, scales.state, scales.thin)
 
 
 # ---------------------------------------------------------------------------------
@@ -653,12 +672,18 @@ def factor_solve(cfg: ShootingConfig, factors, r: Array) -> Array:
 def residual_and_factors(cfg: ShootingConfig, x: Array, args, coarse: bool = False):
     """`residual_and_jacobian`, the Jacobian factored: dense LU factors, or the march
     (`MarchFactors`) beyond `DENSE_MAX_SEGMENTS` segments, never forming it."""
+    r, end = residual_and_ends(cfg, x, args, coarse)
+    return r, factors_at(cfg, x, args, end, coarse)
+
+
+def factors_at(cfg: ShootingConfig, x: Array, args, end: Array, coarse: bool = False):
+    """The factored Jacobian at `x` (see `residual_and_factors`), given the segments'
+    end states `end` there (`residual_and_ends`)."""
+    S = _sensitivities(cfg, x, args, coarse)
     if not uses_march(cfg):
-        r, J = residual_and_jacobian(cfg, x, args, coarse)
-        return r, jsl.lu_factor(J)
+        return jsl.lu_factor(_jacobian_from_sensitivities(cfg, x, args, end, S))
     _, params, scales = args
-    r, end, S = _ends_and_sensitivities(cfg, x, args, coarse)
-    return r, march_factor(*_block_jacobian(cfg, x, params, scales, end, S))
+    return march_factor(*_block_jacobian(cfg, x, params, scales, end, S))
 
 
 def coarse_residual(x: Array, args) -> Array:
@@ -748,7 +773,7 @@ def root_sensitivities(cfg: ShootingConfig, x: Array, params: Params, scales: Sc
     implicit function theorem: `dx/d(delta, G) = -J_x^-1 J_(delta, G)`, both Jacobians
     from ONE pass of the variational equations, the scales held fixed. `exact`: the
     adaptive integration of the residual (`propagate_with_sensitivities`); otherwise
-    `coarse_sensitivities(..., "dopri8", with_G=True)` (one unrolled Dopri8 step per
+    `coarse_sensitivities(..., "dopri8", with_G=True)` (one fixed Dopri8 step per
     segment, no error control: ~5x cheaper, derivatives within ~1e-7 of the exact ones
     at the segment counts `segments_for` picks; see `curve_batch`).
 
@@ -1106,13 +1131,11 @@ def continuation_solve(
         point = jnp.where(c.start, c.x, c.x + c.lam * c.dx)
         got_jac = _any(c.need_jac & active, axis_name)
 
-        def with_jacobian(_):
-            return residual_and_factors(cfg, point, args, coarse)
-
-        def without_jacobian(_):
-            return (coarse_residual if coarse else residual)(point, args), c.factors
-
-        r, factors_new = jax.lax.cond(got_jac, with_jacobian, without_jacobian, None)
+        # The residual outside the branch: one copy of the propagation in the program.
+        r, end = residual_and_ends(cfg, point, args, coarse)
+        factors_new = jax.lax.cond(
+            got_jac, lambda: factors_at(cfg, point, args, end, coarse), lambda: c.factors
+        )
         # Both corrections (old and new factors) in ONE batched LAPACK call that depends
         # on the factorisation: XLA's CPU runtime can deadlock when two batched LAPACK
         # calls run at once and occupy every thread of its pool (seen with 2 cores).

@@ -29,7 +29,7 @@ from membrane_jax import _solve
 def test_newton_jacobian_matches_exact(contact, coarse, bound):
     # Accurate phase (Dopri8 tangents): only a structural error (column order, a missing
     # sensitivity) could exceed 1e-6. Coarse phase: the exact Jacobian of the coarse
-    # residual (one unrolled Dopri8 step per segment and its tangents), which is itself
+    # residual (one fixed Dopri8 step per segment and its tangents), which is itself
     # within 1e-2 of the accurate one.
     cfg = sh.ShootingConfig(contact=contact)
     C = 1e6 * 1e-3 / 3.0
