@@ -692,10 +692,7 @@ def factors_at(cfg: ShootingConfig, x: Array, args, end: Array, coarse: bool = F
 
 def coarse_residual(x: Array, args) -> Array:
     """Shooting residual of the fixed-step discrete problem (`coarse_propagate`)."""
-    cfg, params, scales = args
-    edge, Y = unpack(cfg, x, params, scales)
-    end = coarse_propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-    return residual_from_ends(cfg, x, params, scales, end)
+    return residual_and_ends(args[0], x, args, coarse=True)[0]
 
 
 # ---------------------------------------------------------------------------------
@@ -751,10 +748,7 @@ def residual_from_ends(cfg, x, params, scales, end):
 
 def residual(x: Array, args) -> Array:
     """Shooting residual (scaled); zero at the solution."""
-    cfg, params, scales = args
-    edge, Y = unpack(cfg, x, params, scales)
-    end = propagate(cfg, Y, edge.P0, edge.R0, params.G, scales.state)
-    return residual_from_ends(cfg, x, params, scales, end)
+    return residual_and_ends(args[0], x, args)[0]
 
 
 def forces(cfg: ShootingConfig, edge: EdgeState, params: Params):
