@@ -24,6 +24,8 @@ import time
 _TRACE = "/jax/core/compile/jaxpr_trace_duration"
 _LOWER = "/jax/core/compile/jaxpr_to_mlir_module_duration"
 _COMPILE = "/jax/core/compile/backend_compile_duration"
+_HIT = "/jax/compilation_cache/cache_hits"
+_MISS = "/jax/compilation_cache/cache_misses"
 _acc: dict = {}
 
 
@@ -32,10 +34,16 @@ def _listener(event, duration, **kwargs):
     _acc[event + "#n"] = _acc.get(event + "#n", 0) + 1
 
 
+def _event_listener(event, **kwargs):
+    if event in (_HIT, _MISS):
+        _acc[event] = _acc.get(event, 0) + 1
+
+
 def pytest_configure(config):
     import jax.monitoring
 
     jax.monitoring.register_event_duration_secs_listener(_listener)
+    jax.monitoring.register_event_listener(_event_listener)
 
 
 def _hookwrapper(f):
@@ -60,7 +68,9 @@ def summarise(path: str, top: int = 20) -> str:
     tot = {k: sum(r.get(k, 0.0) for r in rows) for k in ("wall", _TRACE, _LOWER, _COMPILE)}
     lines.append(
         f"{len(rows)} tests: {tot['wall']:.0f} s in the workers, of which XLA compilation "
-        f"{tot[_COMPILE]:.0f} s, tracing {tot[_TRACE]:.0f} s, lowering {tot[_LOWER]:.0f} s"
+        f"{tot[_COMPILE]:.0f} s, tracing {tot[_TRACE]:.0f} s, lowering {tot[_LOWER]:.0f} s; "
+        f"{sum(r.get(_COMPILE + '#n', 0) for r in rows)} programs compiled, persistent "
+        f"cache {sum(r.get(_HIT, 0) for r in rows)} hits, {sum(r.get(_MISS, 0) for r in rows)} misses"
     )
     by_file = collections.defaultdict(lambda: [0, 0.0, 0.0, 0.0])
     for r in rows:

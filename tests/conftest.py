@@ -8,10 +8,30 @@ import os
 import sys
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, _ROOT)
 
+# The suite's time is mostly XLA compilation (85 % of the workers' time, measured in
+# session 28 with benchmarks/compile_probe.py), and the two pytest-xdist workers compile
+# many of the same programs. JAX's persistent compilation cache shares them between the
+# workers (and between runs), but a program with a host callback never hits it (the
+# callback's address is part of the cache key). The only callbacks in the solver's
+# programs are diffrax's checks of its inputs (`eqx.error_if`: dt0's sign, `SaveAt.ts`
+# increasing and inside [t0, t1]), which the solver always satisfies; with
+# `EQX_ON_ERROR=nan` equinox compiles such checks as "return NaN" instead of a
+# callback (a NaN result is a failure to the solver, so a check that did fire would
+# still fail its test). Both are set here, before equinox and JAX are imported; set
+# MEMBRANE_JAX_TEST_CACHE to "" to switch the cache off, or to another directory.
+os.environ.setdefault("EQX_ON_ERROR", "nan")
+_CACHE = os.environ.get(
+    "MEMBRANE_JAX_TEST_CACHE", os.path.join(_ROOT, ".pytest_cache", "jax_compilation_cache")
+)
 
+import jax  # noqa: E402
 import pytest  # noqa: E402
+
+if _CACHE:
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
 
 
 # Every XLA:CPU executable keeps its machine code in memory mappings of its own, and the
