@@ -57,13 +57,24 @@ _SOLVERS = {
 # segments get shorter, to `_PASS_STEPS / n_segments`, between `_MIN_SEGMENT_STEPS`
 # and `_MAX_SEGMENT_STEPS`. A segment that runs out of steps ends in NaN, which the
 # Newton loop treats as a failed trial point (damping), as before.
+# `_MAX_SEGMENT_STEPS` was 4096 (16 segments; 2048 at 32, 1024 at 64) until session 29:
+# the lanes that never converge (soft deep cases next to the fold) spent their whole
+# budget (150-350 evaluations) on iterates whose segments ran to the cap, and held up
+# their batch (measured: the 32 stick problems of the stability map's 16-segment group
+# that hold its hard lanes, 190 s with compilation; the test suite's rounded batch of 16
+# lanes, 84 s warm, where its one fold lane alone took 8 s). Converged states need 4-16
+# steps per segment at 16 segments (Dopri8, rtol 1e-12 to 1e-6). With 512: those 32
+# lanes 34 s warm; over all 524 distinct problems of the map's 16-, 32- and 64-segment
+# groups, every outcome the same but one (a `no_convergence` next to the fold that now
+# ends `edge_folded`), forces equal to 2e-12 (16 segments) and bit for bit (32, 64)
+# (`benchmarks/results/step_cap_session29.md`).
 _PASS_STEPS = 65536
 _MIN_SEGMENT_STEPS = 64
-_MAX_SEGMENT_STEPS = 4096
+_MAX_SEGMENT_STEPS = 512
 
 
 def segment_max_steps(n_segments: int) -> int:
-    """ODE step cap per segment for `n_segments` segments: 4096 up to 16 segments,
+    """ODE step cap per segment for `n_segments` segments: 512 up to 128 segments,
     `65536 / n_segments` above, at least 64 (see `_PASS_STEPS`)."""
     return int(min(_MAX_SEGMENT_STEPS, max(_MIN_SEGMENT_STEPS, _PASS_STEPS // max(int(n_segments), 1))))
 

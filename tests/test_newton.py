@@ -97,6 +97,6 @@ def test_segment_out_of_steps_is_a_failed_point_not_a_truncated_state():
     short = steps > 1
     assert np.all(np.isnan(end1[short])) and np.all(np.isfinite(end1[~short]))
     assert not np.all(np.isfinite(r1))
-    # The caps `solve` uses: 4096 steps per segment at 16 segments, fewer as segments
-    # shorten, never below 64.
-    assert [sh.segment_max_steps(N) for N in _solve.SEGMENT_LADDER] == [4096, 2048, 1024, 512, 256, 128, 64, 64, 64, 64]
+    # The caps `solve` uses: 512 steps per segment up to 128 segments, fewer as
+    # segments shorten, never below 64.
+    assert [sh.segment_max_steps(N) for N in _solve.SEGMENT_LADDER] == [512, 512, 512, 512, 256, 128, 64, 64, 64, 64]
