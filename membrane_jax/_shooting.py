@@ -66,7 +66,7 @@ _SOLVERS = {
 # steps per segment at 16 segments (Dopri8, rtol 1e-12 to 1e-6). With 512: those 32
 # lanes 34 s warm; over all 524 distinct problems of the map's 16-, 32- and 64-segment
 # groups, every outcome the same but one (a `no_convergence` next to the fold that now
-# ends `edge_folded`), forces equal to 2e-12 (16 segments) and bit for bit (32, 64)
+# ends `edge_folded` in its batch; alone, still `no_convergence`), forces equal to 2e-12 (16 segments) and bit for bit (32, 64)
 # (`benchmarks/results/step_cap_session29.md`).
 _PASS_STEPS = 65536
 _MIN_SEGMENT_STEPS = 64
