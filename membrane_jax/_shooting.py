@@ -61,12 +61,13 @@ _SOLVERS = {
 # the lanes that never converge (soft deep cases next to the fold) spent their whole
 # budget (150-350 evaluations) on iterates whose segments ran to the cap, and held up
 # their batch (measured: the 32 stick problems of the stability map's 16-segment group
-# that hold its hard lanes, 190 s with compilation; the test suite's rounded batch of 16
-# lanes, 84 s warm, where its one fold lane alone took 8 s). Converged states need 4-16
-# steps per segment at 16 segments (Dopri8, rtol 1e-12 to 1e-6). With 512: those 32
-# lanes 34 s warm; over all 524 distinct problems of the map's 16-, 32- and 64-segment
-# groups, every outcome the same but one (a `no_convergence` next to the fold that now
-# ends `edge_folded` in its batch; alone, still `no_convergence`), forces equal to 2e-12 (16 segments) and bit for bit (32, 64)
+# that hold its hard lanes, 162 s warm in one batch; the test suite's rounded batch of
+# 16 lanes, 84 s warm, where its one fold lane alone took 8 s). Converged states need
+# 4-16 steps per segment at 16 segments (Dopri8, rtol 1e-12 to 1e-6). With 512: those
+# 32 lanes 35 s warm, same outcomes and evaluations; over all 524 distinct problems of
+# the map's 16-, 32- and 64-segment groups, every outcome the same but one (a
+# `no_convergence` next to the fold that ends `edge_folded` in its batch; alone, still
+# `no_convergence`), forces equal to 2e-12 (16 segments) and bit for bit (32, 64)
 # (`benchmarks/results/step_cap_session29.md`).
 _PASS_STEPS = 65536
 _MIN_SEGMENT_STEPS = 64
