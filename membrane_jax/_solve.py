@@ -47,6 +47,17 @@ from ._shooting import (
 from ._solution import RESULTS, Profiles, Solution
 
 SEGMENT_LADDER = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192)
+# One rung more for third attempts only (`_climb_ladder`; `segments_for` never picks
+# it, so the cases attempted stay those up to `MAX_DECAY_NUMBER`). Why: the ladder's
+# rung comes from the guess's uniform tension, but in the thinnest layers at a small
+# punch the tension falls off away from the punch like the in-plane (Lame) field,
+# (a/R)^2, so far from the punch the decay rate k is ~30x the guess's and a segment
+# there spans many decay lengths. Measured (session 30; stick, E 1 kPa, h0 0.1 mm,
+# depth 1 um, a/Re 0.02, gravity, k (Re - a) / Re = 5985): at 8192 segments the
+# Newton iterate's far field (R ~ 0.5 Re) has T_s ~ 8e-8 C, k ~ 1e5 and k h ~ 19 per
+# segment, and every full step overflows there (the correction puts alpha ~ 5e-6 where
+# it is 1e-10); at 16384 the same start converges in 5 evaluations.
+CLIMB_LADDER = SEGMENT_LADDER + (16384,)
 # Segments per unit of k (Re - a), k = sqrt(rho g / T) the inverse boundary-layer
 # width of the guess: measured, 16 segments fail beyond k (Re - a) ~ 15.
 _SEGMENTS_PER_DECAY = 1.3
@@ -84,7 +95,8 @@ _LANES = "lanes"
 # (stick and slip), 23 converge at 4096 in 11-99 evaluations (1.4-72 s each once
 # compiled); stick at k = 2544 (h0 3 mm, depth 1 um, a/Re 0.02) does not (it does at
 # 8192, through `_climb_ladder`); with 8192, 8 of the 10 with k = 3359-5985 converge
-# (22-96 evaluations), stick and slip at k = 5985 do not (`solve_bvp` does, tol 1e-8).
+# (22-96 evaluations), stick and slip at k = 5985 do not (`solve_bvp` does, tol 1e-8);
+# since session 30 they do, one rung up at 16384 (`CLIMB_LADDER`).
 MAX_DECAY_NUMBER = SEGMENT_LADDER[-1] / _SEGMENTS_PER_DECAY
 
 
@@ -617,8 +629,8 @@ def _climb_ladder(make_cfg, polish_tol, n_profile, outputs, a, delta, G):
     """Third attempts (concrete inputs, segment counts from `segments_for`): a lane
     whose Newton solve converged but failed verification (`verification_failed`: the
     first integral or the final check missed) is solved again from the cold start with
-    the next segment count of `SEGMENT_LADDER`, and one rung further up while that
-    attempt also fails verification, up to the ladder's top. A lane at
+    the next segment count of `CLIMB_LADDER` (`SEGMENT_LADDER` and 16384), and one rung
+    further up while that attempt also fails verification, up to its top. A lane at
     `_CLIMB_NO_CONVERGENCE_FROM` segments or more whose solve did not converge
     (`no_convergence`; not `no_convergence_steep`, the sign of a fold) is solved
     again one rung up in the same way (and climbs further only if that attempt fails
@@ -627,8 +639,8 @@ def _climb_ladder(make_cfg, polish_tol, n_profile, outputs, a, delta, G):
     Returns `outputs` with one group `(idx, out, cfg)` appended per rung that kept a
     lane; a later group overrides an earlier one where their lanes overlap (see
     `solve`'s `gather`)."""
-    top = SEGMENT_LADDER[-1]
-    rungs = np.asarray(SEGMENT_LADDER)
+    top = CLIMB_LADDER[-1]
+    rungs = np.asarray(CLIMB_LADDER)
     evals, last, home = {}, {}, {}  # per failed lane: evaluations, last segment count, group
     for g, (idx, out, cfg) in enumerate(outputs):
         codes, its = np.asarray(out.result), np.asarray(out.iterations)
@@ -727,7 +739,8 @@ def solve(
     converged but failed verification (`verification_failed`) first gets two full
     Newton steps more and the checks again (`_polish`, concrete inputs), and if it
     still fails is solved again with the next segment count of `SEGMENT_LADDER`, rung
-    by rung while it keeps failing verification; so is a case at 256 segments or more
+    by rung while it keeps failing verification (up to 16384, a rung kept for these
+    third attempts); so is a case at 256 segments or more
     (a thin gravity layer) that did not converge, one rung up (only when `n_segments`
     is not given; see `_climb_ladder`). Every
     attempt's residual evaluations count in `iterations`. `jax.grad` / `jax.jacfwd` of
@@ -749,7 +762,8 @@ def solve(
     - `n_profile_points`: approximate number of profile points on `R0 <= R <= Re`.
     - `throw`: raise `SolverError` if any case fails (use False for batches).
     - `n_segments`: shooting segments; default chosen per case from the expected
-      boundary-layer width (16 to 8192; cases beyond 8192 are reported, not tried).
+      boundary-layer width (16 to 8192; cases beyond 8192 are reported, not tried;
+      a third attempt may take 16384).
     - `rtol`: relative tolerance of the ODE integration (the force is accurate to
       about this, relative); the Newton tolerance follows it.
     - `solver`: diffrax solver: "dopri8" (default), "tsit5", "dopri5" or "kvaerno5".

@@ -8,6 +8,7 @@ slow test runs the case of the stability map that needs it.
 """
 
 import equinox as eqx
+import jax
 import membrane_jax as mj
 import numpy as np
 import pytest
@@ -122,6 +123,47 @@ def test_no_convergence_climbs_once_and_only_in_thin_layers(monkeypatch):
     assert int(np.asarray(sol.result)[0]) == RESULTS.no_convergence_steep
 
 
+def test_no_convergence_at_the_pickers_top_climbs_to_the_extra_rung(monkeypatch):
+    """`segments_for` picks at most 8192 segments; a lane that does not converge there
+    is solved again at 16384 (`CLIMB_LADDER`'s extra rung), and no further. The solves
+    at 8192 and 16384 are stood in for by a real 16-segment output (the rule, not the
+    numerics, is tested here; the slow test below solves the map's case)."""
+    from membrane_jax._solve import CLIMB_LADDER, SEGMENT_LADDER, make_config
+
+    assert SEGMENT_LADDER[-1] == 8192 and CLIMB_LADDER == SEGMENT_LADDER + (16384,)
+    # The nondimensional lanes of `mj.solve(E, 1e-3, 6e-3)` (the default a and Re).
+    Re, C = 0.05, E * 1e-3 / 3.0
+    a, delta, G = np.full(2, 5.5e-3 / Re), np.full(2, 6e-3 / Re), 1000 * 9.81 * Re**2 / C
+    real = mj._solve._solve_chunked(make_config("stick", 16), 1e-9, 0, False, False, a, delta, G)
+    assert np.all(np.asarray(real.result) == RESULTS.successful)
+    first = _fail_lane(real, RESULTS.no_convergence)
+    calls = []
+
+    def stand_in(out):
+        def fake(cfg, *args):  # as many lanes as asked for (args[-1]: their G)
+            calls.append(cfg.n_segments)
+            return jax.tree_util.tree_map(lambda v: np.asarray(v)[: len(args[-1])], out)
+
+        return fake
+
+    monkeypatch.setattr(mj._solve, "_solve_chunked", stand_in(real))
+    outputs = mj._solve._climb_ladder(lambda N: make_config("stick", N), 1e-9, 0,
+                                      [(np.arange(2), first, make_config("stick", 8192))], a, delta, G)
+    assert calls == [16384]
+    (idx, out, cfg), = outputs[1:]
+    assert cfg.n_segments == 16384 and idx.tolist() == [0]
+    assert int(np.asarray(out.result)[0]) == RESULTS.successful
+    # Both attempts' evaluations are counted.
+    assert int(np.asarray(out.iterations)[0]) == 2 * int(np.asarray(real.iterations)[0])
+
+    # A lane that fails at 16384 too keeps its first outcome: the top, no further rung.
+    calls.clear()
+    monkeypatch.setattr(mj._solve, "_solve_chunked", stand_in(first))
+    outputs = mj._solve._climb_ladder(lambda N: make_config("stick", N), 1e-9, 0,
+                                      [(np.arange(2), first, make_config("stick", 8192))], a, delta, G)
+    assert calls == [16384] and len(outputs) == 1
+    assert int(np.asarray(outputs[0][1].result)[0]) == RESULTS.no_convergence
+
 @pytest.mark.slow
 def test_the_maps_thin_stick_case_converges_one_rung_up():
     """The stability map's one numerical failure inside the solver's limit until session
@@ -141,6 +183,28 @@ def test_the_maps_thin_stick_case_converges_one_rung_up():
     assert float(sol.force) == pytest.approx(ref["force"], rel=1e-8)
     assert float(sol.pressure) == pytest.approx(ref["pressure"], rel=1e-8)
 
+
+@pytest.mark.slow
+@pytest.mark.parametrize("contact", ["stick", "slip"])
+def test_the_maps_thinnest_layer_converges_at_the_extra_rung(contact):
+    """The stability map's last two numerical failures (session 25-29: stick and slip, E
+    1 kPa, h0 0.1 mm, depth 1 um, a/Re 0.02, gravity, k = 5985): `no_convergence` at
+    8192 segments, solved at 16384 by the climb (session 30), and they agree with SciPy
+    `solve_bvp` (session 25: tol 1e-8 met; F = 3.15689e-8 N stick, 3.15017e-8 N slip).
+    Slow: ~5 min (stick) and ~20 min (slip) for the two attempts here, plus the
+    reference."""
+    from tests.reference_scipy import reference_solve
+
+    Re = 0.05
+    a, E_, h0, d = 0.02 * Re, 1e3, 1e-4, 1e-6
+    G = 1000 * 9.81 * Re**2 / (E_ * h0 / 3)
+    assert int(mj._solve.segments_for(np.array([0.02]), np.array([d / Re]), np.array([G]), contact)[0]) == 8192
+    sol = mj.solve(E_, h0, d, contact, a=a, Re=Re, throw=False)
+    assert bool(sol.success), RESULTS.message(int(sol.result))
+    ref = reference_solve(E_, h0, d, contact, a, Re, 1000.0, 9.81, tol=1e-8, n_nodes=4001)
+    assert ref["success"]
+    assert float(sol.force) == pytest.approx(ref["force"], rel=1e-7)
+    assert float(sol.pressure) == pytest.approx(ref["pressure"], rel=1e-7)
 
 @pytest.mark.slow
 def test_the_maps_verification_failure_succeeds_one_rung_up():
