@@ -51,7 +51,7 @@ SEGMENT_LADDER = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192)
 # it, so the cases attempted stay those up to `MAX_DECAY_NUMBER`). Why: the ladder's
 # rung comes from the guess's uniform tension, but in the thinnest layers at a small
 # punch the tension falls off away from the punch like the in-plane (Lame) field,
-# (a/R)^2, so far from the punch the decay rate k is ~30x the guess's and a segment
+# (a/R)^2, so far from the punch the decay rate k is ~15x the guess's and a segment
 # there spans many decay lengths. Measured (session 30; stick, E 1 kPa, h0 0.1 mm,
 # depth 1 um, a/Re 0.02, gravity, k (Re - a) / Re = 5985): at 8192 segments the
 # Newton iterate's far field (R ~ 0.5 Re) has T_s ~ 8e-8 C, k ~ 1e5 and k h ~ 19 per
