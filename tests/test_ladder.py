@@ -191,8 +191,8 @@ def test_the_maps_thinnest_layer_converges_at_the_extra_rung(contact):
     1 kPa, h0 0.1 mm, depth 1 um, a/Re 0.02, gravity, k = 5985): `no_convergence` at
     8192 segments, solved at 16384 by the climb (session 30), and they agree with SciPy
     `solve_bvp` (session 25: tol 1e-8 met; F = 3.15689e-8 N stick, 3.15017e-8 N slip).
-    Slow: ~5 min (stick) and ~20 min (slip) for the two attempts here, plus the
-    reference."""
+    Slow: measured (session 30, this 2-core machine, with compilation) 463 s (stick)
+    and 805 s (slip) for the two attempts, plus 4-5 min for the reference."""
     from tests.reference_scipy import reference_solve
 
     Re = 0.05
