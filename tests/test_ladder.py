@@ -164,6 +164,7 @@ def test_no_convergence_at_the_pickers_top_climbs_to_the_extra_rung(monkeypatch)
     assert calls == [16384] and len(outputs) == 1
     assert int(np.asarray(outputs[0][1].result)[0]) == RESULTS.no_convergence
 
+
 @pytest.mark.slow
 def test_the_maps_thin_stick_case_converges_one_rung_up():
     """The stability map's one numerical failure inside the solver's limit until session
@@ -205,6 +206,7 @@ def test_the_maps_thinnest_layer_converges_at_the_extra_rung(contact):
     assert ref["success"]
     assert float(sol.force) == pytest.approx(ref["force"], rel=1e-7)
     assert float(sol.pressure) == pytest.approx(ref["pressure"], rel=1e-7)
+
 
 @pytest.mark.slow
 def test_the_maps_verification_failure_succeeds_one_rung_up():
