@@ -17,7 +17,8 @@ depth, many ODE steps, with a soft deep case, many Newton iterations, costs thei
 product), short chunks padded to the same shape, so each configuration compiles once. (The
 expected segment count comes from `membrane_jax._solve.segments_for`, read-only, for
 grouping only; without it the script still runs, with more compilations.) Chunks run in
-one solver subprocess, cheapest first (by segment count, then deepest first); a chunk that
+one solver subprocess (`--workers N`: N side by side, each preferring chunks of a
+configuration it has compiled), cheapest first (by segment count, then deepest first); a chunk that
 runs past `--chunk-timeout` (times N/128 above 128 segments) is run again warm (its first
 call may have compiled one of `solve`'s second attempts, and gets `--compile-allowance`
 more), and if that run is past the limit too it is stopped (its lanes are `timed_out`, a numerical failure: too slow) and a fresh
@@ -38,7 +39,7 @@ gravity, colour = most frequent failure reason over h0 x a/Re, text = successes/
 Usage:
   python benchmarks/stability_map.py              # default grid; stops after --budget (12 min); the whole grid needs > 75 min on 2 cores
   python benchmarks/stability_map.py --quick      # smoke run: 16 cases, 2 cross-checks
-  options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4)
+  options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4) --workers W (1)
            --chunk-timeout S (30) --budget MIN (12; 0 = run everything) --check K (30)
            --ref-tol T (1e-10) --ref-timeout S (30) --ref-budget S (180) --contacts ...
            --no-dedupe --out DIR
@@ -58,6 +59,7 @@ import platform
 import signal
 import subprocess
 import sys
+import threading
 import time
 from importlib import metadata
 
@@ -378,57 +380,98 @@ def solve_all(g, args):
         f"nondimensional problem), {len(groups)} (contact, segments) groups, {len(chunks)} chunks "
         f"of <= {args.batch}"
     )
-    worker = Worker(in_process=args.chunk_timeout <= 0)
+    n_workers = max(1, int(args.workers))
+    workers = [Worker(in_process=args.chunk_timeout <= 0) for _ in range(n_workers)]
     group_times = collections.defaultdict(float)
     first_call_s: dict = {}
     stats_rerun = [0]
     t_start = time.perf_counter()
-    done = 0
-    try:
-        for k, ((contact, N), size, part) in enumerate(chunks):
-            m = len(part)
-            if args.budget > 0 and time.perf_counter() - t_start > 60.0 * args.budget:
-                done += m
-                continue  # stays NOT_RUN
-            lanes = np.concatenate([part, np.repeat(part[-1:], size - m)])  # pad: one shape
-            kw = {name: g[name][lanes] for name in ("E", "h0", "depth", "a", "Re", "rho", "g")}
-            shape_key = (contact, N, size)
-            fresh = shape_key not in worker.compiled
-            allowance = args.compile_allowance
-            if shape_key in first_call_s:  # recompiling after a restart: known cost
+    done = [0]
+    lock = threading.Lock()
+    pending = list(range(len(chunks)))
+    claimed: dict = {}  # configuration -> the worker that compiled it first
+
+    def next_chunk(w: int):
+        """The next chunk for worker `w`: the first one of a configuration it has compiled,
+        else the first one of a configuration no other worker has, else the first left (so
+        each configuration is compiled once while there is other work, twice at the end)."""
+        with lock:
+            if not pending:
+                return None
+            mine = [j for j in pending if claimed.get(chunks[j][0]) == w]
+            free = [j for j in pending if chunks[j][0] not in claimed]
+            j = (mine or free or pending)[0]
+            claimed.setdefault(chunks[j][0], w)
+            pending.remove(j)
+            return j
+
+    def run_chunk(worker: Worker, k: int) -> None:
+        (contact, N), size, part = chunks[k]
+        m = len(part)
+        if args.budget > 0 and time.perf_counter() - t_start > 60.0 * args.budget:
+            with lock:
+                done[0] += m
+            return  # stays NOT_RUN
+        lanes = np.concatenate([part, np.repeat(part[-1:], size - m)])  # pad: one shape
+        kw = {name: g[name][lanes] for name in ("E", "h0", "depth", "a", "Re", "rho", "g")}
+        shape_key = (contact, N, size)
+        fresh = shape_key not in worker.compiled
+        allowance = args.compile_allowance
+        with lock:
+            if shape_key in first_call_s:  # recompiling (a restart, another worker): known cost
                 allowance = min(allowance, 1.5 * first_call_s[shape_key])
-            # an evaluation at N segments costs ~N/128 times one at 128 (the march is linear
-            # in N): the time limit grows with it, so a limit means "too slow" at any N
-            limit = args.chunk_timeout * max(1.0, N / 128.0)
-            # Every chunk may compile: `solve`'s second attempts (slip from stick, stragglers
-            # re-solved apart) compile their programs on first use, inside the call. So the
-            # call gets the compile allowance; one that runs past `limit` is run again, warm,
-            # in the same worker, and only that run's time counts (past `limit`: timed_out).
-            status, payload, dt = worker.run(shape_key, contact, kw, limit + allowance)
-            if status == "ok" and fresh:
+        # an evaluation at N segments costs ~N/128 times one at 128 (the march is linear
+        # in N): the time limit grows with it, so a limit means "too slow" at any N
+        limit = args.chunk_timeout * max(1.0, N / 128.0)
+        # Every chunk may compile: `solve`'s second attempts (slip from stick, stragglers
+        # re-solved apart) compile their programs on first use, inside the call. So the
+        # call gets the compile allowance; one that runs past `limit` is run again, warm,
+        # in the same worker, and only that run's time counts (past `limit`: timed_out).
+        status, payload, dt = worker.run(shape_key, contact, kw, limit + allowance)
+        if status == "ok" and fresh:
+            with lock:
                 first_call_s.setdefault(shape_key, dt)
-            if status == "ok" and dt > limit:
-                status, payload, dt = worker.run(shape_key, contact, kw, limit)
+        if status == "ok" and dt > limit:
+            status, payload, dt = worker.run(shape_key, contact, kw, limit)
+            with lock:
                 stats_rerun[0] += 1
-            if status == "ok":
-                for key in FIELDS:
-                    out[key][part] = np.asarray(payload[key])[:m]
-            else:
-                out["result"][part] = TIMEOUT if status == "timeout" else EXCEPTION
-                log(f"  chunk {status}: {payload if payload else f'over {limit:.0f} s'}")
-            out["time_per_case_s"][part] = dt / len(lanes)
-            out["first_chunk"][part] = fresh
+        if status == "ok":
+            for key in FIELDS:
+                out[key][part] = np.asarray(payload[key])[:m]
+        else:
+            out["result"][part] = TIMEOUT if status == "timeout" else EXCEPTION
+            log(f"  chunk {status}: {payload if payload else f'over {limit:.0f} s'}")
+        out["time_per_case_s"][part] = dt / len(lanes)
+        out["first_chunk"][part] = fresh
+        ok = (out["result"][part] == mj.RESULTS.successful).mean()
+        with lock:
             group_times[(contact, N)] += dt
-            done += m
-            ok = (out["result"][part] == mj.RESULTS.successful).mean()
-            log(
-                f"  chunk {k + 1}/{len(chunks)} {contact:5s} N={N:4d} d/Re >= "
-                f"{np.min(delta[part]):.2g}: {m} cases{f' (+{size - m} pad)' if size > m else ''} "
-                f"in {dt:6.1f} s{' (incl. compile)' if fresh else ''}, success {ok:.0%}; "
-                f"{done}/{len(solve_idx)} solved"
-            )
+            done[0] += m
+            solved = done[0]
+        log(
+            f"  chunk {k + 1}/{len(chunks)}{f' [worker {workers.index(worker)}]' if n_workers > 1 else ''} "
+            f"{contact:5s} N={N:4d} d/Re >= "
+            f"{np.min(delta[part]):.2g}: {m} cases{f' (+{size - m} pad)' if size > m else ''} "
+            f"in {dt:6.1f} s{' (incl. compile)' if fresh else ''}, success {ok:.0%}; "
+            f"{solved}/{len(solve_idx)} solved"
+        )
+
+    def drain(w: int) -> None:
+        while (k := next_chunk(w)) is not None:
+            run_chunk(workers[w], k)
+
+    try:
+        if n_workers == 1:
+            drain(0)
+        else:
+            threads = [threading.Thread(target=drain, args=(w,)) for w in range(n_workers)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
     finally:
-        worker.close()
+        for worker in workers:
+            worker.close()
     # copies: same codes and dimensionless numbers; force scales with C Re, P0 with C / Re
     for i in np.nonzero(g["solved_as"] != np.arange(n))[0]:
         r = g["solved_as"][i]
@@ -446,7 +489,7 @@ def solve_all(g, args):
         diff = abs(out["force"][i] / (out["force"][r] * scale) - 1.0) if both else float("nan")
         verify_rows.append((int(i), int(r), bool(same), diff))
     stats = dict(
-        distinct=len(solve_idx), chunks=len(chunks), restarts=worker.restarts,
+        distinct=len(solve_idx), chunks=len(chunks), restarts=sum(w.restarts for w in workers), workers=n_workers,
         timed_out=int((out["result"] == TIMEOUT).sum()), reruns=stats_rerun[0],
         not_run=int((out["result"] == NOT_RUN).sum()), verify=verify_rows,
         group_times=sorted((c, N, len(groups[(c, N)]), t) for (c, N), t in group_times.items()),
@@ -632,7 +675,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
             else ""
         ),
         "",
-        f"Chunks: {stats['chunks']} (one solver subprocess; a chunk gets {args.chunk_timeout:g} s "
+        f"Chunks: {stats['chunks']} ({'one solver subprocess' if stats['workers'] == 1 else str(stats['workers']) + ' solver subprocesses side by side, each taking the next chunk of a configuration it has compiled when there is one (solve times below are summed over them)'}; a chunk gets {args.chunk_timeout:g} s "
         f"x max(1, N/128) at N segments, +{args.compile_allowance:g} s as it may compile; one "
         f"past the first limit is run again warm ({stats['reruns']} were), and past it again "
         f"all its lanes are `timed_out`): {stats['timed_out']} cases timed out, "
@@ -827,6 +870,10 @@ def main(argv=None) -> int:
     parser.add_argument("--contacts", nargs="+", default=list(CONTACTS))
     parser.add_argument("--batch", type=int, default=4, help="lanes per batched solve")
     parser.add_argument(
+        "--workers", type=int, default=1,
+        help="solver subprocesses side by side (one per core at most; needs --chunk-timeout > 0)",
+    )  # fmt: skip
+    parser.add_argument(
         "--chunk-timeout",
         type=float,
         default=30.0,
@@ -851,6 +898,11 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     args.argv = argv
+    if args.workers < 1 or (args.workers > 1 and args.chunk_timeout <= 0):
+        parser.error(
+            f"--workers {args.workers}: must be >= 1, and 1 when --chunk-timeout <= 0 "
+            "(in-process solving)"
+        )
     if args.quick:
         args.points, args.minor_points, args.check, args.dedupe_verify = 2, 1, 2, 1
         args.budget = min(args.budget, 6.0)
