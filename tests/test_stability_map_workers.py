@@ -1,0 +1,84 @@
+"""`benchmarks/stability_map.py --workers N`: with solver subprocesses side by side, every
+distinct problem is solved exactly once and its result lands on its own case.
+
+The solver is stood in for by a fake `Worker` (no JAX solve): it answers each chunk with
+a force computed from the chunk's own inputs, so a result written to the wrong case, a
+chunk run twice or a chunk dropped is seen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+
+import stability_map  # noqa: E402
+
+
+def _args(workers: int) -> argparse.Namespace:
+    return argparse.Namespace(
+        batch=2, dedupe=True, dedupe_verify=1, seed=0, chunk_timeout=30.0,
+        compile_allowance=240.0, budget=0.0, workers=workers,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_every_distinct_problem_is_solved_once_and_lands_on_its_case(monkeypatch, workers):
+    calls = collections.Counter()  # (contact, E, h0, depth, a, rho) -> times solved
+    used = set()
+    lock = threading.Lock()
+
+    class FakeWorker:
+        def __init__(self, in_process):
+            self.compiled, self.restarts = set(), 0
+
+        def run(self, key, contact, kw, limit):
+            time.sleep(0.002)  # lets the other threads take chunks meanwhile
+            cases = set(zip(kw["E"], kw["h0"], kw["depth"], kw["a"], kw["rho"], strict=True))
+            with lock:
+                used.add(id(self))
+                for case in cases:  # padding repeats a lane: count each case once per chunk
+                    calls[(contact, *case)] += 1
+            self.compiled.add(key)
+            n = len(kw["E"])
+            payload = dict(
+                result=np.zeros(n, dtype=int), iterations=np.full(n, 7),
+                first_integral_error=np.full(n, 1e-12), force=kw["E"] * kw["depth"],
+                pressure=kw["h0"] + (contact == "slip"), edge_angle=np.full(n, 0.1),
+            )  # fmt: skip
+            return "ok", payload, 0.01
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(stability_map, "Worker", FakeWorker)
+    g = stability_map.build_grid(2, 2, ("stick", "slip"))
+    out, stats = stability_map.solve_all(g, _args(workers))
+    n = len(g["E"])
+    solved = np.nonzero(g["solved_as"] == np.arange(n))[0]
+    assert stats["distinct"] == len(solved) < n  # some cases are copies
+    expected = collections.Counter(
+        (g["contact"][i], g["E"][i], g["h0"][i], g["depth"][i], g["a"][i], g["rho"][i])
+        for i in solved
+    )
+    assert calls == expected  # each distinct problem exactly once, nothing else
+    assert len(used) == workers  # every worker took work
+    assert (out["result"] == 0).all()  # copies included
+    np.testing.assert_array_equal(out["force"][solved], (g["E"] * g["depth"])[solved])
+    np.testing.assert_array_equal(
+        out["pressure"][solved], (g["h0"] + (g["contact"] == "slip"))[solved]
+    )
+    assert stats["workers"] == workers and stats["not_run"] == 0
+
+
+def test_more_than_one_worker_needs_subprocesses():
+    with pytest.raises(SystemExit):
+        stability_map.main(["--workers", "2", "--chunk-timeout", "0", "--quick"])
