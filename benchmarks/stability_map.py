@@ -417,9 +417,12 @@ def solve_all(g, args):
         shape_key = (contact, N, size)
         fresh = shape_key not in worker.compiled
         allowance = args.compile_allowance
+        # per worker: another worker's first call of the same configuration may not have
+        # compiled the second attempts this chunk needs
+        own = (id(worker), shape_key)
         with lock:
-            if shape_key in first_call_s:  # recompiling (a restart, another worker): known cost
-                allowance = min(allowance, 1.5 * first_call_s[shape_key])
+            if own in first_call_s:  # recompiling after a restart: known cost
+                allowance = min(allowance, 1.5 * first_call_s[own])
         # an evaluation at N segments costs ~N/128 times one at 128 (the march is linear
         # in N): the time limit grows with it, so a limit means "too slow" at any N
         limit = args.chunk_timeout * max(1.0, N / 128.0)
@@ -430,7 +433,7 @@ def solve_all(g, args):
         status, payload, dt = worker.run(shape_key, contact, kw, limit + allowance)
         if status == "ok" and fresh:
             with lock:
-                first_call_s.setdefault(shape_key, dt)
+                first_call_s.setdefault(own, dt)
         if status == "ok" and dt > limit:
             status, payload, dt = worker.run(shape_key, contact, kw, limit)
             with lock:
