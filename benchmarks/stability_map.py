@@ -37,7 +37,8 @@ by reason with parameter ranges), stability_map.png (E against depth per contact
 gravity, colour = most frequent failure reason over h0 x a/Re, text = successes/cases).
 
 Usage:
-  python benchmarks/stability_map.py              # default grid; stops after --budget (12 min); the whole grid needs > 75 min on 2 cores
+  python benchmarks/stability_map.py              # default grid; stops after --budget (12 min)
+  python benchmarks/stability_map.py --budget 0 --workers 2   # the whole grid: > 2 h on 2 cores (session 31: 115 min for all but 10 of the 928 problems)
   python benchmarks/stability_map.py --quick      # smoke run: 16 cases, 2 cross-checks
   options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4) --workers W (1)
            --chunk-timeout S (30) --budget MIN (12; 0 = run everything) --check K (30)
@@ -636,6 +637,16 @@ def case_str(g, i) -> str:
     )
 
 
+def _ladder_limit() -> str:
+    """The solver's limit on the decay number, read from its private constants (text only)."""
+    try:
+        from membrane_jax._solve import MAX_DECAY_NUMBER, SEGMENT_LADDER
+
+        return f"{MAX_DECAY_NUMBER:.0f}, beyond {SEGMENT_LADDER[-1]} segments"
+    except ImportError:
+        return "the solver's limit"
+
+
 def summary(g, out, chk, args, stats, wall, png) -> list[str]:
     group_times = stats["group_times"]
     n = len(g["E"])
@@ -690,7 +701,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
         "convergence "
         "while the edge angle approached pi/2: probably near the fold, but not shown to be outside "
         "the model) and `boundary_layer_too_thin` (not attempted: the gravity boundary layer is "
-        "too thin for the segment ladder: k (Re - a)/Re > 787, beyond 1024 segments).",
+        f"too thin for the segment ladder: k (Re - a)/Re > {_ladder_limit()}).",
         "",
         f"Overall: **{ok.sum()}/{n} successful ({ok.mean():.1%})**, {folded.sum()} folded (model "
         f"limit), **{numerical.sum()} numerical failures**; success within the model (folded cases "
