@@ -21,8 +21,11 @@ one solver subprocess (`--workers N`: N side by side, each preferring chunks of 
 configuration it has compiled), cheapest first (by segment count, then deepest first); a chunk that
 runs past `--chunk-timeout` (times N/128 above 128 segments) is run again warm (its first
 call may have compiled one of `solve`'s second attempts, and gets `--compile-allowance`
-more), and if that run is past the limit too it is stopped (its lanes are `timed_out`, a numerical failure: too slow) and a fresh
-subprocess takes the rest; after `--budget` minutes the remaining chunks are `not_run`.
+more), and if that run is past the limit too it is stopped and a fresh subprocess takes the rest;
+the lanes of a stopped chunk are queued again one per chunk (the lockstep made the chunk as
+slow as its slowest lane times its width), each with the same limit, and a single lane
+past it is `timed_out` (a numerical failure: too slow). Above `--single-above` segments
+(1024) every chunk has one lane. After `--budget` minutes the remaining chunks are `not_run`.
 
 Per case (CSV): parameters, success, result code, name and message, class
 (`success`, `model_limit` = code 3 `edge_folded`, the membrane folds over the punch,
@@ -41,6 +44,7 @@ Usage:
   python benchmarks/stability_map.py --budget 0 --workers 2   # the whole grid: > 2 h on 2 cores (session 31: 115 min for all but 10 of the 928 problems)
   python benchmarks/stability_map.py --quick      # smoke run: 16 cases, 2 cross-checks
   options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4) --workers W (1)
+           --single-above N (1024)
            --chunk-timeout S (30) --budget MIN (12; 0 = run everything) --check K (30)
            --ref-tol T (1e-10) --ref-timeout S (30) --ref-budget S (180) --contacts ...
            --no-dedupe --out DIR
@@ -123,8 +127,8 @@ def message_of(code: int) -> str:
         return "the batched call raised (see the log)"
     if code == TIMEOUT:
         return (
-            "not finished: the batched solve of its chunk ran past --chunk-timeout (too slow; "
-            "every lane of that chunk is marked)"
+            "not finished: its solve ran past --chunk-timeout (too slow), alone in its chunk "
+            "(or its lockstep chunk's lanes were not all re-run before --budget ran out)"
         )
     if code == NOT_RUN:
         return "not attempted: the --budget for the solves ran out"
@@ -363,7 +367,10 @@ def solve_all(g, args):
     # depths need many steps, soft deep cases many iterations); within a depth, by G.
     chunks = []
     for key, idx in groups.items():
-        size = min(args.batch, len(idx))
+        # above --single-above segments one lane per chunk: the lockstep costs (most
+        # iterations of any lane) x width, and a single core gains nothing from the width
+        width = args.batch if key[1] <= args.single_above else 1
+        size = min(width, len(idx))
         runs = collections.defaultdict(list)
         for i in idx:
             runs[f"{delta[i]:.12g}"].append(i)
@@ -386,6 +393,7 @@ def solve_all(g, args):
     group_times = collections.defaultdict(float)
     first_call_s: dict = {}
     stats_rerun = [0]
+    stats_split = [0]
     t_start = time.perf_counter()
     done = [0]
     lock = threading.Lock()
@@ -445,6 +453,16 @@ def solve_all(g, args):
         else:
             out["result"][part] = TIMEOUT if status == "timeout" else EXCEPTION
             log(f"  chunk {status}: {payload if payload else f'over {limit:.0f} s'}")
+            if status == "timeout" and size > 1:
+                # the lockstep made the chunk as slow as its slowest lane times its width:
+                # its lanes are tried again one per chunk, each with the same limit
+                with lock:
+                    for i in part:
+                        chunks.append(((contact, N), 1, np.array([i])))
+                        pending.append(len(chunks) - 1)
+                    stats_split[0] += m
+                    done[0] -= m
+                log(f"  its {m} cases are queued again one per chunk")
         out["time_per_case_s"][part] = dt / len(lanes)
         out["first_chunk"][part] = fresh
         ok = (out["result"][part] == mj.RESULTS.successful).mean()
@@ -494,7 +512,7 @@ def solve_all(g, args):
         verify_rows.append((int(i), int(r), bool(same), diff))
     stats = dict(
         distinct=len(solve_idx), chunks=len(chunks), restarts=sum(w.restarts for w in workers), workers=n_workers,
-        timed_out=int((out["result"] == TIMEOUT).sum()), reruns=stats_rerun[0],
+        timed_out=int((out["result"] == TIMEOUT).sum()), reruns=stats_rerun[0], split=stats_split[0],
         not_run=int((out["result"] == NOT_RUN).sum()), verify=verify_rows,
         group_times=sorted((c, N, len(groups[(c, N)]), t) for (c, N), t in group_times.items()),
     )  # fmt: skip
@@ -692,7 +710,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
         f"Chunks: {stats['chunks']} ({'one solver subprocess' if stats['workers'] == 1 else str(stats['workers']) + ' solver subprocesses side by side, each taking the next chunk of a configuration it has compiled when there is one (solve times below are summed over them)'}; a chunk gets {args.chunk_timeout:g} s "
         f"x max(1, N/128) at N segments, +{args.compile_allowance:g} s as it may compile; one "
         f"past the first limit is run again warm ({stats['reruns']} were), and past it again "
-        f"all its lanes are `timed_out`): {stats['timed_out']} cases timed out, "
+        f"its lanes are tried once more one per chunk ({stats.get('split', 0)} cases were; one lane per chunk throughout above {args.single_above} segments) and a single lane past it is `timed_out`): {stats['timed_out']} cases timed out, "
         f"{stats['restarts']} subprocess restarts, {stats['not_run']} cases not run (budget {args.budget:g} min).",
         "",
         "**Classification.** `edge_folded` (code 3: the meridian angle reaches pi/2, the membrane "
@@ -893,6 +911,10 @@ def main(argv=None) -> int:
         default=30.0,
         help="s per chunk (x N/128 above 128 segments) before its subprocess is stopped (<= 0: solve in this process, no limit)",
     )
+    parser.add_argument(
+        "--single-above", type=int, default=1024,
+        help="one lane per chunk above this many segments (the lockstep's width buys nothing on a CPU core)",
+    )  # fmt: skip
     parser.add_argument(
         "--compile-allowance", type=float, default=240.0, help="extra s for a chunk that compiles"
     )

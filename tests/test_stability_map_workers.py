@@ -26,7 +26,7 @@ import stability_map  # noqa: E402
 def _args(workers: int) -> argparse.Namespace:
     return argparse.Namespace(
         batch=2, dedupe=True, dedupe_verify=1, seed=0, chunk_timeout=30.0,
-        compile_allowance=240.0, budget=0.0, workers=workers,
+        compile_allowance=240.0, budget=0.0, workers=workers, single_above=1 << 20,
     )  # fmt: skip
 
 
@@ -77,6 +77,64 @@ def test_every_distinct_problem_is_solved_once_and_lands_on_its_case(monkeypatch
         out["pressure"][solved], (g["h0"] + (g["contact"] == "slip"))[solved]
     )
     assert stats["workers"] == workers and stats["not_run"] == 0
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_stopped_chunk_is_tried_again_one_lane_per_chunk(monkeypatch, workers):
+    """A chunk past its limit in lockstep is re-run one lane per chunk (each lane solved
+    once more, alone), and above --single-above segments every chunk has one lane."""
+    args = _args(workers)
+    g = stability_map.build_grid(2, 2, ("stick", "slip"))
+    seg = stability_map.expected_segments(g)
+    assert seg is not None and len(set(seg.tolist())) > 1
+    args.single_above = int(np.min(seg))  # every group above the smallest: one lane
+    deepest = float(np.max(g["depth"]))
+    solved = collections.Counter()  # case -> successful solves
+    shapes = set()  # (N, chunk width)
+    stopped = []
+    lock = threading.Lock()
+
+    class FakeWorker:
+        def __init__(self, in_process):
+            self.compiled, self.restarts = set(), 0
+
+        def run(self, key, contact, kw, limit):
+            time.sleep(0.002)
+            cases = set(zip(kw["E"], kw["h0"], kw["depth"], kw["a"], kw["rho"], strict=True))
+            n = len(kw["E"])
+            with lock:
+                shapes.add((key[1], n))
+                if n > 1 and deepest in kw["depth"]:  # the deep lanes are slow in lockstep
+                    stopped.append(cases)
+                    return "timeout", None, limit
+                for case in cases:
+                    solved[(contact, *case)] += 1
+            self.compiled.add(key)
+            payload = dict(
+                result=np.zeros(n, dtype=int), iterations=np.full(n, 7),
+                first_integral_error=np.full(n, 1e-12), force=kw["E"] * kw["depth"],
+                pressure=kw["h0"], edge_angle=np.full(n, 0.1),
+            )  # fmt: skip
+            return "ok", payload, 0.01
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(stability_map, "Worker", FakeWorker)
+    out, stats = stability_map.solve_all(g, args)
+    n = len(g["E"])
+    idx = np.nonzero(g["solved_as"] == np.arange(n))[0]
+    expected = collections.Counter(
+        (g["contact"][i], g["E"][i], g["h0"][i], g["depth"][i], g["a"][i], g["rho"][i])
+        for i in idx
+    )
+    assert stopped  # some lockstep chunks were stopped ...
+    assert solved == expected  # ... and every problem was still solved once
+    assert (out["result"] == 0).all() and stats["timed_out"] == 0
+    assert stats["split"] == sum(len(c) for c in stopped)
+    np.testing.assert_array_equal(out["force"][idx], (g["E"] * g["depth"])[idx])
+    assert all(width == 1 for N, width in shapes if N > args.single_above)
+    assert any(width > 1 for N, width in shapes if N <= args.single_above)
 
 
 def test_more_than_one_worker_needs_subprocesses():
