@@ -41,7 +41,7 @@ gravity, colour = most frequent failure reason over h0 x a/Re, text = successes/
 
 Usage:
   python benchmarks/stability_map.py              # default grid; stops after --budget (12 min)
-  python benchmarks/stability_map.py --budget 0 --workers 2   # the whole grid: > 2 h on 2 cores (session 31: 115 min for all but 10 of the 928 problems)
+  python benchmarks/stability_map.py --budget 0 --workers 2   # the whole grid, every problem solved: 73 min on 2 cores (session 32)
   python benchmarks/stability_map.py --quick      # smoke run: 16 cases, 2 cross-checks
   options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4) --workers W (1)
            --single-above N (1024)
@@ -443,7 +443,8 @@ def solve_all(g, args):
         if status == "ok" and fresh:
             with lock:
                 first_call_s.setdefault(own, dt)
-        if status == "ok" and dt > limit:
+        rerun = status == "ok" and dt > limit
+        if rerun:  # the time kept is the warm re-run's (no compilation in it)
             status, payload, dt = worker.run(shape_key, contact, kw, limit)
             with lock:
                 stats_rerun[0] += 1
@@ -464,7 +465,7 @@ def solve_all(g, args):
                     done[0] -= m
                 log(f"  its {m} cases are queued again one per chunk")
         out["time_per_case_s"][part] = dt / len(lanes)
-        out["first_chunk"][part] = fresh
+        out["first_chunk"][part] = fresh and not rerun
         ok = (out["result"][part] == mj.RESULTS.successful).mean()
         with lock:
             group_times[(contact, N)] += dt
@@ -474,7 +475,7 @@ def solve_all(g, args):
             f"  chunk {k + 1}/{len(chunks)}{f' [worker {workers.index(worker)}]' if n_workers > 1 else ''} "
             f"{contact:5s} N={N:4d} d/Re >= "
             f"{np.min(delta[part]):.2g}: {m} cases{f' (+{size - m} pad)' if size > m else ''} "
-            f"in {dt:6.1f} s{' (incl. compile)' if fresh else ''}, success {ok:.0%}; "
+            f"in {dt:6.1f} s{' (warm re-run)' if rerun else ' (incl. compile)' if fresh else ''}, success {ok:.0%}; "
             f"{solved}/{len(solve_idx)} solved"
         )
 
