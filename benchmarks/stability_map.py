@@ -711,7 +711,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
         f"Chunks: {stats['chunks']} ({'one solver subprocess' if stats['workers'] == 1 else str(stats['workers']) + ' solver subprocesses side by side, each taking the next chunk of a configuration it has compiled when there is one (solve times below are summed over them)'}; a chunk gets {args.chunk_timeout:g} s "
         f"x max(1, N/128) at N segments, +{args.compile_allowance:g} s as it may compile; one "
         f"past the first limit is run again warm ({stats['reruns']} were), and past it again "
-        f"its lanes are tried once more one per chunk ({stats.get('split', 0)} cases were; one lane per chunk throughout above {args.single_above} segments) and a single lane past it is `timed_out`): {stats['timed_out']} cases timed out, "
+        f"its lanes are tried once more one per chunk ({stats['split']} cases were; one lane per chunk throughout above {args.single_above} segments) and a single lane past it is `timed_out`): {stats['timed_out']} cases timed out, "
         f"{stats['restarts']} subprocess restarts, {stats['not_run']} cases not run (budget {args.budget:g} min).",
         "",
         "**Classification.** `edge_folded` (code 3: the meridian angle reaches pi/2, the membrane "
