@@ -16,18 +16,20 @@ run. Scaling (item 4): time per case against the batch size (1, 10, 100, 1000; 1
 with `--big`) and against the number of shooting segments (16-128), at the default
 settings of `membrane_jax.solve` (whatever they are when this runs).
 
-Compilation dominates: every distinct (solver, rtol, contact, batch shape, segment
-count) compiles once per process (~16-20 s for an explicit solver, ~85-140 s for kvaerno5
-on the 2-core CPU machine, where kvaerno5 also takes ~6 s per warm solve: by default it
-runs at rtol 1e-8 on the stick cases only, batched). About 45 compilations make up most
-of the full run. The plan is printed with an estimate before anything runs.
+Compilation dominates: every distinct (solver, contact, batch shape, segment count)
+compiles once per process (~20-60 s on the 2-core CPU machine). The tolerances are traced
+values in the compiled programs (session 33; until then every rtol compiled programs of
+its own, and the full run took 20 min), so the rtol ladder of one solver shares its
+programs: only the first rtol of each solver pays the compile, and the compile columns
+of the others show the first call's run. kvaerno5 runs on the stick cases only, batched.
+The plan is printed with an estimate before anything runs.
 
 Outputs (under `--out`, default benchmarks/results/): work_precision.md (tables, machine
 and versions, the fastest setting that meets 1e-8 on the force), work_precision.png
 (time against error, log-log, one line per method), work_precision.json (raw numbers).
 
 Usage:
-  python benchmarks/work_precision.py            # full run (~18 min on 2 CPU cores)
+  python benchmarks/work_precision.py            # full run (~8 min on 2 CPU cores)
   python benchmarks/work_precision.py --quick    # smoke run: 2 cases, dopri8 at 1e-10 (~2 min)
   options: --solvers ... --rtols ... --implicit-rtols ... --implicit-contacts ...
            --repeats N --batch-sizes ... --big (adds 10^4) --segments ... --out DIR
@@ -65,7 +67,7 @@ REF_SCIPY_TOL = 1e-10
 TARGET = 1e-8
 ERR_FLOOR = 1e-16  # zero errors are drawn here on the log axis
 # rough compile cost per distinct jit configuration on the 2-core machine (for the plan)
-COMPILE_GUESS_S = {"explicit": 18.0, "implicit": 140.0}
+COMPILE_GUESS_S = {"explicit": 25.0, "implicit": 45.0}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -477,7 +479,9 @@ def write_markdown(path, info, args, cases, ref, peer_ref, rows, batch_rows, seg
         " that succeeded; times are the best of "
         f"{args.repeats} warm repeats after `block_until_ready` (SciPy: best of "
         f"{args.scipy_repeats}"
-        " per case), compile time (first call, includes one run) separately.",
+        " per case), compile time (first call, includes one run) separately. The tolerances"
+        " are traced in the compiled programs: the rtol ladder of a solver shares its programs,"
+        " so only its first row's first calls compile (the other rows' show one run).",
         "",
     ]
     L += [
@@ -619,20 +623,20 @@ def main(argv=None) -> int:
         "--implicit-rtols",
         nargs="+",
         type=float,
-        default=[1e-8],
-        help="rtol ladder of kvaerno5 (compile ~100 s per configuration, warm ~6 s/solve)",
+        default=[1e-6, 1e-8, 1e-10],
+        help="rtol ladder of kvaerno5 (one compile for the ladder, ~45 s per contact law)",
     )
     parser.add_argument(
         "--implicit-contacts",
         nargs="+",
         default=["stick"],
         choices=list(CONTACTS),
-        help="contact laws for kvaerno5 (default stick only: each adds a ~140 s compile)",
+        help="contact laws for kvaerno5 (default stick only: each adds a ~45 s compile)",
     )
     parser.add_argument(
         "--implicit-single",
         action="store_true",
-        help="also time kvaerno5 single solves (one more ~100 s compile per rtol)",
+        help="also time kvaerno5 single solves (one more compile, ~30 s)",
     )
     parser.add_argument("--scipy-tols", nargs="+", type=float, default=[1e-4, 1e-6, 1e-8, 1e-10])
     parser.add_argument("--repeats", type=int, default=3)
@@ -662,8 +666,10 @@ def main(argv=None) -> int:
     configs = [
         (s, r) for s in args.solvers for r in (args.implicit_rtols if s in IMPLICIT else args.rtols)
     ]
-    n_exp = sum(1 for s, _ in configs if s not in IMPLICIT)
-    n_imp = len(configs) - n_exp
+    # the programs of one solver are shared by its rtol ladder (traced tolerances)
+    n_exp = len({s for s, _ in configs if s not in IMPLICIT})
+    n_imp = len({s for s, _ in configs if s in IMPLICIT})
+    n_imp_runs = sum(1 for s, _ in configs if s in IMPLICIT)
     single_shape = 1 if len(cases) > 1 else 0  # one case: the single call is the batch call
     per_exp = len(CONTACTS) + single_shape
     per_imp = len(args.implicit_contacts) + (single_shape if args.implicit_single else 0)
@@ -676,7 +682,7 @@ def main(argv=None) -> int:
     est = (
         COMPILE_GUESS_S["explicit"] * n_exp_compiles
         + COMPILE_GUESS_S["implicit"] * n_imp_compiles
-        + 30.0 * n_imp * len(args.implicit_contacts)
+        + 5.0 * n_imp_runs * len(args.implicit_contacts)
         + 0.05 * 2 * sum(args.batch_sizes)
         + 2.0 * args.scipy_repeats * len(args.scipy_tols) * len(cases) * len(CONTACTS) / 4
     )
@@ -696,7 +702,7 @@ def main(argv=None) -> int:
     peer = {t: v for t, v in peer.items() if t in args.scipy_tols}
 
     rows = []
-    for solver, rtol in configs:
+    for i, (solver, rtol) in enumerate(configs):
         single = len(cases) > 1 and (solver not in IMPLICIT or args.implicit_single)
         row = method_row(
             solver,
@@ -712,11 +718,13 @@ def main(argv=None) -> int:
         if len(cases) == 1:  # one case per contact: the stick batch call is the single solve
             row["single_s"] = row["single_max_s"] = row["batch_s"]["stick"]
         rows.append(row)
-        # Each setting compiles programs of its own that are not used again: release
-        # them (every XLA:CPU executable holds memory mappings of its own, and ~45
-        # compilations in one process ran into the kernel's per-process limit,
-        # vm.max_map_count: "LLVM compilation error: Cannot allocate memory").
-        jax.clear_caches()
+        # The programs of a solver are not used again once its rtol ladder is done:
+        # release them (every XLA:CPU executable holds memory mappings of its own, and
+        # ~45 compilations in one process ran into the kernel's per-process limit,
+        # vm.max_map_count: "LLVM compilation error: Cannot allocate memory"). Also
+        # after the last one, so that every solver's first row pays its own compile.
+        if i + 1 == len(configs) or configs[i + 1][0] != solver:
+            jax.clear_caches()
     rows += scipy_rows(peer, ref, scipy_ref)
 
     batch_rows = (

@@ -548,7 +548,7 @@ def _lm_core(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, 
     return out.value["theta"], F, J, (curve, delta, G), out.result == optx.RESULTS.successful, out.stats["num_steps"]
 
 
-_STATIC = ("cfg", "use_offset", "max_steps", "tol")
+_STATIC = ("use_offset", "max_steps", "tol")
 _lm_program = jax.jit(_lm_core, static_argnames=_STATIC)
 
 
@@ -565,7 +565,7 @@ def _lm_program_batch(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g,
                                                           rho, g, dscale)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
+@functools.partial(jax.jit, static_argnums=(1,))
 def _sequences_batch(cfg, verify, a, delta, G):
     """Cold-start sequences of many curves at once (`a` scalar, `delta` (K, L) sorted
     per row, `G` (K,)): `curve_batch(..., sequential=True)` under a `vmap` over curves."""

@@ -21,7 +21,6 @@ diffrax integration, `propagate`); the accurate cold start is the fallback.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import diffrax
@@ -80,9 +79,10 @@ def segment_max_steps(n_segments: int) -> int:
     return int(min(_MAX_SEGMENT_STEPS, max(_MIN_SEGMENT_STEPS, _PASS_STEPS // max(int(n_segments), 1))))
 
 
-@dataclasses.dataclass(frozen=True)
-class ShootingConfig:
-    """Static numerical configuration (hashable; changing it recompiles).
+class ShootingConfig(eqx.Module):
+    """Numerical configuration. The tolerances (`rtol`, `atol`, `newton_tol`) are its
+    only leaves, traced in the compiled programs, so that changing them reuses the
+    program; every other field is static (hashable; changing it recompiles).
 
     **Arguments:**
 
@@ -105,19 +105,19 @@ class ShootingConfig:
     - `material`: the strain-energy law.
     """
 
-    contact: str = "stick"
-    n_segments: int = 16
-    mesh_cluster: float = 0.7
-    solver: str = "dopri8"
+    contact: str = eqx.field(static=True, default="stick")
+    n_segments: int = eqx.field(static=True, default=16)
+    mesh_cluster: float = eqx.field(static=True, default=0.7)
+    solver: str = eqx.field(static=True, default="dopri8")
     rtol: float = 1e-10
     atol: float = 1e-12
-    max_steps: int = _MAX_SEGMENT_STEPS
+    max_steps: int = eqx.field(static=True, default=_MAX_SEGMENT_STEPS)
     newton_tol: float = 1e-9
-    newton_max_iter: int = 12
-    max_continuation_steps: int = 10
-    jacobian_substeps: int = 1
-    tangent_solver: str = "dopri8"
-    material: AbstractMaterial = NeoHookean()
+    newton_max_iter: int = eqx.field(static=True, default=12)
+    max_continuation_steps: int = eqx.field(static=True, default=10)
+    jacobian_substeps: int = eqx.field(static=True, default=1)
+    tangent_solver: str = eqx.field(static=True, default="dopri8")
+    material: AbstractMaterial = eqx.field(static=True, default=NeoHookean())
 
     @property
     def n_head(self) -> int:
@@ -236,9 +236,20 @@ def _variational_vf(cfg: ShootingConfig):
     return vf
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def propagate(cfg: ShootingConfig, Y0: Array, P0, R0, G, scales: Array) -> Array:
-    """End states of all segments, shape (n_segments, 5), from start states `Y0`."""
+    """End states of all segments, shape (n_segments, 5), from start states `Y0`.
+
+    Differentiated by the variational equations (`_propagate_jvp`). The config's
+    tolerances (its leaves, traced in a compiled program) go in as an argument whose
+    tangents are ignored: a traced value in a `nondiff_argnums` argument would leak out
+    of an enclosing transform (optimistix's implicit differentiation)."""
+    tolerances, skeleton = eqx.partition(cfg, lambda _: True)
+    return _propagate(skeleton, tolerances, Y0, P0, R0, G, scales)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _propagate(skeleton: ShootingConfig, tolerances: ShootingConfig, Y0: Array, P0, R0, G, scales: Array) -> Array:
+    cfg = eqx.combine(tolerances, skeleton)
     end, _ = _integrate_segments(cfg, _primal_vf(cfg), Y0, (P0, R0, G, scales))
     return end
 
@@ -253,10 +264,11 @@ def propagate_with_sensitivities(cfg: ShootingConfig, Y0, P0, R0, G, scales):
     return end, S, steps
 
 
-@propagate.defjvp
-def _propagate_jvp(cfg, primals, tangents):
-    Y0, P0, R0, G, scales = primals
-    dY0, dP0, dR0, dG, _ = tangents
+@_propagate.defjvp
+def _propagate_jvp(skeleton, primals, tangents):
+    tolerances, Y0, P0, R0, G, scales = primals
+    _, dY0, dP0, dR0, dG, _ = tangents
+    cfg = eqx.combine(tolerances, skeleton)
     end, S, _ = propagate_with_sensitivities(cfg, Y0, P0, R0, G, jax.lax.stop_gradient(scales))
     dq = jnp.stack([jnp.asarray(dP0), jnp.asarray(dR0), jnp.asarray(dG)])
     d_end = jnp.einsum("nij,nj->ni", S[:, :, :5], dY0) + jnp.einsum("nij,j->ni", S[:, :, 5:], dq)
@@ -1155,7 +1167,7 @@ def continuation_solve(
         finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(dx_new))
         n_dx, n_bar, n_new = norm(c.dx), norm(dx_bar), norm(dx_new)
         is_target = (c.s_try >= 1.0) | ((c.stage == 0) & direct_is_target) | ((c.stage <= 1) & ~needs_continuation)
-        newton_tol = jnp.where(is_target, cfg.newton_tol, max(cfg.newton_tol, _INTERMEDIATE_TOL))
+        newton_tol = jnp.where(is_target, cfg.newton_tol, jnp.maximum(cfg.newton_tol, _INTERMEDIATE_TOL))
         tol = newton_tol * (1.0 + norm(point))
         monotone = jnp.isfinite(n_bar) & (n_bar <= (1.0 - c.lam / 4.0) * n_dx)
         accepted = finite & (c.start | monotone)

@@ -147,7 +147,11 @@ def _params(cfg: ShootingConfig, a, delta, G) -> Params:
 
 def make_config(contact: str, n_segments: int, rtol: float = 1e-10, solver: str = "dopri8",
                 material: AbstractMaterial = NeoHookean()) -> ShootingConfig:
-    """The `ShootingConfig` that `solve` uses for these settings."""
+    """The `ShootingConfig` that `solve` uses for these settings. Its tolerances are
+    Python floats whatever type `rtol` has: they are traced (weakly typed) in the
+    compiled programs, and a NumPy scalar there (strongly typed) would compile the same
+    program again."""
+    rtol = float(rtol)
     return ShootingConfig(
         contact=contact,
         n_segments=n_segments,
@@ -225,10 +229,10 @@ _POLISH_STEPS = 2
 def _verified(cfg: ShootingConfig, checks):
     """The first integral holds to about the integration accuracy on a true root (an
     O(1) miss on a wrong one): 1e-6, or 100 rtol for loose tolerances."""
-    return checks.finite & (checks.first_integral_error < max(1e-6, 100.0 * cfg.rtol))
+    return checks.finite & (checks.first_integral_error < jnp.maximum(1e-6, 100.0 * cfg.rtol))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+@functools.partial(jax.jit, static_argnums=(2,))
 def _polish_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G, x, scales):
     """Lanes that converged but failed the first-integral check (`x`, `scales`: their
     roots), given `_POLISH_STEPS` full Newton steps and checked again; the
@@ -328,7 +332,7 @@ def _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, con
     )
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+@functools.partial(jax.jit, static_argnums=(2, 3, 4))
 def _solve_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, differentiable: bool,
                  sequential: bool, a, delta, G, eval_cap=None):
     """The lanes `(a, delta, G)` solved as one `vmap`-ed batch (or, with
@@ -373,7 +377,7 @@ def _slip_lane_via_stick(cfg: ShootingConfig, polish_tol: float, n_profile: int,
                         scales)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+@functools.partial(jax.jit, static_argnums=(2,))
 def _slip_batch_via_stick(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
     """`_slip_lane_via_stick` over a batch (the fallback of slip lanes that failed)."""
     lane = functools.partial(_slip_lane_via_stick, cfg, polish_tol, n_profile)
@@ -435,7 +439,7 @@ def _curve_point(cfg, verify, params, x, converged, evals, scales):
 CURVES = "curves"
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2), static_argnames=("outer_axis",))
+@functools.partial(jax.jit, static_argnums=(1, 2), static_argnames=("outer_axis",))
 def curve_batch(cfg: ShootingConfig, verify: bool, sequential: bool, a, delta, G, warm=None,
                 outer_axis: str | None = None):
     """Points of force-depth curves with their derivatives (the fit's model).
@@ -805,7 +809,7 @@ def solve(
     else:
         seg = np.full(n, SEGMENT_LADDER[1])
 
-    polish_tol = max(10.0 * rtol, 1e-9)
+    polish_tol = max(10.0 * float(rtol), 1e-9)  # traced, like the config's tolerances
     n_profile = int(n_profile_points) if profiles else 0
     outputs: list[tuple[np.ndarray, _LaneOutput, ShootingConfig]] = []
     skipped = np.nonzero(seg == 0)[0]

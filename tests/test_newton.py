@@ -71,18 +71,43 @@ def test_chunked_batch_matches_single_solves(monkeypatch):
             assert abs(a - b) <= 1e-9 * abs(a), (i, f, a, b)
 
 
-def test_segment_out_of_steps_is_a_failed_point_not_a_truncated_state():
+@pytest.fixture(scope="module")
+def converged16():
+    """A converged 16-segment stick state (E 1 MPa, h0 1 mm, a/Re 0.11, d/Re 0.12, gravity)."""
+    cfg = _solve.make_config("stick", 16)
+    C = 1e6 * 1e-3 / 3.0
+    params = sh.Params(jnp.asarray(0.11), jnp.asarray(0.12), jnp.asarray(1000 * 9.81 * 0.05**2 / C), jnp.asarray(1.0))
+    x, converged, _, _, scales = jax.jit(lambda p: sh.continuation_solve(cfg, p))(params)
+    assert bool(converged)
+    return cfg, params, x, scales
+
+
+def test_tolerances_are_traced_and_used_by_the_integration(converged16):
+    # The config's tolerances are its leaves, traced in a compiled program: one program
+    # integrates at any rtol (one cache entry), and the step control takes the tolerances it
+    # is given (rtol, and atol = rtol / 100: fewer steps at looser ones), not the values
+    # it was compiled with.
+    cfg, params, x, scales = converged16
+
+    @jax.jit
+    def steps(c):
+        edge, Y = sh.unpack(c, x, params, scales)
+        return sh._integrate_segments(c, sh._primal_vf(c), Y, (edge.P0, edge.R0, params.G, scales.state))[1]
+
+    tight = np.asarray(steps(_solve.make_config("stick", 16, rtol=1e-12)))
+    loose = np.asarray(steps(_solve.make_config("stick", 16, rtol=1e-6)))
+    assert steps._cache_size() == 1
+    assert loose.sum() < tight.sum(), (loose, tight)
+
+
+def test_segment_out_of_steps_is_a_failed_point_not_a_truncated_state(converged16):
     # At many segments each segment's ODE step cap is small (`segment_max_steps`:
     # the segments of a pass run in lockstep, so the cap bounds the cost of one bad
     # Newton iterate). A segment that runs out of steps must come back as NaN (the
     # Newton loop then rejects the trial point), never as the state where the
     # integration stopped. Here: a converged 16-segment state, propagated with a cap
     # of 1 step (too few at rtol 1e-10) and with the default cap.
-    cfg = _solve.make_config("stick", 16)
-    C = 1e6 * 1e-3 / 3.0
-    params = sh.Params(jnp.asarray(0.11), jnp.asarray(0.12), jnp.asarray(1000 * 9.81 * 0.05**2 / C), jnp.asarray(1.0))
-    x, converged, _, _, scales = jax.jit(lambda p: sh.continuation_solve(cfg, p))(params)
-    assert bool(converged)
+    cfg, params, x, scales = converged16
 
     def ends(c):
         edge, Y = sh.unpack(c, x, params, scales)
