@@ -769,7 +769,8 @@ def solve(
       boundary-layer width (16 to 8192; cases beyond 8192 are reported, not tried;
       a third attempt may take 16384).
     - `rtol`: relative tolerance of the ODE integration (the force is accurate to
-      about this, relative); the Newton tolerance follows it.
+      about this, relative); the Newton tolerance follows it. A traced value in the
+      compiled program: another `rtol` reuses it (no new compilation).
     - `solver`: diffrax solver: "dopri8" (default), "tsit5", "dopri5" or "kvaerno5".
     - `material`: strain-energy law, `NeoHookean()` by default.
     - `sequential`: solve the cases one after another in order of `(a/Re, depth, G)`,
