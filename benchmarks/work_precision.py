@@ -21,7 +21,10 @@ compiles once per process (~20-60 s on the 2-core CPU machine). The tolerances a
 values in the compiled programs (session 33; until then every rtol compiled programs of
 its own, and the full run took 20 min), so the rtol ladder of one solver shares its
 programs: only the first rtol of each solver pays the compile, and the compile columns
-of the others show the first call's run. kvaerno5 runs on the stick cases only, batched.
+of the others show the first call's run. The default solver's ladder runs first, on the
+programs the references (same solver, rtol 1e-13) compiled, and the scaling sections
+(default settings) reuse its single-case and 4-case programs. kvaerno5 runs on the stick
+cases only, batched.
 The plan is printed with an estimate before anything runs.
 
 Outputs (under `--out`, default benchmarks/results/): work_precision.md (tables, machine
@@ -39,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import inspect
 import json
 import math
 import os
@@ -51,6 +55,7 @@ from importlib import metadata
 import jax
 import membrane_jax as mj
 import numpy as np
+from membrane_jax._process import release_if_crowded
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, ROOT)
@@ -62,6 +67,7 @@ CONTACTS = ("stick", "slip")
 CASES = ((1e5, 3e-3), (1e6, 1e-3), (1e6, 6e-3), (1e7, 12e-3))
 QUICK_CASES = ((1e6, 6e-3),)
 IMPLICIT = ("kvaerno5",)
+DEFAULT_SOLVER = inspect.signature(mj.solve).parameters["solver"].default
 REF_RTOL = 1e-13
 REF_SCIPY_TOL = 1e-10
 TARGET = 1e-8
@@ -481,7 +487,9 @@ def write_markdown(path, info, args, cases, ref, peer_ref, rows, batch_rows, seg
         f"{args.scipy_repeats}"
         " per case), compile time (first call, includes one run) separately. The tolerances"
         " are traced in the compiled programs: the rtol ladder of a solver shares its programs,"
-        " so only its first row's first calls compile (the other rows' show one run).",
+        " so only its first row's first calls compile (the other rows' show one run); the"
+        f" default solver ({DEFAULT_SOLVER}) shares them with the references, which run"
+        " first, and with the scaling sections.",
         "",
     ]
     L += [
@@ -663,8 +671,12 @@ def main(argv=None) -> int:
     info = machine_info()
     for line in machine_lines(info):
         print(line)
+    # The default solver first: its ladder runs on the programs the references compiled
+    # (the tolerances are traced), and the scaling sections (default settings) at the end
+    # reuse them too, unless `release_if_crowded` dropped them in between.
+    solvers = sorted(args.solvers, key=lambda s: s != DEFAULT_SOLVER)
     configs = [
-        (s, r) for s in args.solvers for r in (args.implicit_rtols if s in IMPLICIT else args.rtols)
+        (s, r) for s in solvers for r in (args.implicit_rtols if s in IMPLICIT else args.rtols)
     ]
     # the programs of one solver are shared by its rtol ladder (traced tolerances)
     n_exp = len({s for s, _ in configs if s not in IMPLICIT})
@@ -676,7 +688,9 @@ def main(argv=None) -> int:
     n_scaling = len([n for n in args.batch_sizes if n not in (1, len(cases))]) + len(
         [N for N in args.segments if N != 16]
     )
-    n_exp_compiles = len(CONTACTS) + n_exp * per_exp + n_scaling
+    # the references' programs (default solver, both contact laws) serve its ladder
+    shared = len(CONTACTS) if any(s == DEFAULT_SOLVER for s, _ in configs) else 0
+    n_exp_compiles = len(CONTACTS) + n_exp * per_exp + n_scaling - shared
     n_imp_compiles = n_imp * per_imp
     n_compiles = n_exp_compiles + n_imp_compiles
     est = (
@@ -702,7 +716,7 @@ def main(argv=None) -> int:
     peer = {t: v for t, v in peer.items() if t in args.scipy_tols}
 
     rows = []
-    for i, (solver, rtol) in enumerate(configs):
+    for solver, rtol in configs:
         single = len(cases) > 1 and (solver not in IMPLICIT or args.implicit_single)
         row = method_row(
             solver,
@@ -718,13 +732,11 @@ def main(argv=None) -> int:
         if len(cases) == 1:  # one case per contact: the stick batch call is the single solve
             row["single_s"] = row["single_max_s"] = row["batch_s"]["stick"]
         rows.append(row)
-        # The programs of a solver are not used again once its rtol ladder is done:
-        # release them (every XLA:CPU executable holds memory mappings of its own, and
-        # ~45 compilations in one process ran into the kernel's per-process limit,
-        # vm.max_map_count: "LLVM compilation error: Cannot allocate memory"). Also
-        # after the last one, so that every solver's first row pays its own compile.
-        if i + 1 == len(configs) or configs[i + 1][0] != solver:
-            jax.clear_caches()
+        # Every XLA:CPU executable holds memory mappings of its own, and ~45
+        # compilations in one process ran into the kernel's per-process limit
+        # (vm.max_map_count: "LLVM compilation error: Cannot allocate memory", when every
+        # rtol compiled its own programs): drop the compiled programs if the count is high.
+        release_if_crowded()
     rows += scipy_rows(peer, ref, scipy_ref)
 
     batch_rows = (
