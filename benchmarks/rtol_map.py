@@ -11,7 +11,8 @@ Usage:
          [--out benchmarks/results/rtol_map.md]
 
 The cases are solved one batch per (contact law, segment count) as the map solved them;
-each batch is compiled once (~1 min here) and then timed warm.
+each batch is compiled once (~1 min here) and then timed warm; further tolerances run on
+the same programs (the tolerances are traced, session 33).
 """
 
 from __future__ import annotations
