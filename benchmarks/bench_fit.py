@@ -13,9 +13,8 @@ import argparse
 import statistics
 import time
 
-import numpy as np
-
 import membrane_jax as mj
+import numpy as np
 from membrane_jax._fit import fit, fit_batch
 
 

@@ -17,9 +17,8 @@ import sys
 import time
 
 import jax
-import numpy as np
-
 import membrane_jax as mj
+import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 

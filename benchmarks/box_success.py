@@ -22,9 +22,8 @@ import itertools
 import sys
 import time
 
-import numpy as np
-
 import membrane_jax as mj
+import numpy as np
 
 
 def grid(points: int):
