@@ -244,15 +244,17 @@ def test_vmap_matches_loop():
 def test_rtol_reuses_the_compiled_program_and_takes_effect(refs):
     """The tolerances are traced leaves of the config (not static): a solve at another
     `rtol` runs the program already compiled for this shape (no new entry in
-    `_solve_batch`'s cache), and the new tolerance is used there: the result is not
-    the one at the default rtol bit for bit, and it is within the new rtol (relative)
-    of the SciPy reference, as the docstring of `solve` states."""
+    `_solve_batch`'s cache; the new rtol is a NumPy scalar, which `make_config` must
+    turn into a Python float: a strongly typed leaf would compile the program again),
+    and the new tolerance is used there: the result is not the one at the default rtol
+    bit for bit, and it is within the new rtol (relative) of the SciPy reference, as the
+    docstring of `solve` states."""
     from membrane_jax import _solve
 
     c = h.DEFAULT_CASES[0]
     tight = h.single_solve("stick", c)
     n_programs = _solve._solve_batch._cache_size()
-    loose = h.single_solve("stick", c, rtol=1e-6)
+    loose = h.single_solve("stick", c, rtol=np.float64(1e-6))
     assert _solve._solve_batch._cache_size() == n_programs
     assert bool(tight.success) and bool(loose.success)
     assert float(loose.force) != float(tight.force)
