@@ -25,6 +25,7 @@ from . import _validate
 from ._guess import decay_number
 from ._material import AbstractMaterial, NeoHookean
 from ._shooting import (
+    _WARM_EVALS,
     Params,
     ShootingConfig,
     Warm,
@@ -384,6 +385,131 @@ def _slip_batch_via_stick(cfg: ShootingConfig, polish_tol: float, n_profile: int
     return jax.vmap(lane, axis_name=_LANES)(a, delta, G)
 
 
+# The loading path (`_loading_path_lane`): where its cold start is tried (fractions
+# of the target depth, in this order), the depth ratio of its steps, how often a failed
+# step is retried with half the (logarithmic) step, and its length in solves.
+_PATH_STARTS = (1 / 8, 1 / 4, 1 / 2, 1 / 16, 1 / 32)
+_PATH_RATIO = 2.0 ** 0.25
+_PATH_RETRIES = 2
+_PATH_MAX_SOLVES = 48
+
+
+def _loading_path_walk(cfg: ShootingConfig, params: Params):
+    """The walk of `_loading_path_lane` (one lane of a `vmap` named `_LANES`): its
+    final state (a dict: `reached`, `folded`, `x_end`, `scales_end`, `evals`, ...) and
+    its trace, per solve (`_PATH_MAX_SOLVES` slots, unused ones 0): depth, converged,
+    folded, residual evaluations."""
+    m = cfg.n_unknowns
+    starts = jnp.asarray(_PATH_STARTS)
+    log_ratio = float(np.log(_PATH_RATIO))
+
+    def cond(c):
+        return _any(~c["done"], _LANES)
+
+    def body(c):
+        have = c["have"]
+        # Depth of this solve: a start candidate until one converged, then one step.
+        d_start = params.delta * starts[jnp.minimum(c["start_fails"], len(_PATH_STARTS) - 1)]
+        d_step = jnp.minimum(c["d1"] * jnp.exp(c["log_step"]), params.delta)
+        d = jnp.where(have >= 1, d_step, d_start)
+        p = Params(params.a, d, params.G, params.theta)
+        slope = (have >= 2) & (c["d1"] != c["d0"])
+        w = jnp.clip(jnp.where(slope, (d - c["d1"]) / jnp.where(slope, c["d1"] - c["d0"], 1.0), 0.0), -3.0, 3.0)
+        warm = Warm(x=c["x1"] + w * (c["x1"] - c["x0"]), use=have >= 1)
+        cap = jnp.where(c["done"], 0, jnp.where(have >= 1, _WARM_EVALS, _NO_CAP))
+        points = (cold_start_scales(cfg, p), None, None)
+        x, conv, evals, _, scales = continuation_solve(cfg, p, _LANES, warm, points=points, eval_cap=cap)
+        active = ~c["done"]
+        conv = conv & active
+        folded = conv & (check_state(cfg, x, p, scales).max_alpha >= 0.5 * jnp.pi)
+        at_target = conv & (d >= params.delta)
+        start_fails = c["start_fails"] + (active & ~conv & (have < 1))
+        step_fail = active & ~conv & (have >= 1)
+        retries = c["retries"] + step_fail
+        done = (
+            c["done"] | folded | at_target | (start_fails >= len(_PATH_STARTS)) | (retries > _PATH_RETRIES)
+            | (c["solves"] + 1 >= _PATH_MAX_SOLVES)
+        )
+        k = c["solves"]
+
+        def pick(new, old):
+            return jnp.where(conv, new, old)
+
+        def record(name, v):
+            return c[name].at[k].set(jnp.where(active, v, c[name][k]))
+
+        return dict(
+            x1=pick(x, c["x1"]), x0=pick(c["x1"], c["x0"]), d1=pick(d, c["d1"]), d0=pick(c["d1"], c["d0"]),
+            have=have + conv, start_fails=start_fails, retries=retries,
+            log_step=jnp.where(step_fail, 0.5 * c["log_step"], c["log_step"]),
+            x_end=jnp.where(at_target, x, c["x_end"]),
+            scales_end=jax.tree_util.tree_map(lambda n, o: jnp.where(at_target, n, o), scales, c["scales_end"]),
+            reached=c["reached"] | at_target, folded=c["folded"] | folded, done=done,
+            solves=k + active, evals=c["evals"] + jnp.where(active, evals, 0),
+            trace_depth=record("trace_depth", d), trace_conv=record("trace_conv", conv),
+            trace_folded=record("trace_folded", folded), trace_evals=record("trace_evals", evals),
+        )
+
+    zero = jnp.zeros(m)
+    slots = _PATH_MAX_SOLVES + 1  # one spare slot: inactive lanes write there
+    init = dict(
+        x1=zero, x0=zero, d1=jnp.array(0.0), d0=jnp.array(0.0), have=jnp.array(0), start_fails=jnp.array(0),
+        retries=jnp.array(0), log_step=jnp.array(log_ratio), x_end=zero, scales_end=cold_start_scales(cfg, params),
+        reached=jnp.array(False), folded=jnp.array(False), done=jnp.array(False), solves=jnp.array(0),
+        evals=jnp.array(0), trace_depth=jnp.zeros(slots), trace_conv=jnp.zeros(slots, bool),
+        trace_folded=jnp.zeros(slots, bool), trace_evals=jnp.zeros(slots, int),
+    )
+    return jax.lax.while_loop(cond, body, init)
+
+
+def _loading_path_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
+    """One lane that did not converge next to the fold, solved along its loading
+    path: the same membrane, punch and liquid at increasing depth, from a fraction of
+    the target depth (`_PATH_STARTS`, cold starts, tried in turn until one converges)
+    up to the target in steps of `_PATH_RATIO`, each Newton solve warm-started from the
+    last two solutions (extrapolated in depth, as in `_solve_sequence`) with
+    `_WARM_EVALS` evaluations (a failed step is tried again with half the step, at most
+    `_PATH_RETRIES` times). The path stops at the first converged state that folds
+    (largest `|alpha| >= pi/2`, as in `_finish_lane`), or at the target.
+
+    Outcome: the target's own converged state when the path reaches it (checked and
+    classified by `_finish_lane`: success, fold, verification failure); `edge_folded`
+    when the path folds at a shallower depth (the membrane has folded over the punch
+    on the way in: in every column of the stability map with a fold, no deeper case
+    succeeds, and a folded branch, followed in depth, ends in a limit point where
+    `alpha` passes pi and no state exists beyond; measured, stick, E 1 kPa, h0 0.1 mm,
+    a/Re 0.5, gravity: folds at 0.42 mm, branch ends near 2.2 mm); otherwise not
+    converged, as before. Measured on the map's 14 failures next to the fold (soft deep
+    gravity cases): see `benchmarks/results/`. Concrete batches only (`_rescue`)."""
+    params = jax.lax.stop_gradient(_params(cfg, a, delta, G))
+    c = _loading_path_walk(cfg, params)
+    # The target's state where the path reached it; elsewhere the lane is reported as
+    # not converged (its state is only checked, never returned), or as folded.
+    out = _finish_lane(cfg, polish_tol, n_profile, False, params, c["x_end"], c["reached"], c["evals"],
+                       c["scales_end"])
+    result = jnp.where(c["folded"] & ~c["reached"], RESULTS.edge_folded, out.result)
+    return eqx.tree_at(lambda o: o.result, out, result)
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _loading_path_batch(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
+    """`_loading_path_lane` over a batch (the last attempt of lanes next to the fold)."""
+    lane = functools.partial(_loading_path_lane, cfg, polish_tol, n_profile)
+    return jax.vmap(lane, axis_name=_LANES)(a, delta, G)
+
+
+@jax.jit
+def _loading_path_traces(cfg: ShootingConfig, a, delta, G):
+    """The traces of `_loading_path_walk` over a batch (diagnostics: the depths the
+    path solved at, which converged, which folded, their evaluations)."""
+
+    def lane(a, delta, G):
+        c = _loading_path_walk(cfg, jax.lax.stop_gradient(_params(cfg, a, delta, G)))
+        return {k: c[k] for k in ("trace_depth", "trace_conv", "trace_folded", "trace_evals", "reached", "folded")}
+
+    return jax.vmap(lane, axis_name=_LANES)(a, delta, G)
+
+
 class CurveOutput(eqx.Module):
     """One force-depth point of `curve_batch` (nondimensional; see `Params`).
 
@@ -684,6 +810,57 @@ def _climb_ladder(make_cfg, polish_tol, n_profile, outputs, a, delta, G):
     return outputs
 
 
+def _loading_paths(make_cfg, polish_tol, n_profile, outputs, a, delta, G, fixed_segments):
+    """Last attempts (concrete inputs, after `_climb_ladder`): every lane whose final
+    outcome is `no_convergence_steep` (near the fold), or `no_convergence` below
+    `_CLIMB_NO_CONVERGENCE_FROM` segments (above, a thin layer, which climbs instead),
+    is solved along its loading path (`_loading_path_lane`), with `fixed_segments`
+    segments when the caller fixed them, else with the more of the lane's count and
+    `segments_for` at the path's first start depth (the shallower the depth, the
+    thinner the boundary layer). A success or a fold is kept (one group appended per
+    segment count, as in `_climb_ladder`); a lane still failed keeps its outcome, and
+    the path's evaluations are added to its `iterations` either way."""
+    n = a.shape[0]
+    result = np.full(n, -1)
+    where = np.zeros((n, 2), int)  # group and position of each lane's final outcome
+    for g, (idx, out, _) in enumerate(outputs):
+        result[idx] = np.asarray(out.result)
+        where[idx] = np.stack([np.full(idx.size, g), np.arange(idx.size)], axis=1)
+    segments = np.array([outputs[g][2].n_segments for g in where[:, 0]]) if outputs else np.zeros(n, int)
+    todo = (result == RESULTS.no_convergence_steep) | (
+        (result == RESULTS.no_convergence) & (segments < _CLIMB_NO_CONVERGENCE_FROM)
+    )
+    lanes = np.nonzero(todo)[0]
+    if not lanes.size:
+        return outputs
+    if fixed_segments is None:
+        start = segments_for(a[lanes], delta[lanes] * _PATH_STARTS[0], G[lanes], make_cfg(16).contact)
+        path_segments = np.maximum(segments[lanes], start)
+    else:
+        path_segments = np.full(lanes.size, fixed_segments)
+    for N in np.unique(path_segments):
+        group = lanes[path_segments == N]
+        cfg = make_cfg(int(N))
+        for first in range(0, group.size, CHUNK):
+            idx = group[first:first + CHUNK]
+            sub = [_pad(v[idx], _padded_size(idx.size), np) for v in (a, delta, G)]
+            again = jax.device_get(_loading_path_batch(cfg, polish_tol, n_profile, *sub))
+            again = jax.tree_util.tree_map(lambda v, m=idx.size: np.asarray(v)[:m], again)
+            before = np.array([int(np.asarray(outputs[g][1].iterations)[j]) for g, j in where[idx]])
+            total = before + np.asarray(again.iterations)
+            keep = np.isin(again.result, (RESULTS.successful, RESULTS.edge_folded))
+            if keep.any():
+                kept = jax.tree_util.tree_map(lambda v: v[keep], again)
+                outputs.append((idx[keep], eqx.tree_at(lambda o: o.iterations, kept, total[keep]), cfg))
+            for i, t in zip(idx[~keep].tolist(), total[~keep].tolist()):
+                g, j = where[i]
+                gidx, out, gcfg = outputs[g]
+                iterations = np.array(out.iterations)
+                iterations[j] = t
+                outputs[g] = (gidx, eqx.tree_at(lambda o: o.iterations, out, iterations), gcfg)
+    return outputs
+
+
 def _profiles_si(cfg, out: _LaneOutput, a, Re, C, n_under: int = 16) -> Profiles:
     """Profiles in SI on `0 <= R <= Re`, the flat part under the punch prepended."""
     R_nd, y, R0, e_phi0 = out.profile
@@ -831,6 +1008,11 @@ def solve(
         outputs = _climb_ladder(
             lambda N: make_config(contact, N, rtol, solver, material), polish_tol, n_profile, outputs,
             a_nd, delta, G,
+        )
+    if concrete and not sequential:
+        outputs = _loading_paths(
+            lambda N: make_config(contact, N, rtol, solver, material), polish_tol, n_profile, outputs,
+            a_nd, delta, G, None if n_segments is None else int(n_segments),
         )
 
     def gather(field):

@@ -1,0 +1,120 @@
+"""Last attempts along the loading path (`membrane_jax._solve._loading_paths`): a case
+that did not converge next to the fold is solved at increasing depth, from a fraction
+of its own, up to the target; a fold on the way is the verdict.
+
+The bookkeeping is tested with a fake path; the path itself on a map case (stick, E
+10 kPa, h0 0.1 mm, depth 20 mm, a/Re 0.5, gravity, 16 segments: `no_convergence_steep`
+in session 32's map, where the same column folds at 3.8 mm) and on an ordinary case,
+where it must reach the target and agree with the plain solve.
+"""
+
+import equinox as eqx
+import membrane_jax as mj
+import numpy as np
+import pytest
+from membrane_jax import _solve
+from membrane_jax._solution import RESULTS
+
+import helpers as h
+
+
+def _outputs(results, iterations, lane_ids):
+    n = len(results)
+    z = np.zeros(n)
+    return _solve._LaneOutput(F=np.full(n, np.nan), Fm=z, Fp=z, P0=z, R0=z, alpha0=z, T_s0=z, lam_s0=z,
+                              lam_phi0=z, min_T_phi=z, first_integral_error=z,
+                              result=np.asarray(results, np.int32), iterations=np.asarray(iterations),
+                              profile=None), np.asarray(lane_ids)
+
+
+def _gather(outputs, n, field):
+    """What `solve`'s `gather` makes of `outputs`: later groups override earlier ones."""
+    full = np.full(n, np.nan)
+    for idx, out, _ in outputs:
+        full[idx] = getattr(out, field)
+    return full
+
+
+def test_bookkeeping_of_loading_paths(monkeypatch):
+    """Which lanes take the path (`no_convergence_steep` at any segment count,
+    `no_convergence` below 256 only; successes and verification failures never), at
+    which segment count (the more of the lane's and `segments_for` at the first start
+    depth, or the caller's fixed count), what is kept (successes and folds) and how the
+    evaluations add up (every attempt, kept or not)."""
+    nc, steep, ok, vf, fold = (RESULTS.no_convergence, RESULTS.no_convergence_steep, RESULTS.successful,
+                               RESULTS.verification_failed, RESULTS.edge_folded)
+    calls = []
+
+    def fake_segments_for(a, delta, G, contact):
+        return np.where(a > 0.3, 64, 16)  # lane id in G; the wide punch needs 64 here
+
+    def fake_path(cfg, polish_tol, n_profile, a, delta, G):
+        ids = np.asarray(G).astype(int)
+        calls.append((cfg.n_segments, sorted(set(ids.tolist()))))
+        verdict = {0: fold, 1: nc, 5: ok}
+        out, _ = _outputs([verdict[i] for i in ids], [7] * len(ids), ids)
+        return eqx.tree_at(lambda o: o.F, out, np.where(ids == 5, 5.0, np.nan))
+
+    monkeypatch.setattr(_solve, "segments_for", fake_segments_for)
+    monkeypatch.setattr(_solve, "_loading_path_batch", fake_path)
+    a = np.array([0.5, 0.1, 0.1, 0.1, 0.1, 0.1])
+    G = np.arange(6.0)
+    first, idx0 = _outputs([steep, nc, ok, vf], [100, 200, 10, 20], [0, 1, 2, 3])
+    second, idx1 = _outputs([nc, steep], [300, 400], [4, 5])
+    outputs = [(idx0, first, mj._solve.make_config("stick", 16)), (idx1, second, mj._solve.make_config("stick", 256))]
+
+    got = _solve._loading_paths(lambda N: mj._solve.make_config("stick", N), 0.0, 0, list(outputs), a, a, G, None)
+    assert calls == [(16, [1]), (64, [0]), (256, [5])]
+    assert _gather(got, 6, "result").tolist() == [fold, nc, ok, vf, nc, ok]
+    assert _gather(got, 6, "iterations").tolist() == [107, 207, 10, 20, 300, 407]
+    F = _gather(got, 6, "F")
+    assert F[5] == 5.0 and np.all(np.isnan(F[:5]))
+    # The segment count the kept lanes were solved with rides along.
+    assert {int(i): cfg.n_segments for idx, _, cfg in got[2:] for i in idx} == {0: 64, 5: 256}
+
+    calls.clear()
+    _solve._loading_paths(lambda N: mj._solve.make_config("stick", N), 0.0, 0, list(outputs), a, a, G, 32)
+    assert sorted(calls) == [(32, [0, 1, 5])]
+
+
+# The map case (session 32's `stability_map.csv`): 16 segments is what `solve` picks.
+_MAP_CASE = dict(E=1e4, h0=1e-4, a=0.025, Re=0.05)
+
+
+def _map_solve(depth, **kw):
+    c = _MAP_CASE
+    return mj.solve(c["E"], c["h0"], depth, "stick", c["a"], c["Re"], throw=False, n_segments=16, **kw)
+
+
+def test_map_case_next_to_the_fold_ends_folded(monkeypatch):
+    """20 mm: the cold start and its second attempts end `no_convergence_steep` (the
+    map's outcome); with the loading path, `edge_folded`. 3.84 mm, the map's next
+    depth up the same column: the plain cold start itself converges to a folded state
+    (the fold the path meets on the way is there without it)."""
+    folded = _map_solve(0.02)
+    assert int(folded.result) == RESULTS.edge_folded, folded.message
+    assert np.isnan(folded.force) and not bool(folded.success)
+    assert "fold" in str(folded.message)
+
+    monkeypatch.setattr(_solve, "_loading_paths", lambda *args: args[3])
+    plain = _map_solve(0.02)
+    assert int(plain.result) == RESULTS.no_convergence_steep
+    assert int(folded.iterations) > int(plain.iterations)  # the path's evaluations count
+    shallower = _map_solve(0.00383877)
+    assert int(shallower.result) == RESULTS.edge_folded
+
+
+def test_loading_path_reaches_an_ordinary_target():
+    """On a case the cold start solves (the paper's, 16 segments), the path walks from
+    an eighth of the depth to the target without folding, and its target state is the
+    plain solve's: force and pressure to 1e-9."""
+    c = h.case(1e6, 6e-3)
+    plain = h.single_solve("stick", c)
+    C = c["E"] * c["h0"] / 3.0
+    a, delta, G = (np.array([v]) for v in (c["a"] / c["Re"], c["depth"] / c["Re"], c["rho"] * c["g"] * c["Re"] ** 2 / C))
+    out = _solve._loading_path_batch(mj._solve.make_config("stick", 16), 1e-9, 0, a, delta, G)
+    assert int(out.result[0]) == RESULTS.successful
+    assert float(out.F[0]) * C * c["Re"] == pytest.approx(float(plain.force), rel=1e-9)
+    assert float(out.P0[0]) * C / c["Re"] == pytest.approx(float(plain.pressure), rel=1e-9)
+    # A cold start and 12 steps of 2^(1/4) (more if a step was retried).
+    assert int(out.iterations[0]) > int(plain.iterations)
