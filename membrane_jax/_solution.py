@@ -27,7 +27,7 @@ class RESULTS:
         "no convergence while the edge angle approached pi/2: the membrane is close to "
         "folding over the punch, where the model stops",
         "outside the model: the meridian angle reaches pi/2 (the membrane folds over "
-        "the punch); no number is returned",
+        "the punch, at this depth or on the way to it); no number is returned",
         "verification failed: the converged state breaks the global vertical balance "
         "(first integral) or the final Newton check",
         "invalid input: a parameter is non-finite or out of range",

@@ -486,11 +486,14 @@ def test_profiles_min_hoop_tension(contact):
 # --------------------------------------------------------------------------- failures
 @pytest.mark.parametrize("contact", ["stick", "slip", "rounded"])
 def test_fold_lane_fails_with_reason(contact):
-    """E = 300 Pa, h0 = 1 mm, d = 10 mm: the membrane folds over the punch."""
+    """E = 300 Pa, h0 = 1 mm, d = 10 mm: the membrane folds over the punch. Reported as
+    a fold by every edge law: slip's cold start converges to a folded state; stick's
+    and rounded's end near pi/2 without converging (`no_convergence_steep`), and their
+    loading path folds on the way in (since session 34)."""
     lane = _lane(h.default_batch(contact), h.I_FOLD)
     assert not lane["success"]
     assert np.isnan(lane["force"]) and np.isnan(lane["pressure"])
-    assert int(lane["result"]) in FOLD_CODES, RESULTS.message(lane["result"])
+    assert int(lane["result"]) == RESULTS.edge_folded, RESULTS.message(lane["result"])
     assert not lane["success"]
     assert np.isnan(lane["force"]) and np.isnan(lane["pressure"])
     msg = h.default_batch(contact).message[h.I_FOLD]
