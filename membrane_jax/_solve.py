@@ -392,6 +392,11 @@ _PATH_STARTS = (1 / 8, 1 / 4, 1 / 2, 1 / 16, 1 / 32)
 _PATH_RATIO = 2.0 ** 0.25
 _PATH_RETRIES = 2
 _PATH_MAX_SOLVES = 48
+# Evaluations of one warm-started step: the warm start's own `_WARM_EVALS`, then the
+# cold start's continuation with what is left. Measured (stick, E 1 kPa, h0 0.1 mm,
+# a/Re 0.02, gravity, 128 segments, steps of 1.16 from 0.56 mm): 20-27 evaluations
+# per step up to 1.2 mm, 5-9 beyond; with 12, such a path stopped at its first step.
+_PATH_STEP_EVALS = 3 * _WARM_EVALS
 
 
 def _loading_path_walk(cfg: ShootingConfig, params: Params):
@@ -416,7 +421,7 @@ def _loading_path_walk(cfg: ShootingConfig, params: Params):
         slope = (have >= 2) & (c["d1"] != c["d0"])
         w = jnp.clip(jnp.where(slope, (d - c["d1"]) / jnp.where(slope, c["d1"] - c["d0"], 1.0), 0.0), -3.0, 3.0)
         warm = Warm(x=c["x1"] + w * (c["x1"] - c["x0"]), use=have >= 1)
-        cap = jnp.where(c["done"], 0, jnp.where(have >= 1, _WARM_EVALS, _NO_CAP))
+        cap = jnp.where(c["done"], 0, jnp.where(have >= 1, _PATH_STEP_EVALS, _NO_CAP))
         points = (cold_start_scales(cfg, p), None, None)
         x, conv, evals, _, scales = continuation_solve(cfg, p, _LANES, warm, points=points, eval_cap=cap)
         active = ~c["done"]
@@ -468,7 +473,7 @@ def _loading_path_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, a
     the target depth (`_PATH_STARTS`, cold starts, tried in turn until one converges)
     up to the target in steps of `_PATH_RATIO`, each Newton solve warm-started from the
     last two solutions (extrapolated in depth, as in `_solve_sequence`) with
-    `_WARM_EVALS` evaluations (a failed step is tried again with half the step, at most
+    `_PATH_STEP_EVALS` evaluations (a failed step is tried again with half the step, at most
     `_PATH_RETRIES` times). The path stops at the first converged state that folds
     (largest `|alpha| >= pi/2`, as in `_finish_lane`), or at the target.
 
