@@ -484,8 +484,10 @@ def _loading_path_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, a
     succeeds, and a folded branch, followed in depth, ends in a limit point where
     `alpha` passes pi and no state exists beyond; measured, stick, E 1 kPa, h0 0.1 mm,
     a/Re 0.5, gravity: folds at 0.42 mm, branch ends near 2.2 mm); otherwise not
-    converged, as before. Measured on the map's 14 failures next to the fold (soft deep
-    gravity cases): see `benchmarks/results/`. Concrete batches only (`_rescue`)."""
+    converged, as before. Measured on the stability map's 14 failures next to the fold
+    (session 32; soft deep gravity cases): all 14 end `edge_folded`
+    (`benchmarks/fold_paths.py`, `benchmarks/results/fold_paths.md`). Concrete inputs
+    only (`_loading_paths`, called by `solve`)."""
     params = jax.lax.stop_gradient(_params(cfg, a, delta, G))
     c = _loading_path_walk(cfg, params)
     # The target's state where the path reached it; elsewhere the lane is reported as
@@ -928,8 +930,11 @@ def solve(
     by rung while it keeps failing verification (up to 16384, a rung kept for these
     third attempts); so is a case at 256 segments or more
     (a thin gravity layer) that did not converge, one rung up (only when `n_segments`
-    is not given; see `_climb_ladder`). Every
-    attempt's residual evaluations count in `iterations`. `jax.grad` / `jax.jacfwd` of
+    is not given; see `_climb_ladder`). Last, a case that still did not converge
+    next to the fold (`no_convergence_steep`, or `no_convergence` below 256 segments)
+    is solved along its loading path, at increasing depth up to its own, and a fold on
+    the way is reported as `edge_folded` (concrete inputs, not `sequential`; see
+    `_loading_path_lane`). Every attempt's residual evaluations count in `iterations`. `jax.grad` / `jax.jacfwd` of
     the outputs with respect to any numeric parameter work (implicit differentiation
     of the shooting root); under such a transform the inputs are not validated.
 
