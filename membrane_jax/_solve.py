@@ -397,6 +397,13 @@ _PATH_MAX_SOLVES = 48
 # a/Re 0.02, gravity, 128 segments, steps of 1.16 from 0.56 mm): 20-27 evaluations
 # per step up to 1.2 mm, 5-9 beyond; with 12, such a path stopped at its first step.
 _PATH_STEP_EVALS = 3 * _WARM_EVALS
+# A lane that ends plain `no_convergence` takes the path only where its guess is this
+# steep (the largest slope angle of the small-slope guess, rad: its `Scales`): a fold
+# needs steep slopes, and elsewhere (under-resolved layers) the path's cold starts
+# would only repeat the failure five times. Measured: 1.32-1.49 rad on the map's 4 such
+# cases and the tests' fold case, which fold on the path; 0.6-0.8 on ordinary cases
+# (the paper's, thin layers at 0.1 mm), 0.98 at 0.44 mm in a column that folds at 0.42.
+_PATH_MIN_ANGLE = 1.0
 
 
 def _loading_path_walk(cfg: ShootingConfig, params: Params):
@@ -820,8 +827,8 @@ def _climb_ladder(make_cfg, polish_tol, n_profile, outputs, a, delta, G):
 def _loading_paths(make_cfg, polish_tol, n_profile, outputs, a, delta, G, fixed_segments):
     """Last attempts (concrete inputs, after `_climb_ladder`): every lane whose final
     outcome is `no_convergence_steep` (near the fold), or `no_convergence` below
-    `_CLIMB_NO_CONVERGENCE_FROM` segments (above, a thin layer, which climbs instead),
-    is solved along its loading path (`_loading_path_lane`), with `fixed_segments`
+    `_CLIMB_NO_CONVERGENCE_FROM` segments (above, a thin layer, which climbs instead)
+    where the guess is steep (`_PATH_MIN_ANGLE`), is solved along its loading path (`_loading_path_lane`), with `fixed_segments`
     segments when the caller fixed them, else with the more of the lane's count and
     `segments_for` at the path's first start depth (the shallower the depth, the
     thinner the boundary layer). A success or a fold is kept (one group appended per
@@ -829,13 +836,16 @@ def _loading_paths(make_cfg, polish_tol, n_profile, outputs, a, delta, G, fixed_
     the path's evaluations are added to its `iterations` either way."""
     n = a.shape[0]
     result = np.full(n, -1)
+    angle = np.full(n, np.inf)  # the guess's largest slope angle (rad), where known
     where = np.zeros((n, 2), int)  # group and position of each lane's final outcome
     for g, (idx, out, _) in enumerate(outputs):
         result[idx] = np.asarray(out.result)
+        if out.scales is not None:
+            angle[idx] = np.asarray(out.scales.state)[:, 2]
         where[idx] = np.stack([np.full(idx.size, g), np.arange(idx.size)], axis=1)
     segments = np.array([outputs[g][2].n_segments for g in where[:, 0]]) if outputs else np.zeros(n, int)
     todo = (result == RESULTS.no_convergence_steep) | (
-        (result == RESULTS.no_convergence) & (segments < _CLIMB_NO_CONVERGENCE_FROM)
+        (result == RESULTS.no_convergence) & (segments < _CLIMB_NO_CONVERGENCE_FROM) & (angle >= _PATH_MIN_ANGLE)
     )
     lanes = np.nonzero(todo)[0]
     if not lanes.size:
@@ -933,8 +943,7 @@ def solve(
     is not given; see `_climb_ladder`). Last, a case that still did not converge
     next to the fold (`no_convergence_steep`, or `no_convergence` below 256 segments)
     is solved along its loading path, at increasing depth up to its own, and a fold on
-    the way is reported as `edge_folded` (concrete inputs, not `sequential`; see
-    `_loading_path_lane`). Every attempt's residual evaluations count in `iterations`. `jax.grad` / `jax.jacfwd` of
+    the way is reported as `edge_folded` (concrete inputs; see `_loading_path_lane`). Every attempt's residual evaluations count in `iterations`. `jax.grad` / `jax.jacfwd` of
     the outputs with respect to any numeric parameter work (implicit differentiation
     of the shooting root); under such a transform the inputs are not validated.
 
@@ -1019,7 +1028,7 @@ def solve(
             lambda N: make_config(contact, N, rtol, solver, material), polish_tol, n_profile, outputs,
             a_nd, delta, G,
         )
-    if concrete and not sequential:
+    if concrete:
         outputs = _loading_paths(
             lambda N: make_config(contact, N, rtol, solver, material), polish_tol, n_profile, outputs,
             a_nd, delta, G, None if n_segments is None else int(n_segments),

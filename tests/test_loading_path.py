@@ -18,13 +18,19 @@ from membrane_jax._solution import RESULTS
 import helpers as h
 
 
-def _outputs(results, iterations, lane_ids):
+class _Scales(eqx.Module):
+    state: np.ndarray  # (lanes, 5); column 2: the guess's largest slope angle (rad)
+
+
+def _outputs(results, iterations, lane_ids, angles=None):
     n = len(results)
     z = np.zeros(n)
+    state = np.ones((n, 5))
+    state[:, 2] = 1.4 if angles is None else angles
     return _solve._LaneOutput(F=np.full(n, np.nan), Fm=z, Fp=z, P0=z, R0=z, alpha0=z, T_s0=z, lam_s0=z,
                               lam_phi0=z, min_T_phi=z, first_integral_error=z,
                               result=np.asarray(results, np.int32), iterations=np.asarray(iterations),
-                              profile=None), np.asarray(lane_ids)
+                              profile=None, x=z, scales=_Scales(state)), np.asarray(lane_ids)
 
 
 def _gather(outputs, n, field):
@@ -37,7 +43,8 @@ def _gather(outputs, n, field):
 
 def test_bookkeeping_of_loading_paths(monkeypatch):
     """Which lanes take the path (`no_convergence_steep` at any segment count,
-    `no_convergence` below 256 only; successes and verification failures never), at
+    `no_convergence` below 256 and with a steep guess only; successes and verification
+    failures never), at
     which segment count (the more of the lane's and `segments_for` at the first start
     depth, or the caller's fixed count), what is kept (successes and folds) and how the
     evaluations add up (every attempt, kept or not)."""
@@ -57,18 +64,20 @@ def test_bookkeeping_of_loading_paths(monkeypatch):
 
     monkeypatch.setattr(_solve, "segments_for", fake_segments_for)
     monkeypatch.setattr(_solve, "_loading_path_batch", fake_path)
-    a = np.array([0.5, 0.1, 0.1, 0.1, 0.1, 0.1])
-    G = np.arange(6.0)
-    first, idx0 = _outputs([steep, nc, ok, vf], [100, 200, 10, 20], [0, 1, 2, 3])
+    a = np.array([0.5, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1])
+    G = np.arange(7.0)
+    # Lane 6: not converged, but its guess is not steep (0.8 rad < _PATH_MIN_ANGLE).
+    first, idx0 = _outputs([steep, nc, ok, vf, nc], [100, 200, 10, 20, 30], [0, 1, 2, 3, 6],
+                           angles=[1.4, 1.4, 1.4, 1.4, 0.8])
     second, idx1 = _outputs([nc, steep], [300, 400], [4, 5])
     outputs = [(idx0, first, mj._solve.make_config("stick", 16)), (idx1, second, mj._solve.make_config("stick", 256))]
 
     got = _solve._loading_paths(lambda N: mj._solve.make_config("stick", N), 0.0, 0, list(outputs), a, a, G, None)
     assert calls == [(16, [1]), (64, [0]), (256, [5])]
-    assert _gather(got, 6, "result").tolist() == [fold, nc, ok, vf, nc, ok]
-    assert _gather(got, 6, "iterations").tolist() == [107, 207, 10, 20, 300, 407]
-    F = _gather(got, 6, "F")
-    assert F[5] == 5.0 and np.all(np.isnan(F[:5]))
+    assert _gather(got, 7, "result").tolist() == [fold, nc, ok, vf, nc, ok, nc]
+    assert _gather(got, 7, "iterations").tolist() == [107, 207, 10, 20, 300, 407, 30]
+    F = _gather(got, 7, "F")
+    assert F[5] == 5.0 and np.all(np.isnan(F[:5])) and np.isnan(F[6])
     # The segment count the kept lanes were solved with rides along.
     assert {int(i): cfg.n_segments for idx, _, cfg in got[2:] for i in idx} == {0: 64, 5: 256}
 
