@@ -98,6 +98,9 @@ def test_a_thin_layer_that_does_not_converge_climbs_one_rung(monkeypatch):
 
 
 def test_no_convergence_climbs_once_and_only_in_thin_layers(monkeypatch):
+    # The loading path, the attempt after the climb, would solve the overwritten lanes
+    # (they are the paper's case): switched off here (tested in test_loading_path.py).
+    monkeypatch.setattr(mj._solve, "_loading_paths", lambda *args: args[3])
     first = mj.solve(E, 1e-3, 6e-3, throw=False)
     direct = mj.solve(E[0], 1e-3, 6e-3, n_segments=32)
     # Below the threshold (16 segments, the default threshold 256): no climb.
