@@ -480,8 +480,8 @@ def _loading_path_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, a
     the target depth (`_PATH_STARTS`, cold starts, tried in turn until one converges)
     up to the target in steps of `_PATH_RATIO`, each Newton solve warm-started from the
     last two solutions (extrapolated in depth, as in `_solve_sequence`) with
-    `_PATH_STEP_EVALS` evaluations (a failed step is tried again with half the step, at most
-    `_PATH_RETRIES` times). The path stops at the first converged state that folds
+    `_PATH_STEP_EVALS` evaluations (a failed step is tried again with half the step,
+    at most `_PATH_RETRIES` times). The path stops at the first converged state that folds
     (largest `|alpha| >= pi/2`, as in `_finish_lane`), or at the target.
 
     Outcome: the target's own converged state when the path reaches it (checked and
@@ -828,8 +828,9 @@ def _loading_paths(make_cfg, polish_tol, n_profile, outputs, a, delta, G, fixed_
     """Last attempts (concrete inputs, after `_climb_ladder`): every lane whose final
     outcome is `no_convergence_steep` (near the fold), or `no_convergence` below
     `_CLIMB_NO_CONVERGENCE_FROM` segments (above, a thin layer, which climbs instead)
-    where the guess is steep (`_PATH_MIN_ANGLE`), is solved along its loading path (`_loading_path_lane`), with `fixed_segments`
-    segments when the caller fixed them, else with the more of the lane's count and
+    where the guess is steep (`_PATH_MIN_ANGLE`), is solved along its loading path
+    (`_loading_path_lane`), with `fixed_segments` segments when the caller fixed
+    them, else with the more of the lane's count and
     `segments_for` at the path's first start depth (the shallower the depth, the
     thinner the boundary layer). A success or a fold is kept (one group appended per
     segment count, as in `_climb_ladder`); a lane still failed keeps its outcome, and
@@ -943,8 +944,9 @@ def solve(
     is not given; see `_climb_ladder`). Last, a case that still did not converge
     next to the fold (`no_convergence_steep`, or `no_convergence` below 256 segments)
     is solved along its loading path, at increasing depth up to its own, and a fold on
-    the way is reported as `edge_folded` (concrete inputs; see `_loading_path_lane`). Every attempt's residual evaluations count in `iterations`. `jax.grad` / `jax.jacfwd` of
-    the outputs with respect to any numeric parameter work (implicit differentiation
+    the way is reported as `edge_folded` (concrete inputs; see `_loading_path_lane`).
+    Every attempt's residual evaluations count in `iterations`. `jax.grad` /
+    `jax.jacfwd` of the outputs with respect to any numeric parameter work (implicit differentiation
     of the shooting root); under such a transform the inputs are not validated.
 
     **Arguments:**
