@@ -173,6 +173,15 @@ def _solve_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, differen
     return _finish_lane(cfg, polish_tol, n_profile, differentiable, params, x_cold, converged, iterations, scales)
 
 
+def _extrapolated_warm(x1, x0, d1, d0, have, delta) -> Warm:
+    """The warm start at depth `delta` from the last two solutions `x1` (at `d1`) and
+    `x0` (at `d0`) of `have` so far: linear extrapolation in depth (its weight clipped
+    to [-3, 3]; none with fewer than two), unused with none."""
+    slope = (have >= 2) & (d1 != d0)
+    w = jnp.clip(jnp.where(slope, (delta - d1) / jnp.where(slope, d1 - d0, 1.0), 0.0), -3.0, 3.0)
+    return Warm(x=x1 + w * (x1 - x0), use=have >= 1)
+
+
 def _solve_sequence(cfg: ShootingConfig, a, delta, G, axis_name: str | None = None):
     """Cold-start unknowns of the lanes, solved one after another (`lax.scan`): each
     Newton solve starts from the last solution, extrapolated linearly in depth from
@@ -186,9 +195,7 @@ def _solve_sequence(cfg: ShootingConfig, a, delta, G, axis_name: str | None = No
     def step(carry, lane):
         x1, x0, d1, d0, have = carry
         params = jax.lax.stop_gradient(_params(cfg, *lane))
-        slope = (have >= 2) & (d1 != d0)
-        w = jnp.clip(jnp.where(slope, (params.delta - d1) / jnp.where(slope, d1 - d0, 1.0), 0.0), -3.0, 3.0)
-        warm = Warm(x=x1 + w * (x1 - x0), use=have >= 1)
+        warm = _extrapolated_warm(x1, x0, d1, d0, have, params.delta)
         # Warm starts go straight to the accurate problem (measured: the coarse phase
         # made a 20-point gravity fit 2x slower here); the first, cold, solve takes
         # the two phases (in a batch of sequences: when any lane needs a cold start,
@@ -425,9 +432,7 @@ def _loading_path_walk(cfg: ShootingConfig, params: Params):
         d_step = jnp.minimum(c["d1"] * jnp.exp(c["log_step"]), params.delta)
         d = jnp.where(have >= 1, d_step, d_start)
         p = Params(params.a, d, params.G, params.theta)
-        slope = (have >= 2) & (c["d1"] != c["d0"])
-        w = jnp.clip(jnp.where(slope, (d - c["d1"]) / jnp.where(slope, c["d1"] - c["d0"], 1.0), 0.0), -3.0, 3.0)
-        warm = Warm(x=c["x1"] + w * (c["x1"] - c["x0"]), use=have >= 1)
+        warm = _extrapolated_warm(c["x1"], c["x0"], c["d1"], c["d0"], have, d)
         cap = jnp.where(c["done"], 0, jnp.where(have >= 1, _PATH_STEP_EVALS, _NO_CAP))
         points = (cold_start_scales(cfg, p), None, None)
         x, conv, evals, _, scales = continuation_solve(cfg, p, _LANES, warm, points=points, eval_cap=cap)
@@ -844,7 +849,7 @@ def _loading_paths(make_cfg, polish_tol, n_profile, outputs, a, delta, G, fixed_
         if out.scales is not None:
             angle[idx] = np.asarray(out.scales.state)[:, 2]
         where[idx] = np.stack([np.full(idx.size, g), np.arange(idx.size)], axis=1)
-    segments = np.array([outputs[g][2].n_segments for g in where[:, 0]]) if outputs else np.zeros(n, int)
+    segments = np.array([cfg.n_segments for _, _, cfg in outputs] or [0])[where[:, 0]]
     todo = (result == RESULTS.no_convergence_steep) | (
         (result == RESULTS.no_convergence) & (segments < _CLIMB_NO_CONVERGENCE_FROM) & (angle >= _PATH_MIN_ANGLE)
     )
