@@ -54,9 +54,8 @@ def nondimensional(r: dict):
 def path_segments(r: dict) -> int:
     """The segment count `_loading_paths` uses for this case (no `n_segments` given)."""
     a, delta, G = (np.array([v]) for v in nondimensional(r))
-    own = int(_solve.segments_for(a, delta, G, r["contact"])[0])
-    start = int(_solve.segments_for(a, delta * _solve._PATH_STARTS[0], G, r["contact"])[0])
-    return max(own, start)
+    own = _solve.segments_for(a, delta, G, r["contact"])
+    return int(_solve.loading_path_segments(a, delta, G, r["contact"], own)[0])
 
 
 def main(argv=None) -> int:

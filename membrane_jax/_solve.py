@@ -829,6 +829,13 @@ def _climb_ladder(make_cfg, polish_tol, n_profile, outputs, a, delta, G):
     return outputs
 
 
+def loading_path_segments(a, delta, G, contact: str, own) -> np.ndarray:
+    """Segments of the loading path of lanes `(a, delta, G)` (nondimensional) whose
+    own solve used `own`: the more of those and `segments_for` at the path's first
+    start depth (shallower layers are thinner)."""
+    return np.maximum(own, segments_for(a, delta * _PATH_STARTS[0], G, contact))
+
+
 def _loading_paths(make_cfg, polish_tol, n_profile, outputs, a, delta, G, fixed_segments):
     """Last attempts (concrete inputs, after `_climb_ladder`): every lane whose final
     outcome is `no_convergence_steep` (near the fold), or `no_convergence` below
@@ -857,8 +864,8 @@ def _loading_paths(make_cfg, polish_tol, n_profile, outputs, a, delta, G, fixed_
     if not lanes.size:
         return outputs
     if fixed_segments is None:
-        start = segments_for(a[lanes], delta[lanes] * _PATH_STARTS[0], G[lanes], make_cfg(16).contact)
-        path_segments = np.maximum(segments[lanes], start)
+        path_segments = loading_path_segments(a[lanes], delta[lanes], G[lanes], outputs[0][2].contact,
+                                              segments[lanes])
     else:
         path_segments = np.full(lanes.size, fixed_segments)
     for N in np.unique(path_segments):
