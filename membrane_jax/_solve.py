@@ -404,6 +404,13 @@ _PATH_MAX_SOLVES = 48
 # a/Re 0.02, gravity, 128 segments, steps of 1.16 from 0.56 mm): 20-27 evaluations
 # per step up to 1.2 mm, 5-9 beyond; with 12, such a path stopped at its first step.
 _PATH_STEP_EVALS = 3 * _WARM_EVALS
+# Evaluations of one cold start of the path (at a fraction of the target depth; a cold
+# start that fails gives way to the next fraction). Measured on the stability map's 14
+# cases next to the fold and the tests' fold case: the cold starts that converged took
+# 6-31 evaluations, the ones that failed 89-139 (all of them failed at 64 too, so the
+# cap changes no path's course, only its cost: the tests' fold case, stick, 16
+# segments, 292 evaluations on its path without it, 156 with it).
+_PATH_START_EVALS = 64
 # A lane that ends plain `no_convergence` takes the path only where its guess is this
 # steep (the largest slope angle of the small-slope guess, rad: its `Scales`): a fold
 # needs steep slopes, and elsewhere (under-resolved layers) the path's cold starts
@@ -433,7 +440,7 @@ def _loading_path_walk(cfg: ShootingConfig, params: Params):
         d = jnp.where(have >= 1, d_step, d_start)
         p = Params(params.a, d, params.G, params.theta)
         warm = _extrapolated_warm(c["x1"], c["x0"], c["d1"], c["d0"], have, d)
-        cap = jnp.where(c["done"], 0, jnp.where(have >= 1, _PATH_STEP_EVALS, _NO_CAP))
+        cap = jnp.where(c["done"], 0, jnp.where(have >= 1, _PATH_STEP_EVALS, _PATH_START_EVALS))
         points = (cold_start_scales(cfg, p), None, None)
         x, conv, evals, _, scales = continuation_solve(cfg, p, _LANES, warm, points=points, eval_cap=cap)
         active = ~c["done"]
@@ -482,7 +489,8 @@ def _loading_path_walk(cfg: ShootingConfig, params: Params):
 def _loading_path_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, a, delta, G):
     """One lane that did not converge next to the fold, solved along its loading
     path: the same membrane, punch and liquid at increasing depth, from a fraction of
-    the target depth (`_PATH_STARTS`, cold starts, tried in turn until one converges)
+    the target depth (`_PATH_STARTS`, cold starts of at most `_PATH_START_EVALS`
+    evaluations, tried in turn until one converges)
     up to the target in steps of `_PATH_RATIO`, each Newton solve warm-started from the
     last two solutions (extrapolated in depth, as in `_solve_sequence`) with
     `_PATH_STEP_EVALS` evaluations (a failed step is tried again with half the step,

@@ -127,3 +127,20 @@ def test_loading_path_reaches_an_ordinary_target():
     assert float(out.P0[0]) * C / c["Re"] == pytest.approx(float(plain.pressure), rel=1e-9)
     # A cold start and 12 steps of 2^(1/4) (more if a step was retried).
     assert int(out.iterations[0]) > int(plain.iterations)
+
+
+def test_failed_cold_starts_of_the_path_are_capped():
+    """The suite's fold case (E 300 Pa, 10 mm, stick, 16 segments): the path's cold
+    starts at 1/8 and 1/4 of the depth do not converge and stop at
+    `_PATH_START_EVALS` evaluations each (139 and 125 uncapped, measured); the one at
+    1/2 converges to a folded state, well inside the cap."""
+    c = h.FOLD_CASE
+    C = c["E"] * c["h0"] / 3.0
+    a, delta, G = (np.array([v]) for v in (c["a"] / c["Re"], c["depth"] / c["Re"], c["rho"] * c["g"] * c["Re"] ** 2 / C))
+    tr = _solve._loading_path_traces(mj._solve.make_config("stick", 16), a, delta, G)
+    depth = np.asarray(tr["trace_depth"][0]) / delta[0]
+    conv, fold, evals = (np.asarray(tr[k][0]) for k in ("trace_conv", "trace_folded", "trace_evals"))
+    assert depth[:3] == pytest.approx([1 / 8, 1 / 4, 1 / 2])
+    assert conv[:3].tolist() == [False, False, True] and bool(fold[2])
+    assert evals[:2].tolist() == [_solve._PATH_START_EVALS] * 2 and evals[2] < _solve._PATH_START_EVALS
+    assert int(np.count_nonzero(evals)) == 3 and bool(tr["folded"][0]) and not bool(tr["reached"][0])
