@@ -429,8 +429,13 @@ def solve_all(g, args):
         # per worker: another worker's first call of the same configuration may not have
         # compiled the second attempts this chunk needs
         own = (id(worker), shape_key)
+        # A chunk of several lanes that this worker has compiled before gets 1.5 times that
+        # first call as its allowance (past it, the chunk is only split). A single lane gets
+        # the full allowance: past it, it is `timed_out`, and it may compile programs that the
+        # worker's first call of the configuration did not need (`solve`'s second attempts,
+        # its loading path: session 35's map lost 4 fold lanes to this, at 44 s).
         with lock:
-            if own in first_call_s:  # recompiling after a restart: known cost
+            if own in first_call_s and size > 1:  # recompiling after a restart: known cost
                 allowance = min(allowance, 1.5 * first_call_s[own])
         # an evaluation at N segments costs ~N/128 times one at 128 (the march is linear
         # in N): the time limit grows with it, so a limit means "too slow" at any N

@@ -137,6 +137,46 @@ def test_a_stopped_chunk_is_tried_again_one_lane_per_chunk(monkeypatch, workers)
     assert any(width > 1 for N, width in shapes if N <= args.single_above)
 
 
+def test_a_single_lane_gets_the_full_compile_allowance(monkeypatch):
+    """A chunk of several lanes that its worker has compiled before gets 1.5 times that
+    first call as its allowance; a lane alone, whose time-out is final, gets the whole
+    --compile-allowance: it may compile a program the first call did not need (solve's
+    loading path: session 35's map lost 4 fold lanes to a 44-s allowance)."""
+    args = _args(1)
+    g = stability_map.build_grid(2, 2, ("stick", "slip"))
+    shallow = float(np.min(g["depth"]))
+    late = []  # (lanes, limit) of the calls that hold a shallow lane
+    lock = threading.Lock()
+
+    class FakeWorker:
+        def __init__(self, in_process):
+            self.compiled, self.restarts = set(), 0
+
+        def run(self, key, contact, kw, limit):
+            n = len(kw["E"])
+            with lock:
+                if shallow in kw["depth"]:
+                    late.append((n, limit))
+                    if limit < 100.0:  # it compiles a program of its own: 100 s
+                        return "timeout", None, limit
+            self.compiled.add(key)
+            payload = dict(
+                result=np.zeros(n, dtype=int), iterations=np.full(n, 7),
+                first_integral_error=np.full(n, 1e-12), force=kw["E"] * kw["depth"],
+                pressure=kw["h0"], edge_angle=np.full(n, 0.1),
+            )  # fmt: skip
+            return "ok", payload, 0.01
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(stability_map, "Worker", FakeWorker)
+    out, stats = stability_map.solve_all(g, args)
+    assert any(n > 1 and limit < 100.0 for n, limit in late)  # a chunk was stopped early ...
+    assert all(limit >= args.chunk_timeout + args.compile_allowance for n, limit in late if n == 1)
+    assert stats["timed_out"] == 0 and (out["result"] == 0).all()  # ... its lanes were not
+
+
 def test_more_than_one_worker_needs_subprocesses():
     with pytest.raises(SystemExit):
         stability_map.main(["--workers", "2", "--chunk-timeout", "0", "--quick"])
