@@ -30,6 +30,16 @@ def _args(workers: int) -> argparse.Namespace:
     )  # fmt: skip
 
 
+def _payload(kw, pressure_offset=0.0) -> dict:
+    """A fake solve's outputs, computed from the chunk's own inputs."""
+    n = len(kw["E"])
+    return dict(
+        result=np.zeros(n, dtype=int), iterations=np.full(n, 7),
+        first_integral_error=np.full(n, 1e-12), force=kw["E"] * kw["depth"],
+        pressure=kw["h0"] + pressure_offset, edge_angle=np.full(n, 0.1),
+    )  # fmt: skip
+
+
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_every_distinct_problem_is_solved_once_and_lands_on_its_case(monkeypatch, workers):
     calls = collections.Counter()  # (contact, E, h0, depth, a, rho) -> times solved
@@ -48,13 +58,7 @@ def test_every_distinct_problem_is_solved_once_and_lands_on_its_case(monkeypatch
                 for case in cases:  # padding repeats a lane: count each case once per chunk
                     calls[(contact, *case)] += 1
             self.compiled.add(key)
-            n = len(kw["E"])
-            payload = dict(
-                result=np.zeros(n, dtype=int), iterations=np.full(n, 7),
-                first_integral_error=np.full(n, 1e-12), force=kw["E"] * kw["depth"],
-                pressure=kw["h0"] + (contact == "slip"), edge_angle=np.full(n, 0.1),
-            )  # fmt: skip
-            return "ok", payload, 0.01
+            return "ok", _payload(kw, float(contact == "slip")), 0.01
 
         def close(self):
             pass
@@ -110,12 +114,7 @@ def test_a_stopped_chunk_is_tried_again_one_lane_per_chunk(monkeypatch, workers)
                 for case in cases:
                     solved[(contact, *case)] += 1
             self.compiled.add(key)
-            payload = dict(
-                result=np.zeros(n, dtype=int), iterations=np.full(n, 7),
-                first_integral_error=np.full(n, 1e-12), force=kw["E"] * kw["depth"],
-                pressure=kw["h0"], edge_angle=np.full(n, 0.1),
-            )  # fmt: skip
-            return "ok", payload, 0.01
+            return "ok", _payload(kw), 0.01
 
         def close(self):
             pass
@@ -160,12 +159,7 @@ def test_a_single_lane_gets_the_full_compile_allowance(monkeypatch):
                     if limit < 100.0:  # it compiles a program of its own: 100 s
                         return "timeout", None, limit
             self.compiled.add(key)
-            payload = dict(
-                result=np.zeros(n, dtype=int), iterations=np.full(n, 7),
-                first_integral_error=np.full(n, 1e-12), force=kw["E"] * kw["depth"],
-                pressure=kw["h0"], edge_angle=np.full(n, 0.1),
-            )  # fmt: skip
-            return "ok", payload, 0.01
+            return "ok", _payload(kw), 0.01
 
         def close(self):
             pass
