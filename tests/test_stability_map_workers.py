@@ -40,16 +40,27 @@ def _payload(kw, pressure_offset=0.0) -> dict:
     )  # fmt: skip
 
 
+class _FakeWorker:
+    """The parts of a stand-in `Worker` every test shares (no subprocess, no JAX)."""
+
+    def __init__(self, in_process):
+        self.compiled, self.restarts = set(), 0
+
+    def ok(self, key, kw, pressure_offset=0.0):
+        self.compiled.add(key)
+        return "ok", _payload(kw, pressure_offset), 0.01
+
+    def close(self):
+        pass
+
+
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_every_distinct_problem_is_solved_once_and_lands_on_its_case(monkeypatch, workers):
     calls = collections.Counter()  # (contact, E, h0, depth, a, rho) -> times solved
     used = set()
     lock = threading.Lock()
 
-    class FakeWorker:
-        def __init__(self, in_process):
-            self.compiled, self.restarts = set(), 0
-
+    class FakeWorker(_FakeWorker):
         def run(self, key, contact, kw, limit):
             time.sleep(0.002)  # lets the other threads take chunks meanwhile
             cases = set(zip(kw["E"], kw["h0"], kw["depth"], kw["a"], kw["rho"], strict=True))
@@ -57,11 +68,7 @@ def test_every_distinct_problem_is_solved_once_and_lands_on_its_case(monkeypatch
                 used.add(id(self))
                 for case in cases:  # padding repeats a lane: count each case once per chunk
                     calls[(contact, *case)] += 1
-            self.compiled.add(key)
-            return "ok", _payload(kw, float(contact == "slip")), 0.01
-
-        def close(self):
-            pass
+            return self.ok(key, kw, float(contact == "slip"))
 
     monkeypatch.setattr(stability_map, "Worker", FakeWorker)
     g = stability_map.build_grid(2, 2, ("stick", "slip"))
@@ -98,10 +105,7 @@ def test_a_stopped_chunk_is_tried_again_one_lane_per_chunk(monkeypatch, workers)
     stopped = []
     lock = threading.Lock()
 
-    class FakeWorker:
-        def __init__(self, in_process):
-            self.compiled, self.restarts = set(), 0
-
+    class FakeWorker(_FakeWorker):
         def run(self, key, contact, kw, limit):
             time.sleep(0.002)
             cases = set(zip(kw["E"], kw["h0"], kw["depth"], kw["a"], kw["rho"], strict=True))
@@ -113,11 +117,7 @@ def test_a_stopped_chunk_is_tried_again_one_lane_per_chunk(monkeypatch, workers)
                     return "timeout", None, limit
                 for case in cases:
                     solved[(contact, *case)] += 1
-            self.compiled.add(key)
-            return "ok", _payload(kw), 0.01
-
-        def close(self):
-            pass
+            return self.ok(key, kw)
 
     monkeypatch.setattr(stability_map, "Worker", FakeWorker)
     out, stats = stability_map.solve_all(g, args)
@@ -147,10 +147,7 @@ def test_a_single_lane_gets_the_full_compile_allowance(monkeypatch):
     late = []  # (lanes, limit) of the calls that hold a shallow lane
     lock = threading.Lock()
 
-    class FakeWorker:
-        def __init__(self, in_process):
-            self.compiled, self.restarts = set(), 0
-
+    class FakeWorker(_FakeWorker):
         def run(self, key, contact, kw, limit):
             n = len(kw["E"])
             with lock:
@@ -158,11 +155,7 @@ def test_a_single_lane_gets_the_full_compile_allowance(monkeypatch):
                     late.append((n, limit))
                     if limit < 100.0:  # it compiles a program of its own: 100 s
                         return "timeout", None, limit
-            self.compiled.add(key)
-            return "ok", _payload(kw), 0.01
-
-        def close(self):
-            pass
+            return self.ok(key, kw)
 
     monkeypatch.setattr(stability_map, "Worker", FakeWorker)
     out, stats = stability_map.solve_all(g, args)
