@@ -113,14 +113,19 @@ def test_map_case_next_to_the_fold_ends_folded(monkeypatch):
     assert int(shallower.result) == RESULTS.edge_folded
 
 
+def _nondimensional(c):
+    """`C = E h0 / 3` (N/m) and the one-lane arrays `(a/Re, d/Re, G)` of a case of `helpers`."""
+    C = c["E"] * c["h0"] / 3.0
+    return C, tuple(np.array([v]) for v in (c["a"] / c["Re"], c["depth"] / c["Re"], c["rho"] * c["g"] * c["Re"] ** 2 / C))
+
+
 def test_loading_path_reaches_an_ordinary_target():
     """On a case the cold start solves (the paper's, 16 segments), the path walks from
     an eighth of the depth to the target without folding, and its target state is the
     plain solve's: force and pressure to 1e-9."""
     c = h.case(1e6, 6e-3)
     plain = h.single_solve("stick", c)
-    C = c["E"] * c["h0"] / 3.0
-    a, delta, G = (np.array([v]) for v in (c["a"] / c["Re"], c["depth"] / c["Re"], c["rho"] * c["g"] * c["Re"] ** 2 / C))
+    C, (a, delta, G) = _nondimensional(c)
     out = _solve._loading_path_batch(mj._solve.make_config("stick", 16), 1e-9, 0, a, delta, G)
     assert int(out.result[0]) == RESULTS.successful
     assert float(out.F[0]) * C * c["Re"] == pytest.approx(float(plain.force), rel=1e-9)
@@ -135,8 +140,7 @@ def test_failed_cold_starts_of_the_path_are_capped():
     `_PATH_START_EVALS` evaluations each (139 and 125 uncapped, measured); the one at
     1/2 converges to a folded state, well inside the cap."""
     c = h.FOLD_CASE
-    C = c["E"] * c["h0"] / 3.0
-    a, delta, G = (np.array([v]) for v in (c["a"] / c["Re"], c["depth"] / c["Re"], c["rho"] * c["g"] * c["Re"] ** 2 / C))
+    C, (a, delta, G) = _nondimensional(c)
     tr = _solve._loading_path_traces(mj._solve.make_config("stick", 16), a, delta, G)
     depth = np.asarray(tr["trace_depth"][0]) / delta[0]
     conv, fold, evals = (np.asarray(tr[k][0]) for k in ("trace_conv", "trace_folded", "trace_evals"))
