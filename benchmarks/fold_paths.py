@@ -12,9 +12,14 @@ pi/2`), and evaluations. A fold verdict from the path says: on the way in, at th
 membrane, punch and liquid, the membrane had already folded over the punch at that
 depth.
 
+With `--peer`, a case that `solve` now solves is also solved by SciPy `solve_bvp`
+(`tests/reference_scipy.py`, tol 1e-10, test-only dependency), and the table gives the
+relative difference of the force and of P0.
+
 Usage:
   python benchmarks/fold_paths.py [--csv benchmarks/results/session32/stability_map.csv]
-      [--names no_convergence no_convergence_steep] [--out benchmarks/results/fold_paths.md]
+      [--names no_convergence no_convergence_steep] [--peer]
+      [--out benchmarks/results/fold_paths.md]
 """
 
 from __future__ import annotations
@@ -63,6 +68,7 @@ def main(argv=None) -> int:
     parser.add_argument("--csv", default=os.path.join(ROOT, "benchmarks/results/session32/stability_map.csv"))
     parser.add_argument("--names", nargs="+", default=["no_convergence", "no_convergence_steep"])
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks/results/fold_paths.md"))
+    parser.add_argument("--peer", action="store_true", help="cross-check successes with solve_bvp")
     args = parser.parse_args(argv)
 
     with open(args.csv) as f:
@@ -88,10 +94,26 @@ def main(argv=None) -> int:
             steps.append(f"{tr['trace_depth'][0, k] * Re * 1e3:.3g} {mark} {int(tr['trace_evals'][0, k])}")
         fold_at = [tr["trace_depth"][0, k] * Re for k in range(len(steps)) if tr["trace_folded"][0, k]]
         case = (f"{r['contact']} | {E:g} | {h0:.4g} | {d:.4g} | {a / Re:.3g}")
+        peer = ""
+        if args.peer:
+            peer = " - | - |"
+            if outcome == "successful":
+                sys.path.insert(0, ROOT)
+                from tests.reference_scipy import reference_solve  # test-only dependency
+
+                t_ref = time.perf_counter()
+                ref = reference_solve(E, h0, d, r["contact"], a, Re, rho, g, tol=1e-10)
+                if ref["success"]:
+                    dF = abs(float(sol.force) / ref["force"] - 1.0)
+                    dP = abs(float(sol.pressure) / ref["pressure"] - 1.0)
+                    peer = f" {dF:.1e} | {dP:.1e} |"
+                else:
+                    peer = " peer failed | - |"
+                log(f"  solve_bvp ({time.perf_counter() - t_ref:.1f} s):{peer}")
         summary.append(
             f"| {case} | `{r['result_name']}` | `{outcome}` | {int(sol.iterations)} | {seconds:.1f} | {N} | "
             + (f"{fold_at[0] * 1e3:.3g} mm" if fold_at else "-")
-            + f" | {'yes' if tr['reached'][0] else 'no'} |"
+            + f" | {'yes' if tr['reached'][0] else 'no'} |" + peer
         )
         details.append(f"- {case} ({N} segments): " + "; ".join(steps))
         log(f"{i + 1}/{len(rows)} {case}: {r['result_name']} -> {outcome}, {int(sol.iterations)} evaluations, "
@@ -105,14 +127,16 @@ def main(argv=None) -> int:
     lines = [
         "# The map's failures next to the fold, along their loading paths",
         "",
-        f"`python benchmarks/fold_paths.py --csv {os.path.relpath(args.csv, ROOT)}` (commit {commit}; "
+        f"`python benchmarks/fold_paths.py {' '.join(sys.argv[1:] if argv is None else argv)}` "
+        f"(commit {commit}; "
         f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, jax "
         f"{jax.__version__}; {time.perf_counter() - _T0:.0f} s). Each case solved alone by `solve` "
         "(time: the first call of a segment count includes compiling); then its loading path replayed.",
         "",
         "| contact | E (Pa) | h0 (m) | depth (m) | a/Re | map | now | evaluations | time (s) | path segments "
-        "| path folds at | path reached the target |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| path folds at | path reached the target |"
+        + (" force vs solve_bvp | P0 vs solve_bvp |" if args.peer else ""),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if args.peer else ""),
         *summary,
         "",
         "Path solves (depth in mm, S converged, F converged and folded, - not converged; evaluations):",
