@@ -29,11 +29,20 @@ The plan is printed with an estimate before anything runs.
 
 Outputs (under `--out`, default benchmarks/results/): work_precision.md (tables, machine
 and versions, the fastest setting that meets 1e-8 on the force), work_precision.png
-(time against error, log-log, one line per method), work_precision.json (raw numbers).
+(time against error, log-log, one line per method), work_precision.json (raw numbers);
+the scaling part alone writes work_precision_scaling.{md,json}.
+
+Two parts, one command each (`--part`): `precision` (the default: references, the
+SciPy peer, the solver/rtol ladder, single and batched; items 1-2) and `scaling` (the
+references, SciPy at the reference tolerance for the speed-up, the batch sizes and the
+segment counts; item 4). `--part all` runs both in one process, sharing the default
+solver's programs between them (one compile fewer).
 
 Usage:
-  python benchmarks/work_precision.py            # full run (~8 min on 2 CPU cores)
-  python benchmarks/work_precision.py --quick    # smoke run: 2 cases, dopri8 at 1e-10 (~2 min)
+  python benchmarks/work_precision.py                  # precision part (~5.5 min on 2 CPU cores)
+  python benchmarks/work_precision.py --part scaling   # scaling part (~4 min)
+  python benchmarks/work_precision.py --part all       # both, one process (~8 min)
+  python benchmarks/work_precision.py --quick          # smoke run: 2 cases, dopri8 at 1e-10 (~2 min)
   options: --solvers ... --rtols ... --implicit-rtols ... --implicit-contacts ...
            --repeats N --batch-sizes ... --big (adds 10^4) --segments ... --out DIR
 """
@@ -56,6 +65,7 @@ import jax
 import membrane_jax as mj
 import numpy as np
 from membrane_jax._process import release_if_crowded
+from membrane_jax._solve import _padded_size
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, ROOT)
@@ -68,6 +78,7 @@ CASES = ((1e5, 3e-3), (1e6, 1e-3), (1e6, 6e-3), (1e7, 12e-3))
 QUICK_CASES = ((1e6, 6e-3),)
 IMPLICIT = ("kvaerno5",)
 DEFAULT_SOLVER = inspect.signature(mj.solve).parameters["solver"].default
+DEFAULT_RTOL = inspect.signature(mj.solve).parameters["rtol"].default
 REF_RTOL = 1e-13
 REF_SCIPY_TOL = 1e-10
 TARGET = 1e-8
@@ -471,52 +482,10 @@ def plot(rows, path):
     plt.close(fig)
 
 
-def write_markdown(path, info, args, cases, ref, peer_ref, rows, batch_rows, seg_rows, png, wall):
-    L = ["# Work-precision: membrane_jax against SciPy solve_bvp", ""]
-    L += machine_lines(info)
-    L += [
-        f"- command: `python benchmarks/work_precision.py {' '.join(args.argv)}`".rstrip(),
-        f"- total wall time: {wall:.0f} s",
-        "",
-    ]
-    L += [
-        "Cases: gravity on (rho = 1000 kg/m^3, g = 9.81 m/s^2), h0 = 1 mm, a = 5.5 mm, Re = 50 mm,"
-        " each (E, depth) with both contact laws. Errors are relative, the largest over the cases"
-        " that succeeded; times are the best of "
-        f"{args.repeats} warm repeats after `block_until_ready` (SciPy: best of "
-        f"{args.scipy_repeats}"
-        " per case), compile time (first call, includes one run) separately. The tolerances"
-        " are traced in the compiled programs: the rtol ladder of a solver shares its programs,"
-        " so only its first row's first calls compile (the other rows' show one run); the"
-        f" default solver ({DEFAULT_SOLVER}) shares them with the references, which run"
-        " first, and with the scaling sections.",
-        "",
-    ]
-    L += [
-        "| contact | E (Pa) | depth (mm) | F ref (N) | P0 ref (Pa) | F: mj vs scipy ref | "
-        "P0: mj vs scipy ref |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for c in CONTACTS:
-        for i, (E, d) in enumerate(cases):
-            L.append(
-                f"| {c} | {E:.0e} | {d * 1e3:g} | {ref[c]['mj_force'][i]:.10g} | "
-                f"{ref[c]['mj_P0'][i]:.8g} | "
-                f"{fmt(float(rel_err(ref[c]['mj_force'][i], peer_ref[c]['force'][i])))} | "
-                f"{fmt(float(rel_err(ref[c]['mj_P0'][i], peer_ref[c]['P0'][i])))} |"
-            )
-    dF = max_or_nan(
-        np.concatenate([rel_err(ref[c]["mj_force"], peer_ref[c]["force"]) for c in CONTACTS])
-    )
-    dP = max_or_nan(np.concatenate([rel_err(ref[c]["mj_P0"], peer_ref[c]["P0"]) for c in CONTACTS]))
-    L += [
-        "",
-        f"The two references (membrane_jax dopri8 rtol {REF_RTOL:g}, SciPy solve_bvp tol "
-        f"{REF_SCIPY_TOL:g}) disagree by at most **{fmt(dF)}** on the force and "
-        f"**{fmt(dP)}** on P0: "
-        "errors below that level are not resolved.",
-        "",
-    ]
+def time_against_error(rows, peer_ref) -> list[str]:
+    """The ladder's table, the fastest settings that meet `TARGET`, and the default's
+    speed-up over SciPy at the references' tolerance (same run)."""
+    L = []
     L += [
         "## Time against error",
         "",
@@ -552,6 +521,74 @@ def write_markdown(path, info, args, cases, ref, peer_ref, rows, batch_rows, seg
         f"- SciPy peer: {describe(fastest(sp_rows, 'single_s'), 'single_s')}",
         "",
     ]
+    t_sp = float(np.mean(np.concatenate([peer_ref[c]["times"] for c in CONTACTS])))
+    default = [r for r in mj_rows if r["solver"] == DEFAULT_SOLVER and r["rtol"] == DEFAULT_RTOL]
+    if default and default[0]["single_s"]:
+        r = default[0]
+        L += [
+            f"Default ({DEFAULT_SOLVER}, rtol {DEFAULT_RTOL:g}) against solve_bvp at tol "
+            f"{REF_SCIPY_TOL:g} ({t_sp:.3f} s per case, same run): {t_sp / r['single_s']:.0f}x "
+            f"single, {t_sp / r['batch_per_case_s']:.0f}x batched ({len(r['batch_s'])} calls "
+            f"of {r['n_cases'] // len(r['batch_s'])} cases; the scaling part measures large "
+            "batches).",
+            "",
+        ]
+    return L
+
+
+def write_markdown(path, info, args, cases, ref, peer_ref, rows, batch_rows, seg_rows, png, wall):
+    L = ["# Work-precision: membrane_jax against SciPy solve_bvp", ""]
+    L += machine_lines(info)
+    L += [
+        f"- command: `python benchmarks/work_precision.py {' '.join(args.argv)}`".rstrip(),
+        f"- total wall time: {wall:.0f} s",
+        "",
+    ]
+    L += [
+        "Cases: gravity on (rho = 1000 kg/m^3, g = 9.81 m/s^2), h0 = 1 mm, a = 5.5 mm, Re = 50 mm,"
+        " each (E, depth) with both contact laws. Errors are relative, the largest over the cases"
+        " that succeeded; times are the best of "
+        f"{args.repeats} warm repeats after `block_until_ready` (SciPy: best of "
+        f"{args.scipy_repeats}"
+        " per case), compile time (first call, includes one run) separately. The tolerances"
+        " are traced in the compiled programs: the rtol ladder of a solver shares its programs,"
+        " so only its first row's first calls compile (the other rows' show one run); the"
+        f" default solver ({DEFAULT_SOLVER}) shares them with the references, which run"
+        " first, and with the scaling sections"
+        + {
+            "precision": " (`--part scaling`, not run here).",
+            "scaling": " (this run: the scaling part only, the ladder is `--part precision`).",
+            "all": " (both parts in this run).",
+        }[args.part],
+        "",
+    ]
+    L += [
+        "| contact | E (Pa) | depth (mm) | F ref (N) | P0 ref (Pa) | F: mj vs scipy ref | "
+        "P0: mj vs scipy ref |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in CONTACTS:
+        for i, (E, d) in enumerate(cases):
+            L.append(
+                f"| {c} | {E:.0e} | {d * 1e3:g} | {ref[c]['mj_force'][i]:.10g} | "
+                f"{ref[c]['mj_P0'][i]:.8g} | "
+                f"{fmt(float(rel_err(ref[c]['mj_force'][i], peer_ref[c]['force'][i])))} | "
+                f"{fmt(float(rel_err(ref[c]['mj_P0'][i], peer_ref[c]['P0'][i])))} |"
+            )
+    dF = max_or_nan(
+        np.concatenate([rel_err(ref[c]["mj_force"], peer_ref[c]["force"]) for c in CONTACTS])
+    )
+    dP = max_or_nan(np.concatenate([rel_err(ref[c]["mj_P0"], peer_ref[c]["P0"]) for c in CONTACTS]))
+    L += [
+        "",
+        f"The two references (membrane_jax dopri8 rtol {REF_RTOL:g}, SciPy solve_bvp tol "
+        f"{REF_SCIPY_TOL:g}) disagree by at most **{fmt(dF)}** on the force and "
+        f"**{fmt(dP)}** on P0: "
+        "errors below that level are not resolved.",
+        "",
+    ]
+    if rows:
+        L += time_against_error(rows, peer_ref)
     if batch_rows:
         L += [
             "## Scaling with the batch size",
@@ -604,7 +641,8 @@ def write_markdown(path, info, args, cases, ref, peer_ref, rows, batch_rows, seg
                 f"{fmt(r['err_vs_mj'])} | {fmt(r['err_vs_scipy'])} | {r['mean_iterations']:.1f} |"
             )
         L.append("")
-    L += [f"![work-precision]({os.path.basename(png)})", ""]
+    if rows:
+        L += [f"![work-precision]({os.path.basename(png)})", ""]
     with open(path, "w") as fh:
         fh.write("\n".join(L))
     return L
@@ -647,12 +685,19 @@ def main(argv=None) -> int:
         help="also time kvaerno5 single solves (one more compile, ~30 s)",
     )
     parser.add_argument("--scipy-tols", nargs="+", type=float, default=[1e-4, 1e-6, 1e-8, 1e-10])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--scipy-repeats", type=int, default=2)
     parser.add_argument("--batch-sizes", nargs="*", type=int, default=[1, 10, 100, 1000])
     parser.add_argument("--big", action="store_true", help="add a batch of 10000 to the scaling")
     parser.add_argument("--segments", nargs="*", type=int, default=[16, 32, 64, 128])
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
+    parser.add_argument(
+        "--part",
+        choices=["precision", "scaling", "all"],
+        default="precision",
+        help="precision: the solver/rtol ladder and the SciPy peer (default); scaling: batch "
+        "sizes and segment counts; all: both in one process",
+    )
     parser.add_argument("--dry-run", action="store_true", help="print the plan and estimate only")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
@@ -663,9 +708,16 @@ def main(argv=None) -> int:
         args.repeats, args.scipy_repeats = 2, 1
     if args.big and 10000 not in args.batch_sizes:
         args.batch_sizes.append(10000)
+    if args.part == "precision":
+        args.batch_sizes, args.segments = [], []
+    elif args.part == "scaling":
+        # the speed-up is taken against SciPy at the references' tolerance
+        args.solvers, args.scipy_tols = [], []
     cases = QUICK_CASES if args.quick else CASES
     os.makedirs(args.out, exist_ok=True)
     stem = "work_precision_quick" if args.quick else "work_precision"
+    if args.part == "scaling":
+        stem += "_scaling"
     md, png, js = (os.path.join(args.out, f"{stem}.{ext}") for ext in ("md", "png", "json"))
 
     info = machine_info()
@@ -678,16 +730,20 @@ def main(argv=None) -> int:
     configs = [
         (s, r) for s in solvers for r in (args.implicit_rtols if s in IMPLICIT else args.rtols)
     ]
+    tols = sorted(set(args.scipy_tols) | {REF_SCIPY_TOL}, reverse=True)
     # the programs of one solver are shared by its rtol ladder (traced tolerances)
     n_exp = len({s for s, _ in configs if s not in IMPLICIT})
     n_imp = len({s for s, _ in configs if s in IMPLICIT})
     n_imp_runs = sum(1 for s, _ in configs if s in IMPLICIT)
     single_shape = 1 if len(cases) > 1 else 0  # one case: the single call is the batch call
+    # a batch of one runs on the default solver's single-case program, compiled by its
+    # ladder when that ran first, and a batch of len(cases) on the references' programs
+    shared_sizes = (len(cases),) + ((1,) if DEFAULT_SOLVER in args.solvers else ())
     per_exp = len(CONTACTS) + single_shape
     per_imp = len(args.implicit_contacts) + (single_shape if args.implicit_single else 0)
-    n_scaling = len([n for n in args.batch_sizes if n not in (1, len(cases))]) + len(
-        [N for N in args.segments if N != 16]
-    )
+    # batches are padded to a power of two (chunks of `CHUNK` lanes): one program per shape
+    shapes = {_padded_size(n) for n in args.batch_sizes} - {_padded_size(n) for n in shared_sizes}
+    n_scaling = len(shapes) + len([N for N in args.segments if N != 16])
     # the references' programs (default solver, both contact laws) serve its ladder
     shared = len(CONTACTS) if any(s == DEFAULT_SOLVER for s, _ in configs) else 0
     n_exp_compiles = len(CONTACTS) + n_exp * per_exp + n_scaling - shared
@@ -698,10 +754,11 @@ def main(argv=None) -> int:
         + COMPILE_GUESS_S["implicit"] * n_imp_compiles
         + 5.0 * n_imp_runs * len(args.implicit_contacts)
         + 0.05 * 2 * sum(args.batch_sizes)
-        + 2.0 * args.scipy_repeats * len(args.scipy_tols) * len(cases) * len(CONTACTS) / 4
+        + 2.0 * args.scipy_repeats * len(tols) * len(cases) * len(CONTACTS) / 4
     )
     log(
-        f"plan: {len(configs)} solver/rtol settings, {len(args.scipy_tols)} scipy tolerances, "
+        f"plan ({args.part}): {len(configs)} solver/rtol settings, {len(args.scipy_tols)} scipy "
+        f"tolerances, {len(args.batch_sizes)} batch sizes, {len(args.segments)} segment counts, "
         f"{len(cases) * len(CONTACTS)} cases, ~{n_compiles} compilations; rough estimate "
         f"{est / 60:.0f} min on a 2-core CPU"
     )
@@ -710,7 +767,6 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
 
     ref = references(cases, log)
-    tols = sorted(set(args.scipy_tols) | {REF_SCIPY_TOL}, reverse=True)
     peer = scipy_peer(cases, tols, args.scipy_repeats, log)
     scipy_ref = peer[REF_SCIPY_TOL]
     peer = {t: v for t, v in peer.items() if t in args.scipy_tols}
@@ -724,7 +780,7 @@ def main(argv=None) -> int:
             cases,
             ref,
             scipy_ref,
-            args.repeats if solver not in IMPLICIT else 1,
+            args.repeats if solver not in IMPLICIT else min(args.repeats, 3),
             single,
             log,
             CONTACTS if solver not in IMPLICIT else tuple(args.implicit_contacts),
@@ -749,7 +805,8 @@ def main(argv=None) -> int:
     )
 
     wall = time.perf_counter() - t_start
-    plot(rows, png)
+    if configs:
+        plot(rows, png)
     lines = write_markdown(
         md, info, args, cases, ref, scipy_ref, rows, batch_rows, seg_rows, png, wall
     )
@@ -792,7 +849,7 @@ def main(argv=None) -> int:
         )
     print()
     print("\n".join(lines))
-    log(f"wrote {md}, {png}, {js} ({wall:.0f} s)")
+    log(f"wrote {md}, {png + ', ' if configs else ''}{js} ({wall:.0f} s)")
     return 0
 
 
