@@ -6,9 +6,13 @@ whose SciPy `solve_bvp` reference, tol 1e-10, is stored in the map's CSV) at loo
 tolerances and prints the relative error of the force and `P0` against those stored
 references, next to the error the map measured at the default (rtol 1e-10).
 
+With `--solver` (default: `solve`'s own), the cases are solved with another diffrax
+solver: the work-precision benchmark's rule picks a setting on its 8 cases, and this
+shows whether that setting keeps 1e-8 over the map.
+
 Usage:
-  python benchmarks/rtol_map.py [--rtol 1e-8 ...] [--csv benchmarks/results/stability_map.csv]
-         [--out benchmarks/results/rtol_map.md]
+  python benchmarks/rtol_map.py [--rtol 1e-8 ...] [--solver dopri5]
+         [--csv benchmarks/results/stability_map.csv] [--out benchmarks/results/rtol_map.md]
 
 The cases are solved one batch per (contact law, segment count) as the map solved them;
 each batch is compiled once (~1 min here) and then timed warm; further tolerances run on
@@ -28,6 +32,8 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+import inspect  # noqa: E402
+
 import membrane_jax as mj  # noqa: E402
 
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
@@ -38,6 +44,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--csv", default=os.path.join(ROOT, "benchmarks", "results", "stability_map.csv"))
     parser.add_argument("--rtol", nargs="+", type=float, default=[1e-8])
+    parser.add_argument("--solver", default=inspect.signature(mj.solve).parameters["solver"].default)
     parser.add_argument("--out", default=None, help="also write the markdown here")
     args = parser.parse_args(argv)
 
@@ -63,10 +70,11 @@ def main(argv=None) -> int:
     lines = [
         "# Force and P0 error against stored `solve_bvp` references, at looser rtol",
         "",
-        f"`python benchmarks/rtol_map.py --rtol {' '.join(f'{t:g}' for t in args.rtol)}`; "
-        f"{len(rows)} cases: the stability map's cross-checked successes "
+        f"`python benchmarks/rtol_map.py {' '.join(sys.argv[1:] if argv is None else argv)}`; "
+        f"solver {args.solver}; {len(rows)} cases: the stability map's cross-checked successes "
         f"(`{os.path.relpath(args.csv, ROOT)}`, references: SciPy `solve_bvp` tol 1e-10); "
-        "the `rtol 1e-10` column is the error the map itself measured at the default.",
+        "the `rtol 1e-10 (map)` column is the error the map itself measured at the default "
+        "(dopri8, rtol 1e-10).",
         "",
     ]
     results = {}
@@ -79,7 +87,9 @@ def main(argv=None) -> int:
             for n in np.unique(segs[contact == c]):
                 idx = np.nonzero((contact == c) & (segs == n))[0]
                 kw = {k: cases[k][idx] for k in ("E", "h0", "depth", "a", "Re", "rho", "g")}
-                call = lambda: mj.solve(contact=c, rtol=rtol, throw=False, n_segments=int(n), **kw)
+                call = lambda: mj.solve(
+                    contact=c, rtol=rtol, solver=args.solver, throw=False, n_segments=int(n), **kw
+                )
                 t0 = time.perf_counter()
                 call()
                 t1 = time.perf_counter()
@@ -88,7 +98,7 @@ def main(argv=None) -> int:
                 warm += time.perf_counter() - t1
                 F[idx], P[idx] = np.asarray(sol.force), np.asarray(sol.pressure)
                 ok[idx] = np.asarray(sol.success)
-                print(f"  rtol {rtol:g} {c} {n} segments: {idx.size} cases, compile+first "
+                print(f"  {args.solver} rtol {rtol:g} {c} {n} segments: {idx.size} cases, compile+first "
                       f"{t1 - t0:.0f} s, success {ok[idx].sum()}/{idx.size}", flush=True)
         eF = np.abs(F / cases["ref_force"] - 1)
         eP = np.abs(P / cases["ref_pressure"] - 1)
@@ -114,7 +124,7 @@ def main(argv=None) -> int:
     for rtol in args.rtol:
         ok, eF, eP, warm = results[rtol]
         lines.append(
-            f"- rtol {rtol:g}: {ok.sum()}/{len(rows)} successful; force error worst "
+            f"- {args.solver} rtol {rtol:g}: {ok.sum()}/{len(rows)} successful; force error worst "
             f"{np.max(eF[ok]):.1e}, median {np.median(eF[ok]):.1e}; P0 worst {np.max(eP[ok]):.1e}; "
             f"{(eF[ok] > 1e-8).sum()} cases above 1e-8 in the force; warm time of all batches {warm:.1f} s"
         )
