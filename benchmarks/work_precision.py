@@ -12,8 +12,8 @@ cases (stick and slip, gravity on, h0 = 1 mm, E 1e5-1e7 Pa, depth 1-12 mm), meas
   their mutual disagreement;
 
 SciPy `solve_bvp` at several tolerances on the same cases is the peer, timed in the same
-run. Scaling (item 4): time per case against the batch size (1, 10, 100, 1000; 10^4
-with `--big`) and against the number of shooting segments (16-128), at the default
+run. Scaling (item 4): time per case against the batch size (1, 10, 100, 1000, 10^4;
+10^5 with `--big`, for a GPU: ~7 min more on the 2-core CPU) and against the number of shooting segments (16-128), at the default
 settings of `membrane_jax.solve` (whatever they are when this runs).
 
 Compilation dominates: every distinct (solver, contact, batch shape, segment count)
@@ -44,7 +44,7 @@ Usage:
   python benchmarks/work_precision.py --part all       # both, one process (~8 min)
   python benchmarks/work_precision.py --quick          # smoke run: 2 cases, dopri8 at 1e-10 (~2 min)
   options: --solvers ... --rtols ... --implicit-rtols ... --implicit-contacts ...
-           --repeats N --batch-sizes ... --big (adds 10^4) --segments ... --out DIR
+           --repeats N --batch-sizes ... --big (adds 10^5) --segments ... --out DIR
 """
 
 from __future__ import annotations
@@ -687,8 +687,8 @@ def main(argv=None) -> int:
     parser.add_argument("--scipy-tols", nargs="+", type=float, default=[1e-4, 1e-6, 1e-8, 1e-10])
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--scipy-repeats", type=int, default=2)
-    parser.add_argument("--batch-sizes", nargs="*", type=int, default=[1, 10, 100, 1000])
-    parser.add_argument("--big", action="store_true", help="add a batch of 10000 to the scaling")
+    parser.add_argument("--batch-sizes", nargs="*", type=int, default=[1, 10, 100, 1000, 10000])
+    parser.add_argument("--big", action="store_true", help="add a batch of 100000 to the scaling")
     parser.add_argument("--segments", nargs="*", type=int, default=[16, 32, 64, 128])
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
     parser.add_argument(
@@ -706,8 +706,8 @@ def main(argv=None) -> int:
         args.solvers, args.rtols, args.implicit_rtols = ["dopri8"], [1e-10], []
         args.scipy_tols, args.batch_sizes, args.segments = [1e-6], [1, 2], [16, 32]
         args.repeats, args.scipy_repeats = 2, 1
-    if args.big and 10000 not in args.batch_sizes:
-        args.batch_sizes.append(10000)
+    if args.big and 100000 not in args.batch_sizes:
+        args.batch_sizes.append(100000)
     if args.part == "precision":
         args.batch_sizes, args.segments = [], []
     elif args.part == "scaling":
@@ -753,7 +753,7 @@ def main(argv=None) -> int:
         COMPILE_GUESS_S["explicit"] * n_exp_compiles
         + COMPILE_GUESS_S["implicit"] * n_imp_compiles
         + 5.0 * n_imp_runs * len(args.implicit_contacts)
-        + 0.05 * 2 * sum(args.batch_sizes)
+        + 0.005 * 2 * sum(args.batch_sizes)  # ~4 ms per case warm, first call and one repeat
         + 2.0 * args.scipy_repeats * len(tols) * len(cases) * len(CONTACTS) / 4
     )
     log(

@@ -38,7 +38,7 @@ def test_the_default_part_is_the_ladder_without_the_scaling(capsys):
 def test_the_scaling_part_runs_no_ladder(capsys):
     plan = _plan(capsys, "--part", "scaling")
     assert (plan["settings"], plan["scipy"]) == (0, 0)
-    assert (plan["batches"], plan["segments"]) == (4, 4)
+    assert (plan["batches"], plan["segments"]) == (5, 4)
 
 
 @pytest.mark.parametrize("extra", [(), ("--quick",)])
