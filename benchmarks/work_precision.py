@@ -40,8 +40,8 @@ solver's programs between them (one compile fewer).
 
 Usage:
   python benchmarks/work_precision.py                  # precision part (~5.5 min on 2 CPU cores)
-  python benchmarks/work_precision.py --part scaling   # scaling part (~4 min)
-  python benchmarks/work_precision.py --part all       # both, one process (~8 min)
+  python benchmarks/work_precision.py --part scaling   # scaling part (~5.5 min)
+  python benchmarks/work_precision.py --part all       # both, one process (~10 min)
   python benchmarks/work_precision.py --quick          # smoke run: 2 cases, dopri8 at 1e-10 (~2 min)
   options: --solvers ... --rtols ... --implicit-rtols ... --implicit-contacts ...
            --repeats N --batch-sizes ... --big (adds 10^5) --segments ... --out DIR
