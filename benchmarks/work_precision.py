@@ -13,8 +13,9 @@ cases (stick and slip, gravity on, h0 = 1 mm, E 1e5-1e7 Pa, depth 1-12 mm), meas
 
 SciPy `solve_bvp` at several tolerances on the same cases is the peer, timed in the same
 run. Scaling (item 4): time per case against the batch size (1, 10, 100, 1000, 10^4;
-10^5 with `--big`, for a GPU: ~7 min more on the 2-core CPU) and against the number of shooting segments (16-128), at the default
-settings of `membrane_jax.solve` (whatever they are when this runs).
+10^5 with `--big`, meant for a GPU: ~7 min more on the 2-core CPU) and against the
+number of shooting segments (16-128), at the default settings of `membrane_jax.solve`
+(whatever they are when this runs).
 
 Compilation dominates: every distinct (solver, contact, batch shape, segment count)
 compiles once per process (~20-60 s on the 2-core CPU machine). The tolerances are traced
