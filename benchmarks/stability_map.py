@@ -41,7 +41,7 @@ gravity, colour = most frequent failure reason over h0 x a/Re, text = successes/
 
 Usage:
   python benchmarks/stability_map.py              # default grid; stops after --budget (12 min)
-  python benchmarks/stability_map.py --budget 0 --workers 2   # the whole grid, every problem solved: 73 min on 2 cores (session 32)
+  python benchmarks/stability_map.py --budget 0 --workers 2   # the whole grid, every problem solved: 72-73 min on 2 cores alone (sessions 32, 36)
   python benchmarks/stability_map.py --quick      # smoke run: 16 cases, 2 cross-checks
   options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4) --workers W (1)
            --single-above N (1024)
