@@ -71,6 +71,7 @@ from importlib import metadata
 import jax
 import membrane_jax as mj
 import numpy as np
+from membrane_jax._process import release_if_crowded
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, ROOT)
@@ -232,7 +233,13 @@ FIELDS = ("result", "iterations", "first_integral_error", "force", "pressure", "
 
 
 def _worker_main(conn) -> None:
-    """Subprocess: solve chunks sent over `conn` until None arrives."""
+    """Subprocess: solve chunks sent over `conn` until None arrives.
+
+    After each chunk (its time already sent), the compiled programs are dropped if the
+    process holds many memory mappings (`release_if_crowded`): a worker that had compiled
+    many segment counts died in session 36's map with "LLVM compilation error: Cannot
+    allocate memory" at 2048 segments, the message the per-process mapping limit gave in
+    session 33's work-precision runs."""
     while True:
         msg = conn.recv()
         if msg is None:
@@ -246,6 +253,7 @@ def _worker_main(conn) -> None:
             conn.send(("ok", payload, time.perf_counter() - t0))
         except Exception as exc:  # noqa: BLE001 - reported per chunk
             conn.send(("error", f"{type(exc).__name__}: {exc}", time.perf_counter() - t0))
+        release_if_crowded()
 
 
 class Worker:

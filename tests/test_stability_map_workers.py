@@ -167,3 +167,34 @@ def test_a_single_lane_gets_the_full_compile_allowance(monkeypatch):
 def test_more_than_one_worker_needs_subprocesses():
     with pytest.raises(SystemExit):
         stability_map.main(["--workers", "2", "--chunk-timeout", "0", "--quick"])
+
+
+def test_a_worker_drops_its_programs_when_crowded_after_each_chunk(monkeypatch):
+    """The solver subprocess's loop checks the mapping count after every chunk, failed
+    ones included (session 36's map lost a worker to the mapping limit at 2048 segments)."""
+    calls = []
+
+    class Conn:
+        def __init__(self, msgs):
+            self.msgs, self.sent = list(msgs), []
+
+        def recv(self):
+            return self.msgs.pop(0)
+
+        def send(self, msg):
+            self.sent.append(msg[0])
+            calls.append("send")
+
+    def fake_solve(contact, throw, **kw):
+        if contact == "slip":
+            raise RuntimeError("a failing chunk")
+        n = len(kw["E"])
+        return argparse.Namespace(**{k: np.zeros(n) for k in stability_map.FIELDS})
+
+    monkeypatch.setattr(stability_map.mj, "solve", fake_solve)
+    monkeypatch.setattr(stability_map, "release_if_crowded", lambda: calls.append("release"))
+    kw = dict(E=np.ones(2))
+    conn = Conn([("stick", kw), ("slip", kw), ("stick", kw), None])
+    stability_map._worker_main(conn)
+    assert conn.sent == ["ok", "error", "ok"]
+    assert calls == ["send", "release"] * 3
