@@ -38,6 +38,7 @@ import numpy as np
 from membrane_jax import _solve
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, ROOT)  # tests/reference_scipy.py, for --peer
 _T0 = time.perf_counter()
 
 
@@ -98,7 +99,6 @@ def main(argv=None) -> int:
         if args.peer:
             peer = " - | - |"
             if outcome == "successful":
-                sys.path.insert(0, ROOT)
                 from tests.reference_scipy import reference_solve  # test-only dependency
 
                 t_ref = time.perf_counter()

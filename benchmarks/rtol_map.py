@@ -39,12 +39,14 @@ import membrane_jax as mj  # noqa: E402
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 import stability_map  # noqa: E402  (the map's grid: RANGES, RE, axis)
 
+DEFAULTS = {k: inspect.signature(mj.solve).parameters[k].default for k in ("solver", "rtol")}
+
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--csv", default=os.path.join(ROOT, "benchmarks", "results", "stability_map.csv"))
     parser.add_argument("--rtol", nargs="+", type=float, default=[1e-8])
-    parser.add_argument("--solver", default=inspect.signature(mj.solve).parameters["solver"].default)
+    parser.add_argument("--solver", default=DEFAULTS["solver"])
     parser.add_argument("--out", default=None, help="also write the markdown here")
     args = parser.parse_args(argv)
 
@@ -74,7 +76,7 @@ def main(argv=None) -> int:
         f"solver {args.solver}; {len(rows)} cases: the stability map's cross-checked successes "
         f"(`{os.path.relpath(args.csv, ROOT)}`, references: SciPy `solve_bvp` tol 1e-10); "
         "the `rtol 1e-10 (map)` column is the error the map itself measured at the default "
-        "(dopri8, rtol 1e-10).",
+        f"({DEFAULTS['solver']}, rtol {DEFAULTS['rtol']:g}).",
         "",
     ]
     results = {}
