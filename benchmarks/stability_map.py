@@ -25,7 +25,10 @@ more), and if that run is past the limit too it is stopped and a fresh subproces
 the lanes of a stopped chunk are queued again one per chunk (the lockstep made the chunk as
 slow as its slowest lane times its width), each with the same limit, and a single lane
 past it is `timed_out` (a numerical failure: too slow). Above `--single-above` segments
-(1024) every chunk has one lane. After `--budget` minutes the remaining chunks are `not_run`.
+(1024) every chunk has one lane. At the end, a last pass solves each lane that timed out or
+whose worker died once more, alone: in a fresh subprocess with no other worker running, with
+the same limits, keeping only that outcome (`--no-last-pass`: keep the first). After
+`--budget` minutes the remaining chunks are `not_run`.
 
 Per case (CSV): parameters, success, result code, name and message, class
 (`success`, `model_limit` = code 3 `edge_folded`, the membrane folds over the punch,
@@ -129,7 +132,7 @@ def message_of(code: int) -> str:
     if code == TIMEOUT:
         return (
             "not finished: its solve ran past --chunk-timeout (too slow), alone in its chunk "
-            "(or its lockstep chunk's lanes were not all re-run before --budget ran out)"
+            "and again in the last pass, alone on the machine (or --budget ran out first)"
         )
     if code == NOT_RUN:
         return "not attempted: the --budget for the solves ran out"
@@ -496,6 +499,7 @@ def solve_all(g, args):
         while (k := next_chunk(w)) is not None:
             run_chunk(workers[w], k)
 
+    last_pass = []  # (case, code before, code after, seconds)
     try:
         if n_workers == 1:
             drain(0)
@@ -505,6 +509,26 @@ def solve_all(g, args):
                 t.start()
             for t in threads:
                 t.join()
+        # The last pass, alone: a lane that timed out or whose worker died is solved once
+        # more in a fresh subprocess, with no other worker beside it, and only this outcome
+        # is kept. A lane timed beside another worker's compilation is not timed on its own
+        # (session 36's map timed out a lane at 30.2 s warm that takes 2 s alone), and a
+        # worker that had compiled many programs can die inside LLVM (its 2048-segment lane).
+        retry = [int(i) for i in sorted(solve_idx) if out["result"][i] in (TIMEOUT, EXCEPTION)]
+        if retry and args.last_pass and args.chunk_timeout > 0:
+            for worker in workers:
+                worker.close()
+            log(f"last pass, alone: {len(retry)} lanes that timed out or whose worker died")
+            for i in retry:
+                before = int(out["result"][i])
+                with lock:
+                    chunks.append(((g["contact"][i], int(g["segments_expected"][i])), 1, np.array([i])))
+                    done[0] -= 1
+                workers[0].close()
+                workers[0] = Worker(in_process=False)  # fresh: nothing compiled, not crowded
+                t0 = time.perf_counter()
+                run_chunk(workers[0], len(chunks) - 1)
+                last_pass.append((i, before, int(out["result"][i]), time.perf_counter() - t0))
     finally:
         for worker in workers:
             worker.close()
@@ -527,7 +551,7 @@ def solve_all(g, args):
     stats = dict(
         distinct=len(solve_idx), chunks=len(chunks), restarts=sum(w.restarts for w in workers), workers=n_workers,
         timed_out=int((out["result"] == TIMEOUT).sum()), reruns=stats_rerun[0], split=stats_split[0],
-        not_run=int((out["result"] == NOT_RUN).sum()), verify=verify_rows,
+        not_run=int((out["result"] == NOT_RUN).sum()), verify=verify_rows, last_pass=last_pass,
         group_times=sorted((c, N, len(groups[(c, N)]), t) for (c, N), t in group_times.items()),
     )  # fmt: skip
     return out, stats
@@ -679,6 +703,26 @@ def _ladder_limit() -> str:
         return "the solver's limit"
 
 
+def last_pass_lines(g, rows, args) -> list[str]:
+    """The last pass's table: each lane that timed out or whose worker died, solved again
+    at the end in a fresh subprocess with no other worker running."""
+    if not args.last_pass or args.chunk_timeout <= 0:
+        return ["No last pass (`--no-last-pass`, or solved in this process).", ""]
+    if not rows:
+        return ["Last pass: no lane timed out and no worker died, so none was solved again.", ""]
+    L = [
+        f"**Last pass, alone:** the {len(rows)} lanes that timed out or whose worker died, each "
+        "solved again at the end in a fresh subprocess with no other worker running (same limits; "
+        "only this outcome is kept):",
+        "",
+        "| case | before | last pass | time (s, incl. compile) |",
+        "|---|---|---|---|",
+    ]
+    for i, before, after, dt in rows:
+        L.append(f"| {case_str(g, i)} | `{name_of(before)}` | `{name_of(after)}` | {dt:.1f} |")
+    return L + [""]
+
+
 def summary(g, out, chk, args, stats, wall, png) -> list[str]:
     group_times = stats["group_times"]
     n = len(g["E"])
@@ -727,6 +771,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
         f"its lanes are tried once more one per chunk ({stats['split']} cases were; one lane per chunk throughout above {args.single_above} segments) and a single lane past it is `timed_out`): {stats['timed_out']} cases timed out, "
         f"{stats['restarts']} subprocess restarts, {stats['not_run']} cases not run (budget {args.budget:g} min).",
         "",
+        *last_pass_lines(g, stats["last_pass"], args),
         "**Classification.** `edge_folded` (code 3: the meridian angle reaches pi/2, the membrane "
         "folds over the punch) is the model's own limit. **Every other failure is numerical** (a "
         "limit of this solver, not of the model) - including `no_convergence_steep` (no "
@@ -932,6 +977,10 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--compile-allowance", type=float, default=240.0, help="extra s for a chunk that compiles"
     )
+    parser.add_argument(
+        "--no-last-pass", dest="last_pass", action="store_false",
+        help="keep a timed-out or died lane's first outcome (default: solve it again at the end, alone)",
+    )  # fmt: skip
     parser.add_argument(
         "--budget", type=float, default=12.0, help="minutes for the solves (0: none); rest not run"
     )

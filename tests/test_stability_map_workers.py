@@ -27,6 +27,7 @@ def _args(workers: int) -> argparse.Namespace:
     return argparse.Namespace(
         batch=2, dedupe=True, dedupe_verify=1, seed=0, chunk_timeout=30.0,
         compile_allowance=240.0, budget=0.0, workers=workers, single_above=1 << 20,
+        last_pass=True,
     )  # fmt: skip
 
 
@@ -162,6 +163,73 @@ def test_a_single_lane_gets_the_full_compile_allowance(monkeypatch):
     assert any(n > 1 and limit < 100.0 for n, limit in late)  # a chunk was stopped early ...
     assert all(limit >= args.chunk_timeout + args.compile_allowance for n, limit in late if n == 1)
     assert stats["timed_out"] == 0 and (out["result"] == 0).all()  # ... its lanes were not
+
+
+@pytest.mark.parametrize("last_pass", [True, False])
+def test_the_last_pass_solves_timed_out_and_died_lanes_again_alone(monkeypatch, last_pass):
+    """A lane that timed out, or whose worker died, is solved once more at the end in a
+    fresh worker with no other worker running, and that outcome is kept (session 36's map:
+    a lane timed out at 30.2 s beside another worker's compilation takes 2 s alone; a worker
+    crowded by compiled programs died in LLVM)."""
+    args = _args(2)
+    args.last_pass = last_pass
+    g = stability_map.build_grid(2, 2, ("stick", "slip"))
+    idx = np.unique(stability_map.representatives(g, True))
+
+    def lane(i):
+        return (g["contact"][i], g["E"][i], g["h0"][i], g["depth"][i], g["a"][i], g["rho"][i])
+
+    slow, dies = lane(idx[0]), lane(idx[-1])
+    assert slow != dies
+    state = dict(alive=set(), made=0)  # live fake workers; workers made
+    seen = []  # (lane, workers alive then, fresh worker)
+    lock = threading.Lock()
+
+    class FakeWorker(_FakeWorker):
+        def __init__(self, in_process):
+            super().__init__(in_process)
+            with lock:
+                state["made"] += 1
+                state["alive"].add(id(self))
+                self.calls = 0
+
+        def run(self, key, contact, kw, limit):
+            time.sleep(0.002)
+            self.calls += 1
+            lanes = {(contact, *c) for c in zip(kw["E"], kw["h0"], kw["depth"], kw["a"], kw["rho"], strict=True)}
+            with lock:
+                crowd = len(state["alive"])
+            for lane, code in ((slow, "timeout"), (dies, "error")):
+                if lane in lanes:
+                    seen.append((lane, crowd, self.calls == 1))
+                    if crowd > 1 or code == "error" and self.calls > 1:  # beside another / crowded
+                        return (code, "died" if code == "error" else None, limit)
+            return self.ok(key, kw)
+
+        def close(self):
+            with lock:
+                state["alive"].discard(id(self))
+
+    monkeypatch.setattr(stability_map, "Worker", FakeWorker)
+    out, stats = stability_map.solve_all(g, args)
+    first = {r: out["result"][i] for r, i in ((slow, idx[0]), (dies, idx[-1]))}
+    if not last_pass:
+        assert first[slow] == stability_map.TIMEOUT and first[dies] == stability_map.EXCEPTION
+        assert stats["last_pass"] == [] and stats["timed_out"] == 1
+        return
+    assert (out["result"] == 0).all() and stats["timed_out"] == 0  # both solved in the end
+    for r in (slow, dies):  # each one's last call: alone, the first in a new worker
+        assert [(crowd, fresh) for lane, crowd, fresh in seen if lane == r][-1] == (1, True)
+    rows = stats["last_pass"]
+    assert all(after == 0 for _, _, after, _ in rows)
+    befores = {lane(i): before for i, before, _, _ in rows}
+    assert befores[slow] == stability_map.TIMEOUT and befores[dies] == stability_map.EXCEPTION
+    assert set(befores.values()) == {stability_map.TIMEOUT, stability_map.EXCEPTION}
+    assert len(rows) == len(befores)  # each failed lane solved again once
+    np.testing.assert_array_equal(out["force"][idx], (g["E"] * g["depth"])[idx])
+    lines = stability_map.last_pass_lines(g, stats["last_pass"], args)
+    assert sum("| `successful` |" in line for line in lines) == len(rows)
+    assert any("`timed_out` | `successful`" in line for line in lines)
 
 
 def test_more_than_one_worker_needs_subprocesses():
