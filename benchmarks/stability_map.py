@@ -632,6 +632,10 @@ def cross_check(g, out, k: int, tol: float, timeout: float, seed: int, budget: f
 
 # --------------------------------------------------------------------------- outputs
 def write_csv(path, g, out, chk):
+    # The case's inputs at full precision (shortest round-trip repr): near the fold a
+    # relative change of 1e-6 in h0 can change the outcome (session 37: the map's
+    # 0.0005477225575051661 ends no_convergence_steep before the loading path's restart,
+    # the 6-digit 0.000547723 edge_folded), so a case re-solved from the CSV is the same.
     def num(v, spec):
         return format(float(v), spec)
 
@@ -643,12 +647,12 @@ def write_csv(path, g, out, chk):
             row = {
                 "contact": g["contact"][i],
                 "gravity": "on" if g["gravity"][i] else "off",
-                "E": num(g["E"][i], ".6g"),
-                "depth": num(g["depth"][i], ".6g"),
-                "h0": num(g["h0"][i], ".6g"),
-                "a": num(g["a"][i], ".6g"),
-                "Re": num(g["Re"][i], ".6g"),
-                "a_over_Re": num(g["ratio"][i], ".6g"),
+                "E": repr(float(g["E"][i])),
+                "depth": repr(float(g["depth"][i])),
+                "h0": repr(float(g["h0"][i])),
+                "a": repr(float(g["a"][i])),
+                "Re": repr(float(g["Re"][i])),
+                "a_over_Re": repr(float(g["ratio"][i])),
                 "rho": num(g["rho"][i], "g"),
                 "g": num(g["g"][i], "g"),
                 "segments_expected": int(g["segments_expected"][i]),

@@ -399,6 +399,14 @@ _PATH_STARTS = (1 / 8, 1 / 4, 1 / 2, 1 / 16, 1 / 32)
 _PATH_RATIO = 2.0 ** 0.25
 _PATH_RETRIES = 2
 _PATH_MAX_SOLVES = 48
+# A path whose step fails `_PATH_RETRIES` times starts again, cold, at the next of the
+# first three `_PATH_STARTS` (1/8, 1/4, 1/2) deeper than the failed step and not tried
+# yet (so at most twice; a restart whose cold start fails ends the path). Measured (session 37's map:
+# stick, E 1 kPa, h0 0.548 mm, 20 mm, a/Re 0.02, gravity, 128 segments): the path from
+# 2.5 mm converged up to 4.2 mm, then its warm steps failed at 4.4-5 mm, where cold
+# starts converge in 56-139 evaluations; cold starts at 6-7 mm converge in 7 and the
+# membrane has folded by 8 mm, so the case ended `no_convergence_steep` instead of
+# `edge_folded`; with the restart it starts again at 5 mm and folds at 8.4 mm.
 # Evaluations of one warm-started step: the warm start's own `_WARM_EVALS`, then the
 # cold start's continuation with what is left. Measured (stick, E 1 kPa, h0 0.1 mm,
 # a/Re 0.02, gravity, 128 segments, steps of 1.16 from 0.56 mm): 20-27 evaluations
@@ -447,12 +455,18 @@ def _loading_path_walk(cfg: ShootingConfig, params: Params):
         conv = conv & active
         folded = conv & (check_state(cfg, x, p, scales).max_alpha >= 0.5 * jnp.pi)
         at_target = conv & (d >= params.delta)
-        start_fails = c["start_fails"] + (active & ~conv & (have < 1))
+        start_fail = active & ~conv & (have < 1)
+        start_fails = c["start_fails"] + start_fail
         step_fail = active & ~conv & (have >= 1)
         retries = c["retries"] + step_fail
+        # Steps exhausted: start again, cold, at the next deeper of the first three starts
+        # (those before the path's own start failed as cold starts: not tried again).
+        exhausted = step_fail & (retries > _PATH_RETRIES)
+        deeper = (starts[:3] * params.delta > d) & (jnp.arange(3) > c["start_fails"])
+        restart = exhausted & jnp.any(deeper)
         done = (
-            c["done"] | folded | at_target | (start_fails >= len(_PATH_STARTS)) | (retries > _PATH_RETRIES)
-            | (c["solves"] + 1 >= _PATH_MAX_SOLVES)
+            c["done"] | folded | at_target | (start_fails >= len(_PATH_STARTS)) | (exhausted & ~restart)
+            | (start_fail & (c["restarts"] > 0)) | (c["solves"] + 1 >= _PATH_MAX_SOLVES)
         )
         k = c["solves"]
 
@@ -464,8 +478,10 @@ def _loading_path_walk(cfg: ShootingConfig, params: Params):
 
         return dict(
             x1=pick(x, c["x1"]), x0=pick(c["x1"], c["x0"]), d1=pick(d, c["d1"]), d0=pick(c["d1"], c["d0"]),
-            have=have + conv, start_fails=start_fails, retries=retries,
-            log_step=jnp.where(step_fail, 0.5 * c["log_step"], c["log_step"]),
+            have=jnp.where(restart, 0, have + conv),
+            start_fails=jnp.where(restart, jnp.argmax(deeper), start_fails),
+            retries=jnp.where(restart, 0, retries), restarts=c["restarts"] + restart,
+            log_step=jnp.where(restart, log_ratio, jnp.where(step_fail, 0.5 * c["log_step"], c["log_step"])),
             x_end=jnp.where(at_target, x, c["x_end"]),
             scales_end=jax.tree_util.tree_map(lambda n, o: jnp.where(at_target, n, o), scales, c["scales_end"]),
             reached=c["reached"] | at_target, folded=c["folded"] | folded, done=done,
@@ -478,7 +494,7 @@ def _loading_path_walk(cfg: ShootingConfig, params: Params):
     slots = _PATH_MAX_SOLVES + 1  # one spare slot: inactive lanes write there
     init = dict(
         x1=zero, x0=zero, d1=jnp.array(0.0), d0=jnp.array(0.0), have=jnp.array(0), start_fails=jnp.array(0),
-        retries=jnp.array(0), log_step=jnp.array(log_ratio), x_end=zero, scales_end=cold_start_scales(cfg, params),
+        retries=jnp.array(0), restarts=jnp.array(0), log_step=jnp.array(log_ratio), x_end=zero, scales_end=cold_start_scales(cfg, params),
         reached=jnp.array(False), folded=jnp.array(False), done=jnp.array(False), solves=jnp.array(0),
         evals=jnp.array(0), trace_depth=jnp.zeros(slots), trace_conv=jnp.zeros(slots, bool),
         trace_folded=jnp.zeros(slots, bool), trace_evals=jnp.zeros(slots, int),
@@ -494,8 +510,10 @@ def _loading_path_lane(cfg: ShootingConfig, polish_tol: float, n_profile: int, a
     up to the target in steps of `_PATH_RATIO`, each Newton solve warm-started from the
     last two solutions (extrapolated in depth, as in `_solve_sequence`) with
     `_PATH_STEP_EVALS` evaluations (a failed step is tried again with half the step,
-    at most `_PATH_RETRIES` times). The path stops at the first converged state that folds
-    (largest `|alpha| >= pi/2`, as in `_finish_lane`), or at the target.
+    at most `_PATH_RETRIES` times; then the path starts again, cold, at the next deeper
+    of 1/8, 1/4 and 1/2 of the target not tried yet, so at most twice). The path stops at
+    the first converged state that folds (largest `|alpha| >= pi/2`, as in
+    `_finish_lane`), or at the target.
 
     Outcome: the target's own converged state when the path reaches it (checked and
     classified by `_finish_lane`: success, fold, verification failure); `edge_folded`

@@ -148,3 +148,86 @@ def test_failed_cold_starts_of_the_path_are_capped():
     assert conv[:3].tolist() == [False, False, True] and bool(fold[2])
     assert evals[:2].tolist() == [_solve._PATH_START_EVALS] * 2 and evals[2] < _solve._PATH_START_EVALS
     assert int(np.count_nonzero(evals)) == 3 and bool(tr["folded"][0]) and not bool(tr["reached"][0])
+
+
+def _fake_walk(monkeypatch, warm_ok, cold_ok, folds):
+    """`_loading_path_walk` on one lane (target depth 1) with a stand-in Newton solve:
+    at depth `d`, a warm step converges where `warm_ok(d)`, a cold start where
+    `cold_ok(d)`, and a converged state folds where `folds(d)`. Returns the final state
+    and the solves as (depth, warm, converged, folded)."""
+    import jax
+    import jax.numpy as jnp
+
+    class _Check:
+        def __init__(self, d):
+            self.max_alpha = jnp.where(folds(d), 2.0, 1.0)
+
+    def fake_continuation(cfg, p, axis, warm, points, eval_cap):
+        conv = jnp.where(warm.use, warm_ok(p.delta), cold_ok(p.delta))
+        return warm.x + p.delta, conv, jnp.where(warm.use, 3, 10), None, jnp.zeros(())
+
+    monkeypatch.setattr(_solve, "continuation_solve", fake_continuation)
+    monkeypatch.setattr(_solve, "check_state", lambda cfg, x, p, scales: _Check(p.delta))
+    monkeypatch.setattr(_solve, "cold_start_scales", lambda cfg, p: jnp.zeros(()))
+    cfg = mj._solve.make_config("stick", 16)
+    walk = jax.vmap(lambda d: _solve._loading_path_walk(cfg, _solve._params(cfg, 0.02, d, 0.0)),
+                    axis_name=_solve._LANES)
+    c = jax.device_get(walk(np.array([1.0])))
+    n = int(c["solves"][0])
+    depth, conv, fold, evals = (np.asarray(c[k][0][:n]) for k in
+                                ("trace_depth", "trace_conv", "trace_folded", "trace_evals"))
+    return c, [(float(d), bool(e == 3), bool(v), bool(f)) for d, e, v, f in zip(depth, evals, conv, fold)]
+
+
+def test_a_path_whose_steps_fail_starts_again_deeper(monkeypatch):
+    """Session 37's map case (stick, E 1 kPa, h0 0.548 mm, 20 mm, a/Re 0.02, gravity):
+    the path's warm steps failed between 0.22 and 0.27 of the depth, where cold starts
+    converge, and the membrane has folded by 0.42. After `_PATH_RETRIES` failed tries
+    the path starts again, cold, at 1/4 of the depth and meets the fold."""
+    c, solves = _fake_walk(monkeypatch, warm_ok=lambda d: (d < 0.22) | (d > 0.27),
+                           cold_ok=lambda d: d <= 0.3, folds=lambda d: d >= 0.4)
+    depths = [round(d, 3) for d, *_ in solves]
+    assert depths[:5] == pytest.approx([0.125, 0.149, 0.177, 0.210, 0.25], abs=1e-3)
+    failed = [s for s in solves if not s[2]]
+    assert len(failed) == _solve._PATH_RETRIES + 1 and all(w for _, w, _, _ in failed)
+    k = solves.index(failed[-1]) + 1
+    assert solves[k] == (0.25, False, True, False)  # the restart: cold, at 1/4
+    assert all(w and v for _, w, v, _ in solves[k + 1 :])
+    assert solves[-1][3] and solves[-1][0] >= 0.4 and int(c["restarts"][0]) == 1
+    assert bool(c["folded"][0]) and not bool(c["reached"][0])
+
+
+def test_a_path_starts_again_only_at_untried_deeper_starts(monkeypatch):
+    """Warm steps that always fail: the path starts again at 1/4, then 1/2 of the
+    depth, and stops there (no deeper start is left); a restart whose cold start fails
+    ends the path at once (it does not go on to shallower starts); starts that failed
+    as the path's first cold starts are not tried again."""
+    c, solves = _fake_walk(monkeypatch, warm_ok=lambda d: d < 0.0, cold_ok=lambda d: d > 0.0,
+                           folds=lambda d: d > 1.0)
+    colds = [round(d, 3) for d, w, v, _ in solves if not w]
+    assert colds == [0.125, 0.25, 0.5] and int(c["restarts"][0]) == 2
+    assert bool(c["done"][0]) and not bool(c["folded"][0]) and not bool(c["reached"][0])
+    c, solves = _fake_walk(monkeypatch, warm_ok=lambda d: d < 0.0, cold_ok=lambda d: d < 0.2,
+                           folds=lambda d: d > 1.0)
+    assert [(round(d, 3), w, v) for d, w, v, _ in solves][-1] == (0.25, False, False)
+    assert int(c["restarts"][0]) == 1 and bool(c["done"][0])
+    # A path that started at 1/16 (its cold starts at 1/8, 1/4 and 1/2 failed) does not
+    # try them again.
+    c, solves = _fake_walk(monkeypatch, warm_ok=lambda d: d < 0.0, cold_ok=lambda d: d < 0.1,
+                           folds=lambda d: d > 1.0)
+    assert [round(d, 4) for d, w, v, _ in solves if not w] == [0.125, 0.25, 0.5, 0.0625]
+    assert int(c["restarts"][0]) == 0 and bool(c["done"][0])
+
+
+@pytest.mark.slow
+def test_session_37_map_case_restarts_and_ends_folded():
+    """The session-37 map's one numerical failure, at the grid's exact values (stick, E 1
+    kPa, h0 sqrt(0.1 mm x 3 mm), 20 mm, a/Re 0.02, gravity; ~90 s): before the path's
+    restart it ended `no_convergence_steep` (its path stalled at 4.4-5 mm); now
+    `edge_folded`. Cold starts alone say the membrane is unfolded at 7 mm (edge angle 1.55
+    rad) and folded at 8 mm, so the 20-mm case is past the fold."""
+    kw = dict(E=1e3, h0=float(np.sqrt(1e-4 * 3e-3)), a=1e-3, Re=0.05, rho=1000.0, g=9.81)
+    sol = mj.solve(depth=np.array([0.007, 0.008, 0.02]), contact="stick", throw=False,
+                   **{k: np.full(3, v) for k, v in kw.items()})
+    assert np.asarray(sol.result).tolist() == [RESULTS.successful, RESULTS.edge_folded, RESULTS.edge_folded]
+    assert 1.5 < float(sol.edge_angle[0]) < 0.5 * np.pi
