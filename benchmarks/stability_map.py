@@ -955,7 +955,9 @@ def plot_map(g, out, path):
 
 
 # --------------------------------------------------------------------------- main
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (its defaults are the harness's settings: `map_recheck.py` uses
+    them too)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--quick", action="store_true", help="smoke run: 2x2x1x1 grid (16 cases), 2 checks"
@@ -998,6 +1000,11 @@ def main(argv=None) -> int:
     parser.add_argument("--ref-budget", type=float, default=180.0, help="s for all SciPy checks")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     args.argv = argv
