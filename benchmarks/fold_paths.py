@@ -12,6 +12,11 @@ pi/2`), and evaluations. A fold verdict from the path says: on the way in, at th
 membrane, punch and liquid, the membrane had already folded over the punch at that
 depth.
 
+The inputs are the CSV's as written: maps before session 37 kept 6 digits, and next to
+the fold that can change the outcome (session 36 called a case folded from its 6-digit
+h0 that ends `no_convergence_steep` at the grid's exact value). To re-solve a map's cases
+at the grid's exact values, use `benchmarks/map_recheck.py`.
+
 With `--peer`, a case that `solve` now solves is also solved by SciPy `solve_bvp`
 (`tests/reference_scipy.py`, tol 1e-10, test-only dependency), and the table gives the
 relative difference of the force and of P0.

@@ -401,8 +401,9 @@ _PATH_RETRIES = 2
 _PATH_MAX_SOLVES = 48
 # A path whose step fails `_PATH_RETRIES` times starts again, cold, at the next of the
 # first three `_PATH_STARTS` (1/8, 1/4, 1/2) deeper than the failed step and not tried
-# yet (so at most twice; a restart whose cold start fails ends the path). Measured (session 37's map:
-# stick, E 1 kPa, h0 0.548 mm, 20 mm, a/Re 0.02, gravity, 128 segments): the path from
+# yet (so at most twice; a restart whose cold start fails ends the path). Measured
+# (session 37's map: stick, E 1 kPa, h0 0.548 mm, 20 mm, a/Re 0.02, gravity, 128
+# segments): the path from
 # 2.5 mm converged up to 4.2 mm, then its warm steps failed at 4.4-5 mm, where cold
 # starts converge in 56-139 evaluations; cold starts at 6-7 mm converge in 7 and the
 # membrane has folded by 8 mm, so the case ended `no_convergence_steep` instead of
