@@ -197,6 +197,19 @@ def test_a_path_whose_steps_fail_starts_again_deeper(monkeypatch):
     assert bool(c["folded"][0]) and not bool(c["reached"][0])
 
 
+def test_a_restarted_path_that_does_not_fold_reaches_its_target(monkeypatch):
+    """The same stalled steps on a membrane that never folds: after the restart at 1/4
+    the warm steps walk on to the target itself, and the path ends `reached` (its state
+    then goes through `_finish_lane`'s checks like any path's), not folded."""
+    c, solves = _fake_walk(monkeypatch, warm_ok=lambda d: (d < 0.22) | (d > 0.27),
+                           cold_ok=lambda d: d <= 0.3, folds=lambda d: d > 1.0)
+    k = [i for i, (_, w, v, _) in enumerate(solves) if not w and v][-1]
+    assert solves[k][0] == pytest.approx(0.25) and int(c["restarts"][0]) == 1
+    assert all(w and v and not f for _, w, v, f in solves[k + 1 :])
+    assert solves[-1][0] == pytest.approx(1.0)
+    assert bool(c["reached"][0]) and not bool(c["folded"][0])
+
+
 def test_a_path_starts_again_only_at_untried_deeper_starts(monkeypatch):
     """Warm steps that always fail: the path starts again at 1/4, then 1/2 of the
     depth, and stops there (no deeper start is left); a restart whose cold start fails
