@@ -34,12 +34,16 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--csv", required=True, help="a stability map's CSV (the full grid)")
     parser.add_argument("--names", nargs="+", default=None, help="outcomes to re-solve (default: all but successful)")
-    parser.add_argument("--points", type=int, default=7, help="the map's --points")
-    parser.add_argument("--minor-points", type=int, default=3, help="the map's --minor-points")
+    defaults = sm.build_parser()  # the map's own defaults, not copies of them
+    parser.add_argument("--points", type=int, default=defaults.get_default("points"),
+                        help="the map's --points")
+    parser.add_argument("--minor-points", type=int, default=defaults.get_default("minor_points"),
+                        help="the map's --minor-points")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", default=None, help="markdown report (default: next to the CSV)")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
+    machine = sm.machine_lines()  # as the run starts
     with open(args.csv) as f:
         rows = list(csv.DictReader(f))
     contacts = list(dict.fromkeys(r["contact"] for r in rows))
@@ -68,7 +72,7 @@ def main(argv=None) -> int:
     out_path = args.out or os.path.join(os.path.dirname(args.csv), "map_recheck.md")
     lines = [
         "# A stability map's non-successes, re-solved with the current solver", "",
-        *sm.machine_lines(),
+        *machine,
         f"- command: `python benchmarks/map_recheck.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
         f"- wall time: {time.perf_counter() - t0:.0f} s; {len(idx)} cases ({stats['distinct']} distinct "
         f"solves), {stats['timed_out']} timed out, last pass: {len(stats['last_pass'])} lanes", "",

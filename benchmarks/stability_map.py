@@ -735,7 +735,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
     folded = codes == mj.RESULTS.edge_folded
     numerical = ~ok & ~folded
     L = ["# Stability map: cold-start solves over the issue-5 grid", ""]
-    L += machine_lines()
+    L += args.machine  # taken when the run started (its commit, load and date)
     L += [
         f"- command: `python benchmarks/stability_map.py {' '.join(args.argv)}`",
         f"- wall time: {wall:.0f} s (solves incl. compilation "
@@ -1019,7 +1019,10 @@ def main(argv=None) -> int:
     stem = "stability_map_quick" if args.quick else "stability_map"
     os.makedirs(args.out, exist_ok=True)
     paths = {ext: os.path.join(args.out, f"{stem}.{ext}") for ext in ("csv", "md", "png")}
-    for line in machine_lines():
+    # The machine, versions, commit and date as the run starts (until session 38 the
+    # summary took them again at the end: a commit made during a 90-min run was named).
+    args.machine = machine_lines()
+    for line in args.machine:
         print(line)
     t_start = time.perf_counter()
     g = build_grid(args.points, args.minor_points, args.contacts)

@@ -83,3 +83,55 @@ def test_a_csv_of_another_grid_is_refused(tmp_path):
             w.writerows(rows)
         with pytest.raises(SystemExit):
             map_recheck.main(["--csv", str(path), "--points", "2", "--minor-points", "2"])
+
+
+_CHUNKS_RUN = []
+
+
+class _OkWorker:
+    """Every lane successful, force from its inputs (no JAX solve); counts its chunks."""
+
+    def __init__(self, in_process):
+        self.compiled, self.restarts = set(), 0
+
+    def run(self, key, contact, kw, limit):
+        m = len(kw["E"])
+        self.compiled.add(key)
+        _CHUNKS_RUN.append(key)
+        return "ok", dict(result=np.zeros(m, dtype=int), iterations=np.full(m, 5),
+                          first_integral_error=np.zeros(m), force=kw["E"] * kw["depth"],
+                          pressure=kw["h0"], edge_angle=np.full(m, 0.1)), 0.0
+
+    def close(self):
+        pass
+
+
+def _machine_lines_counted(monkeypatch):
+    """`machine_lines` stood in for by one that says how many chunks had been solved when
+    it was called: the report must carry the run's start (its commit, load and date)."""
+    _CHUNKS_RUN.clear()
+    monkeypatch.setattr(stability_map, "machine_lines",
+                        lambda: [f"- machine: after {len(_CHUNKS_RUN)} chunks"])
+
+
+def test_the_map_report_names_the_machine_as_the_run_started(monkeypatch, tmp_path):
+    _machine_lines_counted(monkeypatch)
+    monkeypatch.setattr(stability_map, "Worker", _OkWorker)
+    real_check = stability_map.cross_check
+    monkeypatch.setattr(stability_map, "cross_check", lambda g, out, k, *a: real_check(g, out, 0, *a))
+    assert stability_map.main(["--quick", "--workers", "1", "--out", str(tmp_path)]) == 0
+    report = (tmp_path / "stability_map_quick.md").read_text()
+    assert _CHUNKS_RUN and "- machine: after 0 chunks" in report
+
+
+def test_the_recheck_report_names_the_machine_as_the_run_started(monkeypatch, tmp_path):
+    g = stability_map.build_grid(2, 1, ("stick",))
+    path = tmp_path / "map.csv"
+    _write_csv(path, g, ["edge_folded"] * len(g["E"]), digits=17)
+    _machine_lines_counted(monkeypatch)
+    monkeypatch.setattr(stability_map, "Worker", _OkWorker)
+    out = tmp_path / "report.md"
+    assert map_recheck.main(["--csv", str(path), "--points", "2", "--minor-points", "1",
+                             "--workers", "1", "--out", str(out)]) == 0
+    report = out.read_text()
+    assert _CHUNKS_RUN and "- machine: after 0 chunks" in report
