@@ -1,21 +1,36 @@
 """Benchmark the fit: a 20-point curve (compile separate) and a batch of curves.
 
-    python benchmarks/bench_fit.py [--rho 1000] [--batch 100] [--contact stick]
+What it measures: the time of the first fit of a 20-point noisy curve (stick, E = 1 MPa,
+h0 = 1 mm, 2 % noise; compilation included), the median and minimum of warm single fits
+(fresh noise each), and the time of `fit_batch` over `--batch` curves, vectorized (vmap
+over chunks of curves) and one by one, on the same curves, with their largest
+disagreement in E.
 
-Prints compile+first-fit time, the median of warm single fits (fresh noise each), and
-the batch time of `fit_batch`, vectorized (vmap over chunks of curves) and one by one,
-on the same curves, with their largest disagreement in E.
+How long, on the 2-core CPU machine: with gravity (the default `--rho 1000`) ~3 min for
+the first fit and ~10 min in all with the batch of 100 (the vectorized batch compiles its
+own programs); with `--rho 0` (closed form) well under a minute.
+
+Where it writes: stdout and `benchmarks/results/bench_fit.txt` (`--out FILE` elsewhere,
+`--out -` for stdout only).
+
+    python benchmarks/bench_fit.py [--rho 1000] [--batch 100] [--contact stick]
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import os
+import platform
 import statistics
+import sys
 import time
 
 import membrane_jax as mj
 import numpy as np
 from membrane_jax._fit import fit, fit_batch
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 
 
 def main() -> None:
@@ -26,7 +41,23 @@ def main() -> None:
     p.add_argument("--points", type=int, default=20)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--batch", type=int, default=100)
+    p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "bench_fit.txt"),
+                   help="also write the report here ('-': stdout only)")
     args = p.parse_args()
+    report = []
+
+    def say(line: str) -> None:
+        print(line, flush=True)
+        report.append(line)
+        if args.out != "-":
+            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+            with open(args.out, "w") as fh:
+                fh.write("\n".join(report) + "\n")
+
+    say(f"# python benchmarks/bench_fit.py {' '.join(sys.argv[1:])}".rstrip()
+        + f", {datetime.datetime.now().isoformat(timespec='minutes')}")
+    say(f"machine: {platform.machine()}, {os.cpu_count()} cores, membrane_jax {mj.__version__}, "
+        f"python {platform.python_version()}")
     depth = np.linspace(0.5e-3, 6e-3, args.points)
     F = np.asarray(mj.solve(args.E, 1e-3, depth, args.contact, rho=args.rho).force)
     rng = np.random.default_rng(0)
@@ -36,13 +67,13 @@ def main() -> None:
 
     t = time.perf_counter()
     r = fit(depth, noisy(), 1e-3, args.contact, rho=args.rho, sigma=F)
-    print(f"first fit (compile + run): {time.perf_counter() - t:.2f} s  E={r.E:.6g} ok={r.success}")
+    say(f"first fit (compile + run): {time.perf_counter() - t:.2f} s  E={r.E:.6g} ok={r.success}")
     times = []
     for _ in range(args.repeats):
         t = time.perf_counter()
         r = fit(depth, noisy(), 1e-3, args.contact, rho=args.rho, sigma=F)
         times.append(time.perf_counter() - t)
-    print(f"warm single fit, {args.points} points: median {statistics.median(times):.3f} s "
+    say(f"warm single fit, {args.points} points: median {statistics.median(times):.3f} s "
           f"(min {min(times):.3f}) iterations={r.iterations}")
     if args.batch:
         forces = [noisy() for _ in range(args.batch)]
@@ -50,7 +81,7 @@ def main() -> None:
         kw = dict(rho=args.rho)
         t = time.perf_counter()
         fit_batch(depths[:2], forces[:2], 1e-3, args.contact, vectorize=True, **kw)
-        print(f"vectorized batch, first call (compile + run, 2 curves): {time.perf_counter() - t:.2f} s")
+        say(f"vectorized batch, first call (compile + run, 2 curves): {time.perf_counter() - t:.2f} s")
         rows = []
         for vectorize in (True, False):
             t = time.perf_counter()
@@ -58,10 +89,11 @@ def main() -> None:
             dt = time.perf_counter() - t
             rows.append(b)
             name = "vectorized (vmap over chunks of 8 curves)" if vectorize else "one by one"
-            print(f"batch of {args.batch} curves, {name}: {dt:.2f} s ({dt / args.batch:.3f} s/curve), "
+            say(f"batch of {args.batch} curves, {name}: {dt:.2f} s ({dt / args.batch:.3f} s/curve), "
                   f"{int(b.success.sum())} succeeded")
         ok = rows[0].success & rows[1].success
-        print(f"max |E_vectorized / E_one_by_one - 1| = {np.max(np.abs(rows[0].E[ok] / rows[1].E[ok] - 1)):.1e}")
+        say(f"max |E_vectorized / E_one_by_one - 1| = {np.max(np.abs(rows[0].E[ok] / rows[1].E[ok] - 1)):.1e}")
+
 
 if __name__ == "__main__":
     main()

@@ -1,9 +1,18 @@
 """Forward-solver benchmark: compile time, latency, batch throughput, gradient cost,
 and SciPy `solve_bvp` (the independent reference in tests/) on the same cases.
 
-Every timing is the best of several repeats after `block_until_ready`; compile time
-(first call) is reported separately; the relative force error against the tight
-reference is printed next to each time.
+What it measures: the paper's case solved alone (first call with compilation, then warm),
+batches of random paper-like cases (gravity on, E 0.1-10 MPa, depth 1-12 mm, h0 1 mm),
+`jax.grad` of the force in `E` against a solve, and `solve_bvp` (tol 1e-10) on the
+first `--scipy-cases` of them. Every timing is the best of several repeats after
+`block_until_ready`; compile time (first call) is reported separately; the relative
+force error against `solve_bvp` is printed next to each time.
+
+How long: ~3 min on the 2-core CPU machine with the defaults (mostly compilation), ~5 min
+with `--batches 100 1000 10000`.
+
+Where it writes: the table to stdout and to `benchmarks/results/bench_solve.txt`
+(`--out FILE` elsewhere, `--out -` for stdout only).
 
 Usage: python benchmarks/bench_solve.py [--repeats 5] [--scipy-cases 10] [--batches 100 1000]
 """
@@ -11,6 +20,7 @@ Usage: python benchmarks/bench_solve.py [--repeats 5] [--scipy-cases 10] [--batc
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
 import platform
 import sys
@@ -20,7 +30,8 @@ import jax
 import membrane_jax as mj
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
 
 
 def best_of(fn, repeats):
@@ -40,11 +51,19 @@ def main(argv=None) -> int:
     parser.add_argument("--scipy-cases", type=int, default=10)
     parser.add_argument("--batches", type=int, nargs="*", default=[100, 1000])
     parser.add_argument("--contact", default="stick")
+    parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "bench_solve.txt"),
+                        help="also write the report here ('-': stdout only)")
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
-    from tests.reference_scipy import reference_solve
+    from tests.reference_scipy import reference_solve  # test-only dependency (scipy)
 
-    print(f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "
-          f"jax {jax.__version__} on {jax.devices()[0].platform}, python {platform.python_version()}")
+    lines = [
+        f"# python benchmarks/bench_solve.py {' '.join(argv)}".rstrip()
+        + f", {datetime.datetime.now().isoformat(timespec='minutes')}",
+        f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "
+        f"jax {jax.__version__} on {jax.devices()[0].platform}, python {platform.python_version()}",
+    ]
+    print("\n".join(lines), flush=True)
     contact = args.contact
     # Paper-like cases, gravity on: E 0.1-10 MPa, depth 1-12 mm, h0 1 mm (16 segments).
     rng = np.random.default_rng(1)
@@ -98,15 +117,20 @@ def main(argv=None) -> int:
     rows.append((f"scipy solve_bvp tol 1e-10, per case ({len(refs)} cases)", scipy_s, 1 / scipy_s, None))
     rows.append((f"membrane_jax same {len(refs)} cases batched, per case", ours_t / len(refs), len(refs) / ours_t, errs.max()))
 
-    print()
-    print("| what | time (s) | cases/s | rel. force error vs solve_bvp |")
-    print("|---|---|---|---|")
+    table = ["", "| what | time (s) | cases/s | rel. force error vs solve_bvp |", "|---|---|---|---|"]
     for name, t, rate, e in rows:
-        print(f"| {name} | {t:.4g} | {'' if rate is None else f'{rate:.3g}'} | {'' if e is None else f'{e:.1e}'} |")
+        table.append(f"| {name} | {t:.4g} | {'' if rate is None else f'{rate:.3g}'} | "
+                     f"{'' if e is None else f'{e:.1e}'} |")
     per_case_batch = [t / n for (name, t, _, _), n in zip(rows[3:3 + 2 * len(args.batches):2], args.batches)]
     if per_case_batch:
-        print(f"\nspeed-up per case, largest batch vs solve_bvp: {scipy_s / per_case_batch[-1]:.0f}x;"
-              f" single warm solve vs solve_bvp: {scipy_s / single_s:.0f}x")
+        table.append(f"\nspeed-up per case, largest batch vs solve_bvp: {scipy_s / per_case_batch[-1]:.0f}x;"
+                     f" single warm solve vs solve_bvp: {scipy_s / single_s:.0f}x")
+    print("\n".join(table))
+    if args.out != "-":
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as fh:
+            fh.write("\n".join(lines + table) + "\n")
+        print(f"wrote {args.out}")
     return 0
 
 

@@ -1,4 +1,19 @@
-"""Stability map: cold-start success of `membrane_jax.solve` over a wide grid (issue 5, item 3).
+"""Stability map: cold-start success of `membrane_jax.solve` over a wide grid.
+
+What it measures: for every case of the grid below, whether a cold start succeeds, folds
+(the model's limit) or fails numerically, with its Newton evaluations and first-integral
+error, and the force of a random sample of successes against SciPy `solve_bvp`. With
+`--crosscheck` it instead re-solves the successes of an earlier map's CSV that sit on many
+shooting segments (the thin gravity boundary layers) and compares each with `solve_bvp`.
+
+How long: the whole grid (`--budget 0 --workers 2`) takes 70-85 min on the 2-core CPU
+machine with nothing else running; the default run stops after `--budget` (12 min);
+`--quick` takes a few minutes (mostly compilation); `--crosscheck` takes 1-10 min per
+case, `solve_bvp` at 4001 nodes being the slower side.
+
+Where it writes: `benchmarks/results/stability_map.{csv,md,png}` (`--out DIR` elsewhere;
+`--quick` writes `stability_map_quick.*`), and `--crosscheck` writes
+`benchmarks/results/stability_map_crosscheck.md`.
 
 Grid (log-spaced): E 1e3-1e9 Pa x depth 1 um-20 mm (`--points` each) x h0 0.1-3 mm x
 a/Re 0.02-0.5 (`--minor-points` each) x contact (stick, slip) x gravity (on: rho = 1000
@@ -44,13 +59,16 @@ gravity, colour = most frequent failure reason over h0 x a/Re, text = successes/
 
 Usage:
   python benchmarks/stability_map.py              # default grid; stops after --budget (12 min)
-  python benchmarks/stability_map.py --budget 0 --workers 2   # the whole grid, every problem solved: 72-73 min on 2 cores alone (sessions 32, 36)
+  python benchmarks/stability_map.py --budget 0 --workers 2   # the whole grid, every problem solved
   python benchmarks/stability_map.py --quick      # smoke run: 16 cases, 2 cross-checks
+  python benchmarks/stability_map.py --crosscheck # thin layers of stability_map.csv vs solve_bvp
   options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4) --workers W (1)
            --single-above N (1024)
            --chunk-timeout S (30) --budget MIN (12; 0 = run everything) --check K (30)
            --ref-tol T (1e-10) --ref-timeout S (30) --ref-budget S (180) --contacts ...
            --no-dedupe --out DIR
+           --crosscheck [CSV] --crosscheck-segments N (2048) --crosscheck-tol T (1e-9)
+           --crosscheck-timeout S (600) --limit N --resume
 """
 
 from __future__ import annotations
@@ -239,10 +257,9 @@ def _worker_main(conn) -> None:
     """Subprocess: solve chunks sent over `conn` until None arrives.
 
     After each chunk (its time already sent), the compiled programs are dropped if the
-    process holds many memory mappings (`release_if_crowded`): a worker that had compiled
-    many segment counts died in session 36's map with "LLVM compilation error: Cannot
-    allocate memory" at 2048 segments, the message the per-process mapping limit gave in
-    session 33's work-precision runs."""
+    process holds many memory mappings (`release_if_crowded`): a worker that has compiled
+    many segment counts can otherwise die inside LLVM ("Cannot allocate memory"), the
+    per-process mapping limit."""
     while True:
         msg = conn.recv()
         if msg is None:
@@ -444,7 +461,7 @@ def solve_all(g, args):
         # first call as its allowance (past it, the chunk is only split). A single lane gets
         # the full allowance: past it, it is `timed_out`, and it may compile programs that the
         # worker's first call of the configuration did not need (`solve`'s second attempts,
-        # its loading path: session 35's map lost 4 fold lanes to this, at 44 s).
+        # its loading path).
         with lock:
             if own in first_call_s and size > 1:  # recompiling after a restart: known cost
                 allowance = min(allowance, 1.5 * first_call_s[own])
@@ -512,8 +529,8 @@ def solve_all(g, args):
         # The last pass, alone: a lane that timed out or whose worker died is solved once
         # more in a fresh subprocess, with no other worker beside it, and only this outcome
         # is kept. A lane timed beside another worker's compilation is not timed on its own
-        # (session 36's map timed out a lane at 30.2 s warm that takes 2 s alone), and a
-        # worker that had compiled many programs can die inside LLVM (its 2048-segment lane).
+        # (a lane can time out at 30 s warm there and take 2 s alone), and a worker that has
+        # compiled many programs can die inside LLVM.
         retry = [int(i) for i in sorted(solve_idx) if out["result"][i] in (TIMEOUT, EXCEPTION)]
         if retry and args.last_pass and args.chunk_timeout > 0:
             for worker in workers:
@@ -633,9 +650,8 @@ def cross_check(g, out, k: int, tol: float, timeout: float, seed: int, budget: f
 # --------------------------------------------------------------------------- outputs
 def write_csv(path, g, out, chk):
     # The case's inputs at full precision (shortest round-trip repr): near the fold a
-    # relative change of 1e-6 in h0 can change the outcome (session 37: the map's
-    # 0.0005477225575051661 ends no_convergence_steep before the loading path's restart,
-    # the 6-digit 0.000547723 edge_folded), so a case re-solved from the CSV is the same.
+    # relative change of 1e-6 in h0 can change the outcome, so a case re-solved from the
+    # CSV is the same case.
     def num(v, spec):
         return format(float(v), spec)
 
@@ -734,7 +750,7 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
     ok = codes == mj.RESULTS.successful
     folded = codes == mj.RESULTS.edge_folded
     numerical = ~ok & ~folded
-    L = ["# Stability map: cold-start solves over the issue-5 grid", ""]
+    L = ["# Stability map: cold-start solves over the grid", ""]
     L += args.machine  # taken when the run started (its commit, load and date)
     L += [
         f"- command: `python benchmarks/stability_map.py {' '.join(args.argv)}`",
@@ -954,10 +970,176 @@ def plot_map(g, out, path):
     plt.close(fig)
 
 
+# --------------------------------------------------------------------------- cross-check
+CROSSCHECK_HEADER = (
+    "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | segments | outcome | force error "
+    "| P0 error | Fm/F | Fm error | edge angle error | membrane_jax (s) | solve_bvp (s) | ref. tol met |"
+)
+
+
+def crosscheck_cases(path: str, min_segments: int) -> list[dict]:
+    """The successes of a map's CSV that were solved on at least `min_segments` segments
+    (copies of an identical nondimensional problem left out), inputs at full precision."""
+    cases = []
+    with open(path, newline="") as fh:
+        for i, row in enumerate(csv.DictReader(fh)):
+            if row["result_name"] != "successful" or int(row["solved_as"]) != i:
+                continue
+            if int(row["segments_expected"]) < min_segments:
+                continue
+            cases.append(dict(
+                contact=row["contact"], gravity=row["gravity"], segments=int(row["segments_expected"]),
+                E=float(row["E"]), depth=float(row["depth"]), h0=float(row["h0"]), a=float(row["a"]),
+                Re=float(row["Re"]), rho=float(row["rho"]), g=float(row["g"]),
+                ratio=float(row["a_over_Re"]),
+            ))  # fmt: skip
+    return cases
+
+
+def _crosscheck_key(c: dict) -> tuple[str, ...]:
+    return (c["contact"], c["gravity"], f"{c['E']:.6g}", f"{c['depth']:.6g}", f"{c['h0']:.6g}",
+            f"{c['ratio']:.6g}")  # fmt: skip
+
+
+def _relative_errors(sol, ref) -> tuple[float, float, float, float]:
+    """Relative differences of force, P0, membrane force and edge angle."""
+    return (
+        abs(float(sol.force) / ref["force"] - 1.0),
+        abs(float(sol.pressure) / ref["pressure"] - 1.0),
+        abs(float(sol.force_membrane) / ref["force_membrane"] - 1.0),
+        abs(float(sol.edge_angle) / ref["alpha0"] - 1.0),
+    )
+
+
+def crosscheck(args) -> int:
+    """`--crosscheck`: re-solve the thin-layer successes of a map's CSV with the current
+    solver (cold start, the segment count it picks) and with SciPy `solve_bvp`
+    (`tests/reference_scipy.py`, tol `--crosscheck-tol`, 4001 initial nodes), and write the
+    relative errors of the force, P0, the membrane force `Fm` and the edge angle.
+
+    Rows are written as they finish (a stopped run keeps what it did; `--resume` keeps the
+    rows already written and solves the rest). Where `solve_bvp` meets only a looser
+    tolerance, the row shows the differences from that looser solution, marked, and it is
+    summarised apart, not counted as compared."""
+    from tests.reference_scipy import reference_solve  # test-only dependency (scipy)
+
+    source = args.crosscheck or os.path.join(args.out, "stability_map.csv")
+    out_path = os.path.join(args.out, "stability_map_crosscheck.md")
+    cases = crosscheck_cases(source, args.crosscheck_segments)[: args.limit]
+    log(f"{len(cases)} cases from {source} (successes at >= {args.crosscheck_segments} segments)")
+    head = [
+        "# Stability map cross-check: membrane_jax against SciPy `solve_bvp`",
+        "",
+        *args.machine,
+        f"- command: `python benchmarks/stability_map.py {' '.join(args.argv)}`",
+        f"- cases: the successes of `{os.path.relpath(source, ROOT)}` at >= {args.crosscheck_segments} "
+        f"shooting segments, re-solved cold; reference `tests/reference_scipy.py`, tol "
+        f"{args.crosscheck_tol:g}, 4001 initial nodes, at most {args.crosscheck_timeout:g} s per case. "
+        "Times include compilation (the first case of each configuration compiles).",
+        "",
+        "`Fm/F` is the membrane's share of the force (the rest, `pi a^2 (P0 + rho g d)`, is the "
+        "liquid's): where it is small the force error says little about the membrane, so the "
+        "membrane force `Fm` and the edge angle are compared on their own.",
+        "",
+        CROSSCHECK_HEADER,
+        "|---" * 16 + "|",
+    ]
+    rows: list[str] = []
+    compared: list[tuple[float, ...]] = []
+    loose: list[tuple[float, ...]] = []
+    done: set = set()
+    if args.resume and os.path.exists(out_path):
+        with open(out_path) as fh:
+            for line in fh:
+                cells = [c.strip() for c in line.strip().strip("|").split("|")]
+                if len(cells) != 16 or cells[0] not in CONTACTS:
+                    continue
+                rows.append(line.rstrip("\n"))
+                done.add((cells[0], cells[1], *(f"{float(x):.6g}" for x in cells[2:6])))
+                errs = tuple(float(cells[i]) for i in (8, 9, 11, 12)) if cells[8] not in ("-", "failed") else ()
+                if cells[7] == "successful":
+                    compared.append(errs)
+                elif cells[7].startswith("successful (reference at tol"):
+                    loose.append(errs)
+        log(f"{len(rows)} rows kept from {out_path}")
+
+    def write() -> None:
+        tail = [""]
+        if compared:
+            e = np.array(compared)
+            tail.append(
+                f"- {len(compared)} compared (both successful): force error worst {e[:, 0].max():.1e}, "
+                f"median {np.median(e[:, 0]):.1e}; P0 worst {e[:, 1].max():.1e}; Fm worst "
+                f"{e[:, 2].max():.1e}; edge angle worst {e[:, 3].max():.1e}; "
+                f"{int((e[:, 0] > 1e-8).sum())} above 1e-8 in the force"
+            )
+        if loose:
+            e = np.array(loose)
+            tail.append(
+                f"- {len(loose)} against a reference that met only a looser tolerance (not counted as "
+                f"compared): force error worst {e[:, 0].max():.1e}, P0 worst {e[:, 1].max():.1e}"
+            )
+        tail.append(f"- {len(rows)} of {len(cases)} cases done")
+        os.makedirs(os.path.dirname(out_path) or ".", exist_ok=True)
+        with open(out_path, "w") as fh:
+            fh.write("\n".join(head + rows + tail) + "\n")
+
+    use_alarm = hasattr(signal, "SIGALRM") and args.crosscheck_timeout > 0
+    for c in cases:
+        if _crosscheck_key(c) in done:
+            continue
+        kw = {k: c[k] for k in ("E", "h0", "depth", "a", "Re", "rho", "g")}
+        t0 = time.perf_counter()
+        sol = mj.solve(contact=c["contact"], throw=False, **kw)
+        jax.block_until_ready(sol.force)
+        t1 = time.perf_counter()
+        old = signal.signal(signal.SIGALRM, _alarm) if use_alarm else None
+        try:
+            if use_alarm:
+                signal.setitimer(signal.ITIMER_REAL, args.crosscheck_timeout)
+            ref = reference_solve(contact=c["contact"], tol=args.crosscheck_tol, n_nodes=4001, **kw)
+        except _Timeout:
+            ref = dict(success=False, tol_met=None, timed_out=True)
+        finally:
+            if use_alarm:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+                signal.signal(signal.SIGALRM, old)
+        t2 = time.perf_counter()
+        ok = bool(sol.success)
+        outcome = name_of(int(sol.result))
+        tol_met = ref.get("tol_met")
+        if ok and ref["success"]:
+            errs = _relative_errors(sol, ref)
+            compared.append(errs)
+        elif ok and tol_met is not None and math.isfinite(tol_met) and not ref.get("folded", False):
+            errs = _relative_errors(sol, ref)
+            loose.append(errs)
+            outcome += f" (reference at tol {tol_met:.0e} only)"
+        else:
+            errs = ()
+            if ok:
+                outcome += " (solve_bvp past the time limit)" if ref.get("timed_out") else " (no reference)"
+        if errs:
+            eF, eP, eM, eA = errs
+            share = float(sol.force_membrane) / float(sol.force)
+            cells = f"{eF:.1e} | {eP:.1e} | {share:.1e} | {eM:.1e} | {eA:.1e}"
+        else:
+            cells = "- | - | - | - | -" if ok else "failed | failed | - | - | -"
+        met = "none" if tol_met is None else f"{tol_met:.0e}"
+        rows.append(
+            f"| {c['contact']} | {c['gravity']} | {c['E']:.6g} | {c['depth']:.6g} | {c['h0']:.6g} | "
+            f"{c['ratio']:.6g} | {c['segments']} | {outcome} | {cells} | {t1 - t0:.1f} | {t2 - t1:.1f} | {met} |"
+        )
+        log(rows[-1])
+        write()
+    write()
+    log(f"wrote {out_path}")
+    return 0
+
+
 # --------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
-    """The command line (its defaults are the harness's settings: `map_recheck.py` uses
-    them too)."""
+    """The command line (its defaults are the harness's settings)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--quick", action="store_true", help="smoke run: 2x2x1x1 grid (16 cases), 2 checks"
@@ -1000,6 +1182,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ref-budget", type=float, default=180.0, help="s for all SciPy checks")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
+    cross = parser.add_argument_group("cross-check of the thin layers against solve_bvp")
+    cross.add_argument(
+        "--crosscheck", nargs="?", const="", default=None, metavar="CSV",
+        help="instead of solving the grid, re-solve the successes of a map's CSV (default: "
+        "OUT/stability_map.csv) on many segments and compare them with SciPy solve_bvp",
+    )  # fmt: skip
+    cross.add_argument("--crosscheck-segments", type=int, default=2048,
+                       help="only cases solved on at least this many segments")
+    cross.add_argument("--crosscheck-tol", type=float, default=1e-9, help="solve_bvp tolerance")
+    cross.add_argument("--crosscheck-timeout", type=float, default=600.0, help="s per solve_bvp reference")
+    cross.add_argument("--limit", type=int, default=None, help="only the first N cases")
+    cross.add_argument("--resume", action="store_true", help="keep the rows already written")
     return parser
 
 
@@ -1013,14 +1207,17 @@ def main(argv=None) -> int:
             f"--workers {args.workers}: must be >= 1, and 1 when --chunk-timeout <= 0 "
             "(in-process solving)"
         )
+    if args.crosscheck is not None:
+        args.machine = machine_lines()
+        return crosscheck(args)
     if args.quick:
         args.points, args.minor_points, args.check, args.dedupe_verify = 2, 1, 2, 1
         args.budget = min(args.budget, 6.0)
     stem = "stability_map_quick" if args.quick else "stability_map"
     os.makedirs(args.out, exist_ok=True)
     paths = {ext: os.path.join(args.out, f"{stem}.{ext}") for ext in ("csv", "md", "png")}
-    # The machine, versions, commit and date as the run starts (until session 38 the
-    # summary took them again at the end: a commit made during a 90-min run was named).
+    # The machine, versions, commit and date as the run starts: a commit made during a
+    # long run must not be named.
     args.machine = machine_lines()
     for line in args.machine:
         print(line)

@@ -1,7 +1,7 @@
-"""Work-precision benchmark: run time against the error of force and P0 (issue 5, items 1, 4).
+"""Work-precision benchmark: run time against the error of the force and of P0.
 
-For several diffrax solvers and a ladder of `rtol`, on a fixed set of representative
-cases (stick and slip, gravity on, h0 = 1 mm, E 1e5-1e7 Pa, depth 1-12 mm), measures
+What it measures. For several diffrax solvers and a ladder of `rtol`, on a fixed set of
+representative cases (stick and slip, gravity on, h0 = 1 mm, E 1e5-1e7 Pa, depth 1-12 mm):
 
 - the warm time of a single solve (each stick case alone, best of `--repeats`),
 - the warm time per case of a batch (one batched call per contact law, best of repeats),
@@ -9,41 +9,42 @@ cases (stick and slip, gravity on, h0 = 1 mm, E 1e5-1e7 Pa, depth 1-12 mm), meas
 - the largest relative error of the force and of `P0` against two tight references:
   membrane_jax itself (dopri8, rtol 1e-13) and SciPy `solve_bvp` at tol 1e-10
   (`tests/reference_scipy.py`, independent collocation); both are reported, and so is
-  their mutual disagreement;
+  their mutual disagreement.
 
 SciPy `solve_bvp` at several tolerances on the same cases is the peer, timed in the same
-run. Scaling (item 4): time per case against the batch size (1, 10, 100, 1000, 10^4;
-10^5 with `--big`, meant for a GPU: ~7 min more on the 2-core CPU) and against the
-number of shooting segments (16-128), at the default settings of `membrane_jax.solve`
-(whatever they are when this runs).
+run. The scaling part times a case against the batch size (1, 10, 100, 1000, 10^4; 10^5
+with `--big`, meant for an accelerator: ~16 min more on the 2-core CPU) and against the
+number of shooting segments (16-128), at the default settings of `membrane_jax.solve`.
 
 Compilation dominates: every distinct (solver, contact, batch shape, segment count)
 compiles once per process (~20-60 s on the 2-core CPU machine). The tolerances are traced
-values in the compiled programs (session 33; until then every rtol compiled programs of
-its own, and the full run took 20 min), so the rtol ladder of one solver shares its
-programs: only the first rtol of each solver pays the compile, and the compile columns
-of the others show the first call's run. The default solver's ladder runs first, on the
-programs the references (same solver, rtol 1e-13) compiled, and the scaling sections
-(default settings) reuse its single-case and 4-case programs. kvaerno5 runs on the stick
-cases only, batched.
+values in the compiled programs, so the rtol ladder of one solver shares its programs:
+only the first rtol of each solver pays the compile, and the compile columns of the others
+show the first call's run. The default solver's ladder runs first, on the programs the
+references (same solver, rtol 1e-13) compiled, and the scaling sections (default settings)
+reuse its single-case and 4-case programs. kvaerno5 runs on the stick cases only, batched.
 The plan is printed with an estimate before anything runs.
 
-Outputs (under `--out`, default benchmarks/results/): work_precision.md (tables, machine
-and versions, the fastest setting that meets 1e-8 on the force), work_precision.png
-(time against error, log-log, one line per method), work_precision.json (raw numbers);
-the scaling part alone writes work_precision_scaling.{md,json}.
+How long, on the 2-core CPU machine with nothing else running: the precision part ~5.5
+min, the scaling part ~5.5 min (~23 min with `--big`), `--quick` ~2 min.
+
+Where it writes (under `--out`, default `benchmarks/results/`): `work_precision.md`
+(tables, machine and versions, the fastest setting that meets 1e-8 on the force),
+`work_precision.png` (time against error, log-log, one line per method) and
+`work_precision.json` (raw numbers); the scaling part alone writes
+`work_precision_scaling.{md,json}`.
 
 Two parts, one command each (`--part`): `precision` (the default: references, the
-SciPy peer, the solver/rtol ladder, single and batched; items 1-2) and `scaling` (the
-references, SciPy at the reference tolerance for the speed-up, the batch sizes and the
-segment counts; item 4). `--part all` runs both in one process, sharing the default
-solver's programs between them (one compile fewer).
+SciPy peer, the solver/rtol ladder, single and batched) and `scaling` (the references,
+SciPy at the reference tolerance for the speed-up, the batch sizes and the segment
+counts). `--part all` runs both in one process, sharing the default solver's programs
+between them (one compile fewer).
 
 Usage:
-  python benchmarks/work_precision.py                  # precision part (~5.5 min on 2 CPU cores)
-  python benchmarks/work_precision.py --part scaling   # scaling part (~5.5 min)
+  python benchmarks/work_precision.py                  # precision part
+  python benchmarks/work_precision.py --part scaling   # scaling part
   python benchmarks/work_precision.py --part all       # both, one process (~10 min)
-  python benchmarks/work_precision.py --quick          # smoke run: 2 cases, dopri8 at 1e-10 (~2 min)
+  python benchmarks/work_precision.py --quick          # smoke run: 2 cases, dopri8 at 1e-10
   options: --solvers ... --rtols ... --implicit-rtols ... --implicit-contacts ...
            --repeats N --batch-sizes ... --big (adds 10^5) --segments ... --out DIR
 """
