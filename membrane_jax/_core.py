@@ -1,0 +1,690 @@
+"""The solver core: one discretisation, one Newton root finder, one continuation driver.
+
+Everything here is pure and jittable: nondimensional inputs in (`a/Re`, `d/Re`, the
+gravity number `G`, the contact law as data), root, result code and outputs out. The
+same program serves a concrete call, `jit`, `vmap`, `grad` and `jacfwd`.
+
+- **Discretisation** (`residual`): multiple shooting on a fixed mesh of `N` segments
+  in the mesh coordinate `u` (`docs/numerics.md`), one explicit Runge-Kutta step of
+  order 8 (Dormand-Prince) per segment (`Mesh.substeps` steps, if more). The unknowns are
+  the scaled states at all `N + 1` nodes and the globals `P0` and `rho = a/R0 - 1`;
+  the residuals are 4 rows at the punch edge (depth, volume origin, `R0`, the contact
+  law), 5 continuity rows per segment and 3 at the clamp. The contact law changes one
+  row only, so every law runs the same program.
+- **Linear algebra** (`BlockSolver`): the Jacobian is block bidiagonal with two
+  dense global columns. It is recovered from 12 Jacobian-vector products (nodes
+  coloured even/odd) and factored by a structured orthogonal (Householder) sweep along
+  the mesh, which is stable across the exponentially growing and decaying modes of
+  thin gravity layers where condensing into single shooting overflows. The transposed
+  solve (for reverse-mode derivatives) reuses the same factors.
+- **Newton** (`DampedNewton`, an `optimistix.AbstractRootFinder`): Newton steps damped
+  by Deuflhard's natural monotonicity test (the simplified correction must shrink).
+- **Continuation** (`continue_to_target`): a predictor-corrector along a path in the
+  parameters, from an easy problem to the target; the path is data (`Path`).
+- **Derivative**: `optx.root_find` with `ImplicitAdjoint(linear_solver=BlockSolver())`
+  at the returned root; the continuation is not differentiated.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from ._custom_types import Array
+from ._material import AbstractMaterial, NeoHookean
+from ._ode import mesh_map, rhs_R, rhs_u
+
+STICK, SLIP, ROUNDED = 0, 1, 2
+CONTACT_CODES = {"stick": STICK, "slip": SLIP, "rounded": ROUNDED}
+N_STATE = 5  # e_s, e_phi, alpha, z, V
+N_GLOBAL = 2  # P0, rho = a/R0 - 1
+N_LEFT = 4
+N_RIGHT = 3
+BLOCK = N_STATE + N_GLOBAL
+
+
+class Mesh(eqx.Module):
+    """The discretisation (static: each distinct mesh is a compiled program).
+
+    **Arguments:**
+
+    - `n_segments`: shooting segments on `R0 <= R <= Re`.
+    - `substeps`: Runge-Kutta steps per segment.
+    - `cluster`: node clustering `beta` in [0, 1) towards both ends
+      (`R = R0 + (Re - R0) g(u)`, `g(u) = u - beta sin(2 pi u) / (2 pi)`).
+    - `material`: the strain-energy law.
+    """
+
+    n_segments: int = eqx.field(static=True)
+    substeps: int = eqx.field(static=True, default=1)
+    cluster: float = eqx.field(static=True, default=0.7)
+    material: AbstractMaterial = eqx.field(static=True, default=NeoHookean())
+
+    @property
+    def n_unknowns(self) -> int:
+        return N_STATE * (self.n_segments + 1) + N_GLOBAL
+
+    def nodes(self) -> Array:
+        return jnp.linspace(0.0, 1.0, self.n_segments + 1)
+
+    def refined(self) -> "Mesh":
+        return Mesh(2 * self.n_segments, self.substeps, self.cluster, self.material)
+
+
+class Problem(eqx.Module):
+    """One nondimensional problem (one lane; every field a traced scalar or vector).
+
+    `theta` blends the edge law from the rounded edge (0) to the contact law (1).
+    `scale` holds the magnitudes of `(e_s, e_phi, alpha, z, V)` and `pressure_scale`
+    that of `P0`; the unknowns are divided by them, and they are held fixed
+    (not differentiated) during a solve.
+    """
+
+    a: Array
+    delta: Array
+    G: Array
+    contact: Array
+    theta: Array
+    scale: Array
+    pressure_scale: Array
+
+    def at(self, delta=None, G=None, theta=None) -> "Problem":
+        return Problem(
+            a=self.a,
+            delta=self.delta if delta is None else delta,
+            G=self.G if G is None else G,
+            contact=self.contact,
+            theta=self.theta if theta is None else theta,
+            scale=self.scale,
+            pressure_scale=self.pressure_scale,
+        )
+
+
+# ---------------------------------------------------------------------------------
+# Discretisation.
+
+_TABLEAU = diffrax.Dopri8.tableau
+
+
+def _rk_coefficients():
+    t = _TABLEAU
+    n = len(t.b_sol)
+    if t.fsal and float(t.b_sol[-1]) == 0.0:
+        n -= 1  # the FSAL stage has zero weight
+    a = np.zeros((n, n))
+    for i in range(1, n):
+        a[i, :i] = np.asarray(t.a_lower[i - 1], dtype=float)[:i]
+    c = np.concatenate([[0.0], np.asarray(t.c, dtype=float)])[:n]
+    b = np.asarray(t.b_sol, dtype=float)[:n]
+    return a, c, b
+
+
+_RK_A, _RK_C, _RK_B = _rk_coefficients()
+
+
+def rk_step(f, t0, h, y0):
+    """One explicit Runge-Kutta step (order 8); stages in a `fori_loop` so that the
+    vector field is traced once."""
+    n = _RK_B.shape[0]
+    a, c, b = (jnp.asarray(v, jnp.result_type(y0)) for v in (_RK_A, _RK_C, _RK_B))
+
+    def stage(i, ks):
+        return ks.at[..., i].set(f(t0 + c[i] * h, y0 + h * (ks @ a[i])))
+
+    ks = jax.lax.fori_loop(0, n, stage, jnp.zeros(y0.shape + (n,), y0.dtype))
+    return y0 + h * (ks @ b)
+
+
+def globals_of(p: Array, problem: Problem):
+    """`(P0, rho, R0)` from the scaled globals."""
+    P0 = p[0] * problem.pressure_scale
+    rho = p[1] * problem.scale[1]
+    return P0, rho, problem.a / (1.0 + rho)
+
+
+def segment_end(mesh: Mesh, u0, u1, y0, P0, R0, problem: Problem, steps: int | None = None):
+    """Scaled state at `u1` from `y0` at `u0` after `steps` (default `mesh.substeps`) steps."""
+    steps = mesh.substeps if steps is None else steps
+    h = (u1 - u0) / steps
+
+    def f(u, y):
+        return rhs_u(u, y, P0, R0, problem.G, problem.scale, mesh.cluster, mesh.material)
+
+    y = y0
+    for i in range(steps):
+        y = rk_step(f, u0 + i * h, h, y)
+    return y
+
+
+def split(mesh: Mesh, x: Array) -> tuple[Array, Array]:
+    """Scaled node states `(N + 1, 5)` and scaled globals `(2,)`."""
+    n = N_STATE * (mesh.n_segments + 1)
+    return x[:n].reshape(mesh.n_segments + 1, N_STATE), x[n:]
+
+
+def tension_under_punch(material: AbstractMaterial, e: Array) -> Array:
+    """Equibiaxial tension (/ C) of the flat part under a frictionless punch."""
+    return material.tensions_from_strains(e, e)[0]
+
+
+def edge_rows(mesh: Mesh, y0: Array, p: Array, problem: Problem) -> Array:
+    """The 4 residual rows at the punch edge (scaled state `y0`)."""
+    sc = problem.scale
+    e_s, e_phi, alpha = y0[0] * sc[0], y0[1] * sc[1], y0[2] * sc[2]
+    _, rho, _ = globals_of(p, problem)
+    theta = problem.theta
+    T_s, _ = mesh.material.tensions_from_strains(e_s, e_phi)
+    corner = tension_under_punch(mesh.material, rho) - T_s * jnp.cos(alpha)  # A4
+    rounded = e_s - rho
+    law = jnp.select(
+        [problem.contact == STICK, problem.contact == SLIP],
+        [rho - (1.0 - theta) * e_s, (1.0 - theta) * rounded + theta * corner],
+        rounded,
+    )
+    return jnp.stack([y0[3] + problem.delta / sc[3], y0[4], (e_phi - rho) / sc[1], law / sc[0]])
+
+
+def clamp_rows(yN: Array, problem: Problem) -> Array:
+    """The 3 residual rows at the clamp: `z = 0`, `lam_phi = 1`, zero volume change."""
+    volume = jnp.pi * problem.a**2 * problem.delta / problem.scale[4]
+    return jnp.stack([yN[3], yN[1], yN[4] - volume])
+
+
+def residual(x: Array, args) -> Array:
+    """The discrete residual, rows `[edge (4), continuity (5 N), clamp (3)]`; zero at
+    the root. `args = (mesh, problem)`."""
+    mesh, problem = args
+    Y, p = split(mesh, x)
+    P0, _, R0 = globals_of(p, problem)
+    u = mesh.nodes()
+    ends = jax.vmap(lambda u0, u1, y: segment_end(mesh, u0, u1, y, P0, R0, problem))(u[:-1], u[1:], Y[:-1])
+    return jnp.concatenate(
+        [edge_rows(mesh, Y[0], p, problem), (Y[1:] - ends).reshape(-1), clamp_rows(Y[-1], problem)]
+    )
+
+
+# ---------------------------------------------------------------------------------
+# Structured linear algebra.
+
+
+def _householder(M: Array) -> tuple[Array, Array]:
+    """Full QR `M = Q R` of a small tall matrix by Householder reflections (unrolled;
+    no LAPACK call, which is slow when batched under `vmap` on the CPU)."""
+    m, n = M.shape
+    rows = jnp.arange(m)
+    Q = jnp.eye(m, dtype=M.dtype)
+    R = M
+    for j in range(min(n, m - 1)):
+        x = jnp.where(rows >= j, R[:, j], 0.0)
+        norm = jnp.sqrt(x @ x)
+        sign = jnp.where(R[j, j] >= 0.0, 1.0, -1.0)
+        v = x.at[j].add(sign * norm)
+        vv = v @ v
+        beta = jnp.where(vv > 0.0, 2.0 / jnp.where(vv > 0.0, vv, 1.0), 0.0)
+        R = R - beta * jnp.outer(v, v @ R)
+        Q = Q - beta * jnp.outer(Q @ v, v)
+    return Q, R
+
+
+class Factors(eqx.Module):
+    """The Jacobian factored by the orthogonal sweep (`factor`)."""
+
+    Q: Array  # (N, 11, 11) orthogonal transform of each step
+    U: Array  # (N, 7, 7) upper triangular
+    V: Array  # (N, 7, 7)
+    Qf: Array  # (7, 7) QR of the final square system
+    Rf: Array  # (7, 7)
+
+
+def blocks_from_jvp(n_segments: int, jvp) -> tuple[Array, ...]:
+    """The Jacobian's blocks from 12 products `jvp(v) = J v`: the node columns
+    coloured even/odd (a node touches only its two neighbouring continuity blocks)
+    and the two global columns."""
+    N = n_segments
+    n = N_STATE * (N + 1) + N_GLOBAL
+    probes = np.zeros((2 * N_STATE + N_GLOBAL, n))
+    for color in range(2):
+        for i in range(N_STATE):
+            probes[N_STATE * color + i, N_STATE * np.arange(color, N + 1, 2) + i] = 1.0
+    for g in range(N_GLOBAL):
+        probes[2 * N_STATE + g, N_STATE * (N + 1) + g] = 1.0
+    out = jax.vmap(jvp)(jnp.asarray(probes))  # (12, m)
+    node = out[: 2 * N_STATE].reshape(2, N_STATE, -1)  # (color, component, row)
+    glob = out[2 * N_STATE :]  # (2, row)
+    cont = slice(N_LEFT, N_LEFT + N_STATE * N)
+    even = node[0, :, cont].reshape(N_STATE, N, N_STATE)  # (component, k, row in block)
+    odd = node[1, :, cont].reshape(N_STATE, N, N_STATE)
+    k_even = (jnp.arange(N) % 2 == 0)[None, :, None]
+    D = jnp.where(k_even, even, odd).transpose(1, 2, 0)  # d cont_k / d Y_k
+    E = jnp.where(k_even, odd, even).transpose(1, 2, 0)  # d cont_k / d Y_k+1
+    F = glob[:, cont].reshape(N_GLOBAL, N, N_STATE).transpose(1, 2, 0)
+    L = jnp.concatenate([node[0, :, :N_LEFT].T, glob[:, :N_LEFT].T], axis=1)
+    R = jnp.concatenate([node[N % 2, :, -N_RIGHT:].T, glob[:, -N_RIGHT:].T], axis=1)
+    return L, D, E, F, R
+
+
+def factor(L, D, E, F, R) -> Factors:
+    """Factor the Jacobian by a sweep of orthogonal transforms from the punch to the
+    clamp: at each segment the 4 rows carried on `z_k` and the segment's 5 continuity
+    rows (and 2 rows `p_k+1 = p_k` that carry the globals along) are triangularised in
+    `z_k`, leaving 4 rows on `z_k+1` for the next segment."""
+    eye_g = jnp.eye(N_GLOBAL, dtype=D.dtype)
+    zeros_gs = jnp.zeros((N_GLOBAL, N_STATE), D.dtype)
+    lower = jnp.concatenate([zeros_gs, -eye_g], axis=1)
+    upper = jnp.concatenate([zeros_gs, eye_g], axis=1)
+
+    def step(S, blk):
+        Dk, Ek, Fk = blk
+        left = jnp.concatenate([S, jnp.concatenate([Dk, Fk], axis=1), lower], axis=0)
+        right = jnp.concatenate(
+            [jnp.zeros((N_LEFT, BLOCK), D.dtype), jnp.concatenate([Ek, jnp.zeros((N_STATE, N_GLOBAL), D.dtype)], axis=1), upper],
+            axis=0,
+        )
+        Q, Rk = _householder(left)
+        QtR = Q.T @ right
+        return QtR[BLOCK:], (Q, Rk[:BLOCK], QtR[:BLOCK])
+
+    SN, (Q, U, V) = jax.lax.scan(step, L, (D, E, F))
+    Qf, Rf = _householder(jnp.concatenate([SN, R], axis=0))
+    return Factors(Q=Q, U=U, V=V, Qf=Qf, Rf=Rf)
+
+
+def _upper_solve(U, b):
+    return jsl.solve_triangular(U, b, lower=False)
+
+
+def solve_factored(f: Factors, r: Array) -> Array:
+    """`J^-1 r` (`r` in the residual's row layout; result in the unknowns' layout)."""
+    N = f.Q.shape[0]
+    rl, rc, rr = r[:N_LEFT], r[N_LEFT : N_LEFT + N_STATE * N].reshape(N, N_STATE), r[-N_RIGHT:]
+    pad = jnp.zeros(N_GLOBAL, r.dtype)
+
+    def forward(s, inp):
+        Qk, rck = inp
+        q = Qk.T @ jnp.concatenate([s, rck, pad])
+        return q[BLOCK:], q[:BLOCK]
+
+    sN, v = jax.lax.scan(forward, rl, (f.Q, rc))
+    zN = _upper_solve(f.Rf, f.Qf.T @ jnp.concatenate([sN, rr]))
+
+    def backward(z, inp):
+        Uk, Vk, vk = inp
+        zk = _upper_solve(Uk, vk - Vk @ z)
+        return zk, zk
+
+    _, Z = jax.lax.scan(backward, zN, (f.U, f.V, v), reverse=True)
+    return jnp.concatenate([Z[:, :N_STATE].reshape(-1), zN])
+
+
+def solve_factored_transpose(f: Factors, b: Array) -> Array:
+    """`J^-T b` (`b` in the unknowns' layout; result in the residual's row layout)."""
+    N = f.Q.shape[0]
+    bY = b[: N_STATE * (N + 1)].reshape(N + 1, N_STATE)
+    bp = b[N_STATE * (N + 1) :]
+    c = jnp.concatenate([bY, jnp.zeros((N + 1, N_GLOBAL), b.dtype)], axis=1)
+    c = c.at[N, N_STATE:].set(bp)
+
+    def forward(g_prev_term, inp):
+        Uk, Vk, ck = inp
+        gk = jsl.solve_triangular(Uk, ck - g_prev_term, lower=False, trans="T")
+        return Vk.T @ gk, gk
+
+    last_term, g = jax.lax.scan(forward, jnp.zeros(BLOCK, b.dtype), (f.U, f.V, c[:N]))
+    # Final system: (Qf Rf)^T gN = c_N - V_{N-1}^T g_{N-1}.
+    gN = f.Qf @ jsl.solve_triangular(f.Rf, c[N] - last_term, lower=False, trans="T")
+
+    def backward(carried, inp):
+        Qk, gk = inp
+        w = Qk @ jnp.concatenate([gk, carried])
+        return w[:N_LEFT], w[N_LEFT : N_LEFT + N_STATE]
+
+    w_left, w_cont = jax.lax.scan(backward, gN[:N_LEFT], (f.Q, g), reverse=True)
+    return jnp.concatenate([w_left, w_cont.reshape(-1), gN[N_LEFT:]])
+
+
+class BlockSolver(lx.AbstractLinearSolver):
+    """A lineax solver for the shooting Jacobian (square; rows and unknowns in the
+    layout of `residual`): blocks from coloured Jacobian-vector products, the
+    orthogonal sweep `factor`, and its transpose for reverse-mode derivatives."""
+
+    n_segments: int = eqx.field(static=True)
+
+    def init(self, operator, options):
+        del options
+        return factor(*blocks_from_jvp(self.n_segments, operator.mv)), False
+
+    def compute(self, state, vector, options):
+        del options
+        factors, transposed = state
+        solve = solve_factored_transpose if transposed else solve_factored
+        x = solve(factors, vector)
+        ok = jnp.all(jnp.isfinite(x))
+        return x, lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.singular), {}
+
+    def transpose(self, state, options):
+        factors, transposed = state
+        return (factors, not transposed), {}
+
+    def conj(self, state, options):
+        return state, {}
+
+    def assume_full_rank(self):
+        return True
+
+    # Older lineax versions ask these instead of `assume_full_rank`.
+    def allow_dependent_columns(self, operator):
+        return False
+
+    def allow_dependent_rows(self, operator):
+        return False
+
+
+# ---------------------------------------------------------------------------------
+# Damped Newton.
+
+
+def _rms(v: Array) -> Array:
+    return jnp.sqrt(jnp.mean(v**2))
+
+
+class _NewtonState(eqx.Module):
+    step_size: Array  # rms of the last full correction
+    damping: Array  # the last accepted damping factor
+    evaluations: Array  # residual evaluations
+    converged: Array
+    failed: Array
+
+
+class DampedNewton(optx.AbstractRootFinder):
+    """Newton's method damped by the natural monotonicity test (Deuflhard): a trial
+    point `y - lam dy` is accepted when its simplified correction `J^-1 F(trial)`
+    (same factors) is smaller than `(1 - lam/4) |dy|`; otherwise `lam` is quartered
+    (down to `min_damping`, then the solve fails). Converged when a full step's
+    simplified correction is below `atol` (rms of the scaled unknowns)."""
+
+    rtol: float
+    atol: float
+    norm: object = eqx.field(static=True, default=_rms)
+    n_segments: int = eqx.field(static=True, default=16)
+    min_damping: float = eqx.field(static=True, default=1.0 / 256.0)
+    trials: int = eqx.field(static=True, default=5)
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        dtype = y.dtype
+        return _NewtonState(
+            step_size=jnp.array(jnp.inf, dtype),
+            damping=jnp.array(1.0, dtype),
+            evaluations=jnp.array(0),
+            converged=jnp.array(False),
+            failed=jnp.array(False),
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        f, lin = jax.linearize(lambda v: fn(v, args)[0], y)
+        factors = factor(*blocks_from_jvp(self.n_segments, lin))
+        dy = solve_factored(factors, f)
+        size = self.norm(dy)
+        finite = jnp.isfinite(size)
+        lam0 = jnp.minimum(1.0, 4.0 * state.damping)
+
+        def trial_cond(c):
+            lam, _, _, ok, i = c
+            return ~ok & (i < self.trials) & (lam >= self.min_damping) & finite
+
+        def trial_body(c):
+            lam, _, _, _, i = c
+            trial = y - lam * dy
+            ft = fn(trial, args)[0]
+            dbar = solve_factored(factors, ft)
+            sbar = self.norm(dbar)
+            ok = jnp.isfinite(sbar) & (sbar <= (1.0 - 0.25 * lam) * size)
+            lam_next = jnp.where(ok, lam, lam / 4.0)
+            return lam_next, trial, sbar, ok, i + 1
+
+        lam, trial, sbar, ok, n_trials = jax.lax.while_loop(
+            trial_cond, trial_body, (lam0, y, jnp.array(jnp.inf, y.dtype), jnp.array(False), 0)
+        )
+        converged = ok & (lam == 1.0) & (sbar <= self.atol)
+        # A converged full step: take the simplified correction too (it is free).
+        new_y = jnp.where(ok, trial, y)
+        new_state = _NewtonState(
+            step_size=size,
+            damping=jnp.where(ok, lam, state.damping),
+            evaluations=state.evaluations + 1 + n_trials,
+            converged=converged | (finite & (size <= 0.01 * self.atol)),
+            failed=~ok & ~(finite & (size <= 0.01 * self.atol)),
+        )
+        return new_y, new_state, None
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done = state.converged | state.failed
+        result = optx.RESULTS.where(state.failed, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful)
+        return done, result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {"evaluations": state.evaluations}
+
+
+def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differentiable: bool = False):
+    """Damped Newton on `residual` from `x0`: `(root, converged, evaluations)`.
+
+    With `differentiable`, the root carries the implicit derivative with respect to
+    `problem` (`ImplicitAdjoint` with `BlockSolver`, at the root)."""
+    solver = DampedNewton(rtol=0.0, atol=tol, n_segments=mesh.n_segments)
+    adjoint = optx.ImplicitAdjoint(linear_solver=BlockSolver(mesh.n_segments))
+    sol = optx.root_find(
+        residual,
+        solver,
+        x0,
+        args=(mesh, problem),
+        max_steps=max_steps,
+        throw=False,
+        adjoint=adjoint,
+    )
+    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+    return sol.value, ok, sol.state.evaluations
+
+
+# ---------------------------------------------------------------------------------
+# Cold start.
+
+
+def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool):
+    """Guessed node states (physical, `(N + 1, 5)`), `P0` and `rho` for one lane.
+
+    The profile is the membrane under uniform tension on the liquid
+    (`_guess.profile_guess`); `refined` adds the in-plane displacement and a
+    variable tension (`_guess.refine_profile`), far closer at large depth. Unrefined,
+    material points move vertically (`lam_s = 1 / cos(alpha)`), except in a thin
+    gravity layer, where the strains are the uniform ones of the guess's tension.
+    Not differentiated."""
+    from ._guess import profile_guess, refine_profile
+
+    a, delta, G, theta = jax.lax.stop_gradient((a, delta, G, theta))
+    N = mesh.n_segments
+    per_segment = max(2, -(-2048 // N))
+    u = jnp.linspace(0.0, 1.0, N * per_segment + 1)
+    g, _ = mesh_map(u, mesh.cluster)
+    R = a + (1.0 - a) * g
+    z, dz, e_mean, T_guess, P0 = profile_guess(R[None], a, delta, G)
+    z, dz, e_mean, T_guess, P0 = z[0], dz[0], e_mean[0], T_guess[0], P0[0]
+    free = jnp.where(contact == STICK, 1.0 - theta, 1.0)
+    if refined:
+        edge_law = jnp.where(contact == STICK, theta, 0.0)
+        e_s, e_phi, alpha, z, P0 = refine_profile(R, z, a, delta, G, edge_law, mesh.material)
+    else:
+        alpha = jnp.arctan(dz)
+        e_s = jnp.sqrt(1.0 + dz**2) - 1.0
+        e_phi0 = free * e_mean
+        k = jnp.sqrt(G / T_guess)
+        thin = k * (1.0 - a) > THIN_LAYER_DECAY
+        _, stiffness, _ = mesh.material.tension_s_derivatives_from_strains(jnp.zeros(()), jnp.zeros(()))
+        e_layer = T_guess / stiffness
+        e_s = jnp.where(thin, jnp.full_like(e_s, e_layer), e_s)
+        e_phi0 = jnp.where(thin, free * e_layer, e_phi0)
+        e_phi = e_phi0 * (1.0 - g)
+        e_s = e_s.at[0].set(jnp.where(contact == STICK, e_s[0], jnp.where(thin, e_s[0], e_phi0)))
+    r = R * (1.0 + e_phi)
+    dr = jnp.gradient(r) / jnp.gradient(R)
+    f = 2.0 * jnp.pi * r * z * dr
+    V = jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (f[1:] + f[:-1]) * jnp.diff(R))])
+    nodes = jnp.stack([e_s, e_phi, alpha, z, V], axis=1)[::per_segment]
+    return nodes, P0, e_phi[0]
+
+
+# Beyond this many decay lengths `1/k` in `Re - a` the unrefined guess takes the
+# strains of the gravity layer's tension instead of the slope's (see `cold_start`).
+THIN_LAYER_DECAY = 20.0
+
+
+def scales_of(nodes: Array, P0: Array, a, delta) -> tuple[Array, Array]:
+    """Fixed magnitudes of the state components and of `P0`, from a guess."""
+    tiny = 1e-300
+    e = jnp.maximum(jnp.max(jnp.abs(nodes[:, :2])), tiny)
+    alpha = jnp.maximum(jnp.max(jnp.abs(nodes[:, 2])), tiny)
+    state = jnp.stack([e, e, alpha, delta, jnp.pi * a**2 * delta])
+    return jax.lax.stop_gradient(state), jax.lax.stop_gradient(jnp.maximum(jnp.abs(P0), alpha**3))
+
+
+def pack(nodes: Array, P0: Array, rho: Array, problem: Problem) -> Array:
+    """Scaled unknowns from physical node states, `P0` and `rho`."""
+    return jnp.concatenate(
+        [(nodes / problem.scale).reshape(-1), jnp.stack([P0 / problem.pressure_scale, rho / problem.scale[1]])]
+    )
+
+
+# ---------------------------------------------------------------------------------
+# Continuation.
+
+
+class Budget(eqx.Module):
+    """Work limits and tolerances of the continuation (static; see docs/numerics.md).
+
+    - `direct_evals`: Newton iterations for the direct attempt on the target.
+    - `step_evals`: Newton iterations per continuation step (corrector).
+    - `max_steps`: continuation steps (corrector solves), attempts included.
+    - `first_step`, `min_step`: the path step after the start, and the smallest one.
+    - `path_tol`: Newton tolerance at intermediate points of the path.
+    """
+
+    direct_evals: int = eqx.field(static=True, default=10)
+    step_evals: int = eqx.field(static=True, default=8)
+    max_steps: int = eqx.field(static=True, default=40)
+    first_step: float = eqx.field(static=True, default=0.25)
+    min_step: float = eqx.field(static=True, default=1e-3)
+    path_tol: float = eqx.field(static=True, default=1e-7)
+
+
+_RUNNING, _DONE, _FAILED = 0, 1, 2
+_DIRECT, _START, _PATH = 0, 1, 2
+
+
+def path_problem(target: Problem, s):
+    """The problem at `s` in [0, 1] on the path from the easy problem (rounded edge,
+    no gravity) to `target`: the edge law blends linearly, `G` grows like `s^2`
+    (so that the decay number `k (Re - a)` grows linearly)."""
+    return target.at(G=target.G * s**2, theta=target.theta * s)
+
+
+class Continuation(eqx.Module):
+    x: Array
+    x_prev: Array
+    s: Array
+    s_prev: Array
+    have_prev: Array
+    ds: Array
+    mode: Array
+    status: Array
+    evaluations: Array
+    steps: Array
+    max_alpha: Array
+
+
+def continue_to_target(mesh: Mesh, target: Problem, x_direct: Array, x_start: Array, tol, budget: Budget):
+    """Predictor-corrector continuation from the easy problem to `target`.
+
+    First a direct attempt on the target from `x_direct`; if it fails, the easy problem
+    from `x_start`, then steps along `path_problem` with a secant predictor, halving the
+    step on a failed corrector and doubling it after a quick one. Stops when an accepted
+    state has its edge angle at pi/2 (a fold). One lane; not differentiated.
+
+    **Returns:** `(x, status, evaluations, max_alpha)` with status 1 done, 2 failed.
+    """
+
+    def cond(c: Continuation):
+        return (c.status == _RUNNING) & (c.steps < budget.max_steps)
+
+    def body(c: Continuation):
+        direct, start = c.mode == _DIRECT, c.mode == _START
+        s_try = jnp.where(direct, 1.0, jnp.where(start, 0.0, jnp.minimum(1.0, c.s + c.ds)))
+        slope = (c.x - c.x_prev) / jnp.where(c.have_prev, c.s - c.s_prev, 1.0)
+        predicted = c.x + jnp.where(c.have_prev, s_try - c.s, 0.0) * slope
+        x0 = jnp.where(direct, x_direct, jnp.where(start, x_start, predicted))
+        problem = path_problem(target, s_try)
+        at_target = s_try >= 1.0
+        x, ok, evals = newton(mesh, problem, x0, jnp.where(at_target, tol, budget.path_tol), budget.direct_evals)
+        alpha0 = x[2] * target.scale[2]
+        folded = ok & (alpha0 >= 0.5 * jnp.pi)
+        quick = evals <= 4
+        # Mode transitions.
+        mode = jnp.where(direct, jnp.where(ok, _DIRECT, _START), jnp.where(start & ok, _PATH, c.mode))
+        status = jnp.where(
+            folded | (ok & at_target & ~start),
+            _DONE,
+            jnp.where(start & ~ok, _FAILED, _RUNNING),
+        )
+        accept = ok & ~direct
+        ds_next = jnp.where(
+            start, budget.first_step, jnp.where(ok, jnp.where(quick, 2.0 * c.ds, c.ds), 0.25 * c.ds)
+        )
+        status = jnp.where((c.mode == _PATH) & ~ok & (ds_next < budget.min_step), _FAILED, status)
+        new = Continuation(
+            x=jnp.where(accept | (direct & ok), x, c.x),
+            x_prev=jnp.where(accept, c.x, c.x_prev),
+            s=jnp.where(accept, s_try, c.s),
+            s_prev=jnp.where(accept, c.s, c.s_prev),
+            have_prev=jnp.where(accept, ~start, c.have_prev),
+            ds=jnp.where(direct, c.ds, ds_next),
+            mode=mode,
+            status=status,
+            evaluations=c.evaluations + evals,
+            steps=c.steps + 1,
+            max_alpha=jnp.where(ok, jnp.maximum(c.max_alpha, jnp.abs(alpha0)), c.max_alpha),
+        )
+        return new
+
+    z = jnp.zeros((), x_direct.dtype)
+    init = Continuation(
+        x=x_direct,
+        x_prev=x_direct,
+        s=z,
+        s_prev=z,
+        have_prev=jnp.array(False),
+        ds=jnp.asarray(budget.first_step, x_direct.dtype),
+        mode=jnp.array(_DIRECT),
+        status=jnp.array(_RUNNING),
+        evaluations=jnp.array(0),
+        steps=jnp.array(0),
+        max_alpha=z,
+    )
+    out = jax.lax.while_loop(cond, body, init)
+    status = jnp.where(out.status == _RUNNING, _FAILED, out.status)
+    return out.x, status, out.evaluations, out.max_alpha
+
+
+def target_problem(mesh: Mesh, a, delta, G, contact):
+    """The target problem with its scales, and the two cold starts (direct, easy)."""
+    one = jnp.ones((), jnp.result_type(float))
+    nodes, P0, rho = cold_start(mesh, a, delta, G, contact, one, refined=True)
+    scale, pressure_scale = scales_of(nodes, P0, a, delta)
+    target = Problem(a=a, delta=delta, G=G, contact=contact, theta=one, scale=scale, pressure_scale=pressure_scale)
+    x_direct = pack(nodes, P0, rho, target)
+    nodes0, P00, rho0 = cold_start(mesh, a, delta, 0.0 * G, contact, 0.0 * one, refined=False)
+    x_start = pack(nodes0, P00, rho0, target)
+    return target, x_direct, x_start
