@@ -3,7 +3,7 @@
 Data flow:
 
 1. The data are checked in NumPy (`check_data`) before anything is traced.
-2. Cold start from the scaling law (model.md): without gravity `F` is exactly
+2. Cold start from the scaling law (docs/model.md): without gravity `F` is exactly
    proportional to `E h0`, so one solve at a reference modulus with `rho g = 0`
    gives `E_guess = E_ref * argmin_s |F_data - s F_ref|` in closed form. With
    `rho g = 0` and no depth offset this *is* the least-squares optimum and no further
@@ -27,7 +27,7 @@ Data flow:
    variance, or 1 with `absolute_sigma=True`), the 95 % interval from the Student t
    quantile on `n - p` degrees of freedom, taken on `log E` (so it stays positive).
 
-Force data identify only `E h0` (model.md): `fit` needs `h0`; `fit_stiffness` fits
+Force data identify only `E h0` (docs/model.md): `fit` needs `h0`; `fit_stiffness` fits
 the membrane stiffness `E h0` (N/m) when `h0` is unknown; a joint `E`+`h0` fit is
 refused with that explanation.
 """
@@ -108,7 +108,7 @@ class IdentifiabilityError(ValueError):
 JOINT_E_H0_MESSAGE = (
     "E and h0 cannot be fitted together: the force depends on them only through the "
     "membrane stiffness E*h0 (F = C Re f(a/Re, d/Re, G) with C = E h0/3 and "
-    "G = rho g Re^2/C, model.md), so every pair with the same product fits the data "
+    "G = rho g Re^2/C, docs/model.md), so every pair with the same product fits the data "
     "equally well. Give h0 (measured separately) to fit E, or call fit_stiffness(...) "
     "(CLI: omit --h0) to fit the stiffness E*h0 in N/m."
 )
@@ -600,10 +600,10 @@ def _failure_text(codes: np.ndarray, depth: np.ndarray) -> str:
     )
 
 
-# The fit climbs the segment ladder (doubling) while points fail, up to here: the
-# ladder's top before session 25. `solve`'s ladder goes on to 8192 for the thinnest
-# layers (1-5 um depths on soft membranes), where one compiled rung costs minutes; a
-# fit whose points fail for another reason (a fold) would pay that for nothing.
+# The fit climbs the segment ladder (doubling) while points fail, up to here. `solve`'s
+# ladder goes on to 8192 for the thinnest layers (1-5 um depths on soft membranes),
+# where one compiled rung costs minutes; a fit whose points fail for another reason (a
+# fold) would pay that for nothing.
 _FIT_TOP_SEGMENTS = 2048
 
 

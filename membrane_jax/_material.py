@@ -2,7 +2,7 @@
 
 All quantities here are nondimensional: the strain energy is per unit reference
 volume divided by the shear modulus `mu = E/3`, and line tensions are divided by
-`C = mu * h0 = E h0 / 3` (model.md, "Constitutive law"). Tensions and their
+`C = mu * h0 = E h0 / 3` (docs/model.md, "Constitutive law"). Tensions and their
 derivatives come from the strain energy by JAX autodiff, so a new material is one
 small class with a `strain_energy` method.
 

@@ -1,6 +1,6 @@
 """Independent reference solver for the membrane indentation problem (test use only).
 
-Solves the boundary-value problem of ``/work/shared/docs/model.md`` (neo-Hookean
+Solves the boundary-value problem of ``docs/model.md`` (neo-Hookean
 membrane on an incompressible liquid, indented by a flat punch; contact laws
 ``"stick"``, ``"slip"`` (A4) and ``"rounded"``; pressure ``p = P0 - rho g z``;
 volume constraint in the ``dr`` form) with ``scipy.integrate.solve_bvp``

@@ -24,7 +24,7 @@ class AutodiffNeoHookean(AbstractMaterial):
 
 
 def _closed_form(ls, lp):
-    """model.md: T_s = C (ls/lp - 1/(ls lp)^3), T_phi = C (lp/ls - 1/(ls lp)^3)."""
+    """docs/model.md: T_s = C (ls/lp - 1/(ls lp)^3), T_phi = C (lp/ls - 1/(ls lp)^3)."""
     inv = 1.0 / (ls * lp) ** 3
     return ls / lp - inv, lp / ls - inv
 

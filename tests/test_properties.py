@@ -1,6 +1,6 @@
 """Property-based tests (hypothesis) over the parameter box.
 
-Every case either succeeds and then satisfies the exact identities of model.md —
+Every case either succeeds and then satisfies the exact identities of docs/model.md —
 scaling law, global vertical balance (first integral), boundary conditions, volume —
 or fails with a named reason and carries no number.
 """

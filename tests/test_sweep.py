@@ -138,7 +138,7 @@ def test_bad_input_is_rejected_before_solving(fake):
 
 @pytest.mark.integration
 def test_real_sweep_matches_solve_and_scales_with_E():
-    """Without gravity F is exactly proportional to E h0 (model.md): a real sweep of 16
+    """Without gravity F is exactly proportional to E h0 (docs/model.md): a real sweep of 16
     cases in one 16-lane chunk agrees with that and with a direct batched solve."""
     E = np.array([0.5e6, 1e6, 2e6, 4e6])
     d = np.array([2e-3, 4e-3, 6e-3, 8e-3])
