@@ -1,7 +1,10 @@
 """membrane_jax: indentation of a neo-Hookean membrane on an incompressible liquid.
 
 float64 is required (strains of 1e-6 must keep ten digits): importing this package
-switches on `jax_enable_x64` -- the one place the package sets a global JAX flag.
+switches on `jax_enable_x64`. It also switches on JAX's persistent compilation cache
+(`_cache.setup_cache`: `jax_compilation_cache_dir` and the thresholds that cache every
+program, each only where the user has not set it; `MEMBRANE_JAX_CACHE_DIR=off` leaves
+them alone). This is the one place the package sets global JAX flags.
 """
 
 import importlib.metadata
@@ -9,6 +12,11 @@ import importlib.metadata
 import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
+
+from ._cache import cache_dir as cache_dir  # noqa: E402
+from ._cache import setup_cache as _setup_cache  # noqa: E402
+
+_setup_cache()
 
 from ._fit import FitBatch as FitBatch  # noqa: E402
 from ._fit import FitResult as FitResult  # noqa: E402
