@@ -44,6 +44,7 @@ PROG = "membrane-jax"
 _EXTRA_COMMANDS: list[str] = [
     "membrane_jax._figures_cli:add_figures_command",
     "membrane_jax._fit_cli:add_fit_command",
+    "membrane_jax._warmup_cli:add_warmup_command",
 ]
 
 INPUT_KEYS: tuple[str, ...] = CSV_COLUMNS
