@@ -491,3 +491,282 @@ def test_real_solver_default_case(capsys):
     assert record["force"] == pytest.approx(
         record["force_membrane"] + record["force_pressure"], rel=1e-9
     )
+
+
+# ------------------------------------------------------------------- fit, many files
+
+
+class FakeFits:
+    """Stands in for `_fit.fit` / `fit_stiffness` / `plot_fit` / `format_contacts`.
+
+    E = 1e3 * force[-1] / depth[-1]; a curve whose last force is 0.9 N "fails" to fit
+    (success False) and one whose last force is 0.7 N raises.
+    """
+
+    def __init__(self):
+        self.calls: list[dict] = []
+        self.plots: list[str] = []
+
+    def fit(self, depth, force, h0=None, contact="stick", **kwargs):
+        self.calls.append(dict(n=len(depth), last=float(force[-1]), h0=h0, contact=contact))
+        if force[-1] == 0.7:
+            raise RuntimeError("fake crash")
+        E = 1e3 * float(force[-1]) / float(depth[-1])
+        ok = bool(force[-1] != 0.9)
+        message = "converged" if ok else "fake: no convergence"
+        return SimpleNamespace(
+            success=ok,
+            message=message,
+            contact=contact,
+            to_dict=lambda: {"E": E, "contact": contact, "success": ok, "message": message},
+            summary=lambda: f"fake fit {contact}: E = {E:.6g} Pa, {message}",
+        )
+
+    def fit_stiffness(self, depth, force, contact="stick", S0=None, **kwargs):
+        return self.fit(depth, force, None, contact, **kwargs)
+
+    def plot_fit(self, results, path, title=None):
+        self.plots.append(os.path.basename(path))
+        write_text_atomic(path, f"plot of {title}")
+
+
+@pytest.fixture
+def fake_fit(monkeypatch):
+    from membrane_jax import _fit
+
+    fits = FakeFits()
+    monkeypatch.setattr(_fit, "fit", fits.fit)
+    monkeypatch.setattr(_fit, "fit_stiffness", fits.fit_stiffness)
+    monkeypatch.setattr(_fit, "plot_fit", fits.plot_fit)
+    monkeypatch.setattr(_fit, "format_contacts", lambda results: "fake table")
+    return fits
+
+
+def curve(tmp_path: Path, name: str, last: float = 0.4, points: int = 4) -> Path:
+    depth = np.linspace(1e-3, 4e-3, points)
+    force = np.linspace(0.1, last, points)
+    pairs = zip(depth.tolist(), force.tolist(), strict=True)
+    lines = ["depth,force"] + [f"{d!r},{f!r}" for d, f in pairs]
+    path = tmp_path / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_fit_one_file_output_is_unchanged(fake_fit, capsys, tmp_path):
+    path = curve(tmp_path, "a.csv")
+    code, out, err = run(capsys, "fit", str(path), "--h0", "1e-3")
+    assert code == 0, err
+    assert out == "fake fit stick: E = 100000 Pa, converged\n"
+    code, out, _ = run(capsys, "fit", str(path), "--h0", "1e-3", "--json")
+    assert code == 0 and json.loads(out) == {
+        "E": 1e5,
+        "contact": "stick",
+        "success": True,
+        "message": "converged",
+    }
+    code, out, _ = run(capsys, "fit", str(path))
+    assert code == 0 and out.splitlines()[0].startswith("h0 not given")
+
+
+def test_fit_several_files_one_report_each(fake_fit, capsys, tmp_path):
+    a, b = curve(tmp_path, "a.csv", 0.4, 4), curve(tmp_path, "b.csv", 0.8, 7)
+    code, out, err = run(capsys, "fit", str(b), str(a), "--h0", "1e-3")
+    assert code == 0, err
+    assert [c["n"] for c in fake_fit.calls] == [7, 4]  # command-line order
+    assert all(c["h0"] == 1e-3 for c in fake_fit.calls)
+    blocks = out.split("==> ")
+    assert blocks[0] == ""
+    assert blocks[1].startswith(f"{b} <==\nfake fit stick: E = 200000 Pa, converged\n")
+    assert blocks[2].startswith(f"{a} <==\nfake fit stick: E = 100000 Pa, converged\n")
+    assert out.rstrip().splitlines()[-1] == "2 of 2 curves fitted"
+
+
+def test_fit_directory_takes_its_csv_files_sorted(fake_fit, capsys, tmp_path):
+    folder = tmp_path / "curves"
+    curve(folder, "b.csv", 0.8)
+    curve(folder, "a.CSV", 0.4)
+    (folder / "notes.txt").write_text("not a curve")
+    (folder / "old.csv").mkdir()
+    code, out, err = run(capsys, "fit", str(folder), "--h0", "1e-3", "--json")
+    assert code == 0, err
+    records = json.loads(out)
+    assert [r["file"] for r in records] == [str(folder / "a.CSV"), str(folder / "b.csv")]
+    assert [r["status"] for r in records] == ["fitted", "fitted"]
+    assert [r["result"]["E"] for r in records] == pytest.approx([1e5, 2e5])
+    # A directory holding one curve still gives the list.
+    lone = tmp_path / "lone"
+    curve(lone, "x.csv")
+    code, out, _ = run(capsys, "fit", str(lone), "--h0", "1e-3", "--json")
+    assert code == 0 and [r["file"] for r in json.loads(out)] == [str(lone / "x.csv")]
+
+
+def test_fit_failures_do_not_stop_the_others(fake_fit, capsys, tmp_path):
+    files = [
+        curve(tmp_path, n, last)
+        for n, last in (("ok.csv", 0.4), ("fails.csv", 0.9), ("crash.csv", 0.7), ("ok2.csv", 0.5))
+    ]
+    code, out, err = run(capsys, "fit", *map(str, files), "--h0", "1e-3", "--json")
+    assert code == 1
+    records = json.loads(out)
+    assert [r["status"] for r in records] == ["fitted", "failed", "error", "fitted"]
+    assert records[1]["result"]["message"] == "fake: no convergence"
+    assert "RuntimeError: fake crash" in records[2]["error"] and "result" not in records[2]
+    assert records[3]["result"]["E"] == pytest.approx(1.25e5)
+    assert f"{files[2]}: RuntimeError: fake crash" in err
+    code, out, _ = run(capsys, "fit", *map(str, files), "--h0", "1e-3")
+    assert code == 1
+    assert out.rstrip().splitlines()[-1] == (
+        f"2 of 4 curves fitted; fit failed: {files[1]}; error: {files[2]}"
+    )
+
+
+def test_fit_bad_files_reported_others_fitted_exit_2(fake_fit, capsys, tmp_path):
+    good = curve(tmp_path, "good.csv")
+    bad_cell = tmp_path / "cell.csv"
+    bad_cell.write_text("depth,force\n0.001,0.1\n0.002,abc\n")
+    decreasing = tmp_path / "down.csv"
+    decreasing.write_text("depth,force\n0.001,0.3\n0.002,0.2\n0.003,0.1\n")
+    missing = tmp_path / "missing.csv"
+    argv = [str(p) for p in (bad_cell, good, missing, decreasing)]
+    code, out, err = run(capsys, "fit", *argv, "--h0", "1e-3", "--json")
+    assert code == 2
+    assert len(fake_fit.calls) == 1
+    records = json.loads(out)
+    assert [r["status"] for r in records] == ["bad_input", "fitted", "bad_input", "bad_input"]
+    assert "row 2 (line 3), column 'force': 'abc' is not a number" in records[0]["error"]
+    assert records[2]["error"].startswith(f"{missing}: cannot read")
+    assert records[3]["error"].startswith(f"{decreasing}: ") and "increase" in records[3]["error"]
+    for path in (bad_cell, missing, decreasing):
+        assert f"membrane-jax fit: error: {path}" in err
+    assert "Traceback" not in err
+    code, out, _ = run(capsys, "fit", *argv, "--h0", "1e-3")
+    assert code == 2
+    assert f"==> {missing} <==\nbad input: {missing}: cannot read" in out
+    assert out.rstrip().splitlines()[-1].startswith("1 of 4 curves fitted; bad input: ")
+
+
+def test_fit_many_bad_options_refused_before_fitting(fake_fit, capsys, tmp_path):
+    a, b = curve(tmp_path, "a.csv"), curve(tmp_path / "sub", "b.csv")
+    code, _, err = run(capsys, "fit", str(a), str(b), "--plot", str(tmp_path / "p.png"))
+    assert code == 2 and "names an existing directory" in err
+    clash = curve(tmp_path / "other", "a.csv")
+    code, _, err = run(capsys, "fit", str(a), str(clash), "--plot", str(tmp_path))
+    assert code == 2 and "would both be plotted to" in err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, _, err = run(capsys, "fit", str(empty))
+    assert code == 2 and "no *.csv files" in err
+    assert fake_fit.calls == []
+
+
+def test_fit_many_plots_one_per_curve(fake_fit, capsys, tmp_path):
+    a, b = curve(tmp_path, "a.csv"), curve(tmp_path / "sub", "b.csv")
+    plots = tmp_path / "plots"
+    plots.mkdir()
+    code, _, err = run(capsys, "fit", str(a), str(b), "--h0", "1e-3", "--plot", str(plots))
+    assert code == 0, err
+    assert sorted(p.name for p in plots.iterdir()) == ["a.png", "b.png"]
+    assert (plots / "b.png").read_text() == "plot of b.csv"
+
+
+def test_fit_many_both_contacts_and_stiffness(fake_fit, capsys, tmp_path):
+    a, b = curve(tmp_path, "a.csv"), curve(tmp_path, "b.csv")
+    code, out, _ = run(capsys, "fit", str(a), str(b), "--contact", "both", "--json")
+    assert code == 0
+    records = json.loads(out)
+    assert [sorted(r["result"]) for r in records] == [["slip", "stick"]] * 2
+    assert [c["contact"] for c in fake_fit.calls] == ["stick", "slip"] * 2
+    assert all(c["h0"] is None for c in fake_fit.calls)
+    code, out, _ = run(capsys, "fit", str(a), str(b))
+    assert code == 0
+    assert out.count("h0 not given") == 1 and out.startswith("h0 not given")
+
+
+# --------------------------------------------------------------------------- warmup
+
+
+def test_warmup_progress_summary_and_damaged_entries(capsys, tmp_path, monkeypatch):
+    import jax
+    import jax.numpy as jnp
+    from jax._src.compilation_cache import compress_executable
+    from membrane_jax import _cache, _warmup_cli
+
+    (tmp_path / "good-cache").write_bytes(compress_executable(b"\0\0\0\1" + b"x" * 2048))
+    (tmp_path / "cut-cache").write_bytes(b"\x78")
+    monkeypatch.setattr(_cache, "cache_dir", lambda: str(tmp_path))
+    ran = []
+
+    def tiny():
+        ran.append("tiny")
+        return float(jax.jit(lambda x: jnp.cos(x) * 3.25 - 1.0625)(jnp.float64(0.5))) > 0
+
+    monkeypatch.setattr(
+        _warmup_cli,
+        "warmup_steps",
+        lambda: [("a tiny program", tiny), ("a case that fails", lambda: ran.append(2) and False)],
+    )
+    code, out, err = run(capsys, "warmup")
+    assert code == 0, err
+    assert ran == ["tiny", 2]
+    lines = out.splitlines()
+    assert lines[0] == f"membrane-jax warmup: compiling the common programs into {tmp_path}"
+    assert lines[1] == "  removed 1 damaged cache entry"
+    assert lines[2].startswith("  [1/2] a tiny program ... ") and " s (" in lines[2]
+    assert "compiled" in lines[2] and "from the cache" in lines[2]
+    assert lines[3].startswith("  [2/2] a case that fails ... ")
+    assert lines[3].endswith("; the case itself did not succeed)")
+    assert lines[4].startswith("membrane-jax warmup: 2 of 2 steps in ")
+    assert lines[4].endswith(f"cache {tmp_path}: 1 entries, 0.0 MiB")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["good-cache"]
+
+
+def test_warmup_step_failure_is_reported_and_the_rest_run(capsys, tmp_path, monkeypatch):
+    from membrane_jax import _cache, _warmup_cli
+
+    monkeypatch.setattr(_cache, "cache_dir", lambda: str(tmp_path))
+    ran = []
+
+    def broken():
+        raise RuntimeError("no memory")
+
+    monkeypatch.setattr(
+        _warmup_cli, "warmup_steps", lambda: [("broken", broken), ("next", lambda: ran.append(1))]
+    )
+    code, out, err = run(capsys, "warmup")
+    assert code == 1 and ran == [1]
+    assert "  [1/2] broken ... FAILED after " in out and "RuntimeError: no memory" in out
+    assert "1 of 2 steps" in out and "membrane-jax warmup: failed: broken" in err
+
+
+def test_warmup_refused_when_the_cache_is_off(capsys, monkeypatch):
+    from membrane_jax import _cache, _warmup_cli
+
+    monkeypatch.setattr(_cache, "cache_dir", lambda: None)
+    monkeypatch.setattr(_warmup_cli, "warmup_steps", lambda: pytest.fail("must not compile"))
+    code, out, err = run(capsys, "warmup")
+    assert code == 2 and out == ""
+    assert "membrane-jax warmup: error: the persistent compilation cache is off" in err
+
+
+def test_warmup_steps_run_the_default_cases(fake, fake_fit, monkeypatch):
+    from membrane_jax import _warmup_cli
+
+    monkeypatch.setattr(_warmup_cli, "_curve", {})
+    steps = dict(_warmup_cli.warmup_steps())
+    labels = list(steps)
+    assert [lab.split(",")[0] for lab in labels[:3]] == ["solve"] * 3
+    assert "jax.grad" in labels[3] and labels[5].startswith("fit of a 20-point gravity curve")
+    for label in labels[:3]:
+        assert steps[label]() is True
+    assert [c["contact"] for c in fake.calls] == ["stick", "slip", "rounded"]
+    for call in fake.calls:
+        assert {k: call[k] for k in INPUT_KEYS if k != "contact"} == {
+            k: DEFAULTS[k] for k in INPUT_KEYS if k != "contact"
+        }
+    assert steps[labels[5]]() is True  # makes its curve first, then fits it
+    curve_call = fake.calls[3]
+    assert np.shape(curve_call["depth"]) == (20,) and curve_call["rho"] == 1000.0
+    assert fake_fit.calls == [
+        dict(n=20, last=pytest.approx(1e6 * 1e-3 * 6e-3), h0=1e-3, contact="stick")
+    ]
