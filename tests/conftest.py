@@ -11,13 +11,13 @@ os.environ.setdefault("JAX_ENABLE_X64", "1")
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, _ROOT)
 
-# The suite's time is mostly XLA compilation (85 % of the workers' time, measured in
-# session 28 with benchmarks/compile_probe.py), and the two pytest-xdist workers compile
-# many of the same programs. JAX's persistent compilation cache shares them between the
-# workers (and between runs), but a program with a host callback never hits it (the
-# callback's address is part of the cache key). The only callbacks in the solver's
-# programs are diffrax's checks of its inputs (`eqx.error_if`: dt0's sign, `SaveAt.ts`
-# increasing and inside [t0, t1]), which the solver always satisfies; with
+# The suite's time is mostly XLA compilation (85 % of the workers' time, measured), and
+# the pytest-xdist workers compile many of the same programs. JAX's persistent
+# compilation cache shares them between the workers (and between runs), but a program
+# with a host callback never hits it (the callback's address is part of the cache key).
+# The only callbacks in the solver's programs are diffrax's checks of its inputs
+# (`eqx.error_if`: dt0's sign, `SaveAt.ts` increasing and inside [t0, t1]), which the
+# solver always satisfies; with
 # `EQX_ON_ERROR=nan` equinox compiles such checks as "return NaN" instead of a
 # callback (a NaN result is a failure to the solver, so a check that did fire would
 # still fail its test). Both are set here, before equinox and JAX are imported; set
@@ -39,11 +39,10 @@ if _CACHE:
 # process ran into the kernel's per-process mapping limit (`vm.max_map_count`, 65530
 # here) and died with a segmentation fault inside XLA compilation (measured: ~20,000
 # mappings at 45 % of the suite; the slow fit tests, which compile several large
-# programs per test, crossed it in one module, session 15). So JAX's compiled programs
-# are dropped after any test that leaves more than `MAPPINGS_HIGH` (30,000) mappings,
-# and only then, so that modules that need the same program share it. Until session 26
-# they were also dropped after every module, and each module compiled its programs
-# again (one solve program takes ~50 s to trace and compile here, measured session 26).
+# programs per test, crossed it in one module). So JAX's compiled programs are dropped
+# after any test that leaves more than `MAPPINGS_HIGH` (30,000) mappings, and only then,
+# so that modules that need the same program share it (one solve program takes ~50 s to
+# trace and compile here).
 @pytest.fixture(autouse=True)
 def _release_compiled_programs_when_crowded():
     """Drop JAX's compiled programs after a test that left many mappings (see above)."""

@@ -62,8 +62,8 @@ DEFAULT_CASES = [
     case(1e8, 0.2e-3, rho=0.0),
     case(1e6, 2e-3, h0=H02, a=A2, Re=RE2),
     case(1e5, 6e-3, h0=H02, a=A2, Re=RE2),
-    # 1 um deep: strains ~1e-10, where tensions from `lam = 1 + e` kept ~6 digits and
-    # the Newton iteration did not converge (session-16 stability map).
+    # 1 um deep: strains ~1e-10, where tensions formed from `lam = 1 + e` keep ~6 digits
+    # and the Newton iteration does not converge; the solver must use the strains.
     case(1e6, 1e-6, rho=0.0),
 ]
 

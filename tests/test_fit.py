@@ -175,7 +175,7 @@ def test_sigma_and_zero_weight(curves):
     assert r.E_stderr > 0
 
 
-# Slow since session 26 (measured 126 s in the 2-worker CI run, most of it compilation).
+# Slow: 126 s measured in a 2-worker run, most of it compilation.
 @pytest.mark.slow
 def test_batch_each_with_own_success(curves):
     rng = np.random.default_rng(11)

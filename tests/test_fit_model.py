@@ -54,7 +54,7 @@ def test_forces_and_jacobian_match_solve(anchor, theta):
     assert np.max(np.abs(np.asarray(J)[:, 0] / np.asarray(F) - 1)) > 1e-3
 
 
-# Slow since session 26 (measured 276 s in the 2-worker CI run, most of it compilation). The offset is also
+# Slow: 276 s measured in a 2-worker run, most of it compilation. The offset is also
 # checked by test_fit.py::test_depth_offset_recovered (slow) and the CLI's offset checks.
 @pytest.mark.slow
 def test_offset_column_matches_solve():
@@ -76,7 +76,7 @@ def test_offset_column_matches_solve():
     np.testing.assert_allclose(np.asarray(J)[:, 1], fd, rtol=1e-5)
 
 
-# Slow since session 26 (measured 102 s in the 2-worker CI run, most of it compilation).
+# Slow: 102 s measured in a 2-worker run, most of it compilation.
 @pytest.mark.slow
 def test_fixed_step_root_sensitivities_close_to_exact():
     cfg = make_config("stick", 16)
@@ -134,7 +134,7 @@ def test_vectorized_gravity_batch_matches_single_fits():
         assert b.E[i] == pytest.approx(Ei, rel=0.05)
 
 
-# Slow since session 26 (measured 120 s in the 2-worker CI run, most of it compilation).
+# Slow: 120 s measured in a 2-worker run, most of it compilation.
 @pytest.mark.slow
 def test_warm_batch_lanes_that_fall_back_to_the_cold_start(anchor):
     # The warm batch computes the cold start's guesses only when a lane falls back to
@@ -161,10 +161,9 @@ def test_warm_batch_lanes_that_fall_back_to_the_cold_start(anchor):
 def test_fit_in_short_rounds_returns_the_forces_of_its_modulus(monkeypatch):
     # Rounds of 2 LM steps re-anchor often. The fitted forces (and each round's anchor)
     # must be those of the modulus the fit returns: optimistix's `Solution.aux` lags one
-    # accepted step behind `Solution.value`; read from it, the fitted forces here were
-    # 6.2e-8 from `solve` at the returned E (measured, session 13), now ~1e-12.
-    # (Rounds of 3 until session 15: since the LM stop of session 14 this fit takes 3
-    # steps, one round, and the test no longer re-anchored.)
+    # accepted step behind `Solution.value`; read from it, the fitted forces here are
+    # 6.2e-8 from `solve` at the returned E instead of ~1e-12. (With rounds of 3 this fit
+    # takes one round and would not re-anchor.)
     # Compiles a 2-step LM program (~3 min): slow.
     depth = np.linspace(0.5e-3, 6e-3, 20)
     F = np.asarray(mj.solve(E, H0, depth, "stick", rho=RHO).force)

@@ -141,7 +141,7 @@ def test_a_single_lane_gets_the_full_compile_allowance(monkeypatch):
     """A chunk of several lanes that its worker has compiled before gets 1.5 times that
     first call as its allowance; a lane alone, whose time-out is final, gets the whole
     --compile-allowance: it may compile a program the first call did not need (solve's
-    loading path: session 35's map lost 4 fold lanes to a 44-s allowance)."""
+    loading path: with a 44-s allowance a map lost 4 fold lanes so)."""
     args = _args(1)
     g = stability_map.build_grid(2, 2, ("stick", "slip"))
     shallow = float(np.min(g["depth"]))
@@ -168,9 +168,9 @@ def test_a_single_lane_gets_the_full_compile_allowance(monkeypatch):
 @pytest.mark.parametrize("last_pass", [True, False])
 def test_the_last_pass_solves_timed_out_and_died_lanes_again_alone(monkeypatch, last_pass):
     """A lane that timed out, or whose worker died, is solved once more at the end in a
-    fresh worker with no other worker running, and that outcome is kept (session 36's map:
-    a lane timed out at 30.2 s beside another worker's compilation takes 2 s alone; a worker
-    crowded by compiled programs died in LLVM)."""
+    fresh worker with no other worker running, and that outcome is kept (a lane that timed
+    out at 30.2 s beside another worker's compilation takes 2 s alone; a worker crowded by
+    compiled programs can die in LLVM)."""
     args = _args(2)
     args.last_pass = last_pass
     g = stability_map.build_grid(2, 2, ("stick", "slip"))
@@ -239,7 +239,7 @@ def test_more_than_one_worker_needs_subprocesses():
 
 def test_a_worker_drops_its_programs_when_crowded_after_each_chunk(monkeypatch):
     """The solver subprocess's loop checks the mapping count after every chunk, failed
-    ones included (session 36's map lost a worker to the mapping limit at 2048 segments)."""
+    ones included (a worker can otherwise die at the mapping limit, e.g. at 2048 segments)."""
     calls = []
 
     class Conn:

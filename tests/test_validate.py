@@ -327,8 +327,8 @@ def test_csv_accepts_str_path(tmp_path):
     ],
 )
 def test_bad_solver_options_are_named(kw, fragment):
-    # Before session 25, n_segments=0 came back as `boundary_layer_too_thin`, 2.5 was
-    # truncated to 2, and solver="euler" raised a bare KeyError.
+    # Unchecked, n_segments=0 comes back as `boundary_layer_too_thin`, 2.5 is truncated
+    # to 2, and solver="euler" raises a bare KeyError.
     import membrane_jax
 
     with pytest.raises(ValueError, match=fragment) as info:
