@@ -307,3 +307,48 @@ def test_two_processes_fill_one_cache_at_once(tmp_path):
     assert reader["warnings"] == [] and reader["misses"] == 0
     assert reader["hits"] >= 18
     assert _cache.remove_damaged_entries(str(target)) == []
+
+
+# ------------------------------------------------------------------- the real solver
+
+
+SOLVE_TWICE = r"""
+import json, sys
+import jax.monitoring
+
+hits = []
+jax.monitoring.register_event_listener(
+    lambda event, **kw: hits.append(1) if event == "/jax/compilation_cache/cache_hits" else None
+)
+import contextlib, io
+from membrane_jax._cli import main
+
+out = io.StringIO()
+with contextlib.redirect_stdout(out):
+    code = main(["solve", "--json"])
+print(json.dumps({"code": code, "record": json.loads(out.getvalue()), "hits": len(hits)}))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_solve_command_in_a_second_process_reads_the_cache(tmp_path):
+    """`membrane-jax solve` twice, each in a fresh process, on one new cache: the second
+    loads programs from it and prints the same answer (minutes: two real compilations
+    of the default case's programs, less what the cache saves)."""
+    env = child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR=str(tmp_path / "cache"))
+    reports = []
+    for _ in range(2):
+        proc = subprocess.run(
+            [sys.executable, "-c", SOLVE_TWICE],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=1200,
+        )
+        assert proc.returncode == 0, proc.stderr
+        reports.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    cold, warm = reports
+    assert cold["code"] == warm["code"] == 0
+    assert cold["record"]["success"] is True and cold["record"] == warm["record"]
+    assert cold["hits"] == 0 and warm["hits"] >= 1
