@@ -434,25 +434,26 @@ class DampedNewton(optx.AbstractRootFinder):
         lam0 = jnp.minimum(1.0, 4.0 * state.damping)
 
         def trial_cond(c):
-            lam, _, _, ok, i = c
+            lam, _, _, _, ok, i = c
             return ~ok & (i < self.trials) & (lam >= self.min_damping) & finite
 
         def trial_body(c):
-            lam, _, _, _, i = c
+            lam, _, _, _, _, i = c
             trial = y - lam * dy
             ft = fn(trial, args)[0]
             dbar = solve_factored(factors, ft)
             sbar = self.norm(dbar)
             ok = jnp.isfinite(sbar) & (sbar <= (1.0 - 0.25 * lam) * size)
             lam_next = jnp.where(ok, lam, lam / 4.0)
-            return lam_next, trial, sbar, ok, i + 1
+            return lam_next, trial, dbar, sbar, ok, i + 1
 
-        lam, trial, sbar, ok, n_trials = jax.lax.while_loop(
-            trial_cond, trial_body, (lam0, y, jnp.array(jnp.inf, y.dtype), jnp.array(False), 0)
+        lam, trial, dbar, sbar, ok, n_trials = jax.lax.while_loop(
+            trial_cond, trial_body, (lam0, y, jnp.zeros_like(y), jnp.array(jnp.inf, y.dtype), jnp.array(False), 0)
         )
         converged = ok & (lam == 1.0) & (sbar <= self.atol)
-        # A converged full step: take the simplified correction too (it is free).
-        new_y = jnp.where(ok, trial, y)
+        # A converged full step: take the simplified correction too (it is free, and
+        # the convergence is quadratic there).
+        new_y = jnp.where(converged, trial - dbar, jnp.where(ok, trial, y))
         new_state = _NewtonState(
             step_size=size,
             damping=jnp.where(ok, lam, state.damping),
@@ -566,16 +567,15 @@ def pack(nodes: Array, P0: Array, rho: Array, problem: Problem) -> Array:
 class Budget(eqx.Module):
     """Work limits and tolerances of the continuation (static; see docs/numerics.md).
 
-    - `direct_evals`: Newton iterations for the direct attempt on the target.
-    - `step_evals`: Newton iterations per continuation step (corrector).
+    - `newton_steps`: Newton iterations per solve (the direct attempt, the easy
+      problem and each corrector on the path).
     - `max_steps`: continuation steps (corrector solves), attempts included.
     - `first_step`, `min_step`: the path step after the start, and the smallest one.
     - `path_tol`: Newton tolerance at intermediate points of the path.
     """
 
-    direct_evals: int = eqx.field(static=True, default=10)
-    step_evals: int = eqx.field(static=True, default=8)
-    max_steps: int = eqx.field(static=True, default=40)
+    newton_steps: int = eqx.field(static=True, default=32)
+    max_steps: int = eqx.field(static=True, default=160)
     first_step: float = eqx.field(static=True, default=0.25)
     min_step: float = eqx.field(static=True, default=1e-3)
     path_tol: float = eqx.field(static=True, default=1e-7)
@@ -585,11 +585,23 @@ _RUNNING, _DONE, _FAILED = 0, 1, 2
 _DIRECT, _START, _PATH = 0, 1, 2
 
 
-def path_problem(target: Problem, s):
-    """The problem at `s` in [0, 1] on the path from the easy problem (rounded edge,
-    no gravity) to `target`: the edge law blends linearly, `G` grows like `s^2`
-    (so that the decay number `k (Re - a)` grows linearly)."""
-    return target.at(G=target.G * s**2, theta=target.theta * s)
+# The easy problem's depth / Re: deeper targets are reached along their loading path
+# (a fold on the way is found there, where the edge angle reaches pi/2).
+EASY_DEPTH = 0.08
+
+
+def path_problem(target: Problem, s, delta_start):
+    """The problem at `s` in [0, 1] on the path from the easy problem (rounded edge, no
+    gravity, depth `delta_start`) to `target`. First leg: the edge law blends linearly
+    and `G` grows like `t^2` (so that the decay number `k (Re - a)` grows linearly);
+    second leg (when `delta_start` is shallower than the target): the depth grows
+    linearly to the target's, at the target's law and gravity."""
+    two_legs = delta_start < target.delta
+    s1 = jnp.where(two_legs, 0.5, 1.0)
+    t1 = jnp.clip(s / s1, 0.0, 1.0)
+    t2 = jnp.where(two_legs, jnp.clip((s - s1) / (1.0 - s1), 0.0, 1.0), 0.0)
+    delta = jnp.where(two_legs, delta_start + (target.delta - delta_start) * t2, target.delta)
+    return target.at(delta=delta, G=target.G * t1**2, theta=target.theta * t1)
 
 
 class Continuation(eqx.Module):
@@ -606,7 +618,9 @@ class Continuation(eqx.Module):
     max_alpha: Array
 
 
-def continue_to_target(mesh: Mesh, target: Problem, x_direct: Array, x_start: Array, tol, budget: Budget):
+def continue_to_target(
+    mesh: Mesh, target: Problem, x_direct: Array, x_start: Array, delta_start, tol, budget: Budget
+):
     """Predictor-corrector continuation from the easy problem to `target`.
 
     First a direct attempt on the target from `x_direct`; if it fails, the easy problem
@@ -626,9 +640,9 @@ def continue_to_target(mesh: Mesh, target: Problem, x_direct: Array, x_start: Ar
         slope = (c.x - c.x_prev) / jnp.where(c.have_prev, c.s - c.s_prev, 1.0)
         predicted = c.x + jnp.where(c.have_prev, s_try - c.s, 0.0) * slope
         x0 = jnp.where(direct, x_direct, jnp.where(start, x_start, predicted))
-        problem = path_problem(target, s_try)
+        problem = path_problem(target, s_try, delta_start)
         at_target = s_try >= 1.0
-        x, ok, evals = newton(mesh, problem, x0, jnp.where(at_target, tol, budget.path_tol), budget.direct_evals)
+        x, ok, evals = newton(mesh, problem, x0, jnp.where(at_target, tol, budget.path_tol), budget.newton_steps)
         alpha0 = x[2] * target.scale[2]
         folded = ok & (alpha0 >= 0.5 * jnp.pi)
         quick = evals <= 4
@@ -685,6 +699,151 @@ def target_problem(mesh: Mesh, a, delta, G, contact):
     scale, pressure_scale = scales_of(nodes, P0, a, delta)
     target = Problem(a=a, delta=delta, G=G, contact=contact, theta=one, scale=scale, pressure_scale=pressure_scale)
     x_direct = pack(nodes, P0, rho, target)
-    nodes0, P00, rho0 = cold_start(mesh, a, delta, 0.0 * G, contact, 0.0 * one, refined=False)
+    delta_start = jnp.minimum(delta, EASY_DEPTH)
+    nodes0, P00, rho0 = cold_start(mesh, a, delta_start, 0.0 * G, contact, 0.0 * one, refined=False)
     x_start = pack(nodes0, P00, rho0, target)
-    return target, x_direct, x_start
+    return target, x_direct, x_start, delta_start
+
+
+# ---------------------------------------------------------------------------------
+# Outputs and the verification pass.
+
+
+class Outputs(eqx.Module):
+    """Nondimensional outputs of one lane (forces / (C Re), tensions / C, pressure /
+    (C / Re), lengths / Re) and the checks of the verification pass."""
+
+    F: Array
+    Fm: Array
+    Fp: Array
+    P0: Array
+    R0: Array
+    alpha0: Array
+    T_s0: Array
+    e_s0: Array
+    e_phi0: Array
+    min_T_phi: Array
+    first_integral_error: Array
+    discretisation_error: Array
+    max_alpha: Array
+
+
+def edge_outputs(mesh: Mesh, problem: Problem, x: Array):
+    """`(F, Fm, Fp, P0, R0, alpha0, T_s0, e_s0, e_phi0)` at the punch edge (eqs. 11-12)."""
+    Y, p = split(mesh, x)
+    P0, rho, R0 = globals_of(p, problem)
+    y0 = Y[0] * problem.scale
+    T_s0, _ = mesh.material.tensions_from_strains(y0[0], y0[1])
+    Fm = 2.0 * jnp.pi * problem.a * T_s0 * jnp.sin(y0[2])
+    Fp = jnp.pi * problem.a**2 * (P0 + problem.G * problem.delta)
+    return Fm + Fp, Fm, Fp, P0, R0, y0[2], T_s0, y0[0], y0[1]
+
+
+def _augmented_field(mesh: Mesh, problem: Problem, P0, R0):
+    """`d/du` of `(y / scale, I)` with `I = int pi G r^2 dz` (the first integral's
+    gravity term)."""
+
+    def f(u, w):
+        g, dg = mesh_map(u, mesh.cluster)
+        R = R0 + (1.0 - R0) * g
+        dR = (1.0 - R0) * dg
+        y = w[:N_STATE] * problem.scale
+        dy = rhs_R(R, y, P0, problem.G, mesh.material)
+        r = R * (1.0 + y[1])
+        dI = jnp.pi * problem.G * r**2 * dy[3]
+        return jnp.concatenate([dy / problem.scale, dI[None]]) * dR
+
+    return f
+
+
+def _vertical_balance(mesh: Mesh, problem: Problem, P0, R0, u, w):
+    """`Q(R) = 2 pi r T_s sin(alpha) + pi p r^2` and `T_phi` at mesh coordinate `u`."""
+    g, _ = mesh_map(u, mesh.cluster)
+    R = R0 + (1.0 - R0) * g
+    y = w[:N_STATE] * problem.scale
+    T_s, T_phi = mesh.material.tensions_from_strains(y[0], y[1])
+    r = R * (1.0 + y[1])
+    pressure = P0 - problem.G * y[3]
+    return 2.0 * jnp.pi * r * T_s * jnp.sin(y[2]) + jnp.pi * pressure * r**2, T_phi
+
+
+def verify(mesh: Mesh, problem: Problem, x: Array) -> tuple[Outputs, Array]:
+    """Outputs and checks of a root: each segment is integrated again in two half steps
+    (with the gravity term of the first integral), which gives the discretisation
+    error (the difference from the single step, scaled, max over segments), the global
+    vertical balance `Q + I = F` and `min T_phi` at every node and mid-point.
+
+    **Returns:** `(Outputs, midpoints)`, the mid-point states (scaled, `(N, 5)`) for
+    warm-starting a mesh twice as fine."""
+    Y, p = split(mesh, x)
+    P0, _, R0 = globals_of(p, problem)
+    F, Fm, Fp, _, _, alpha0, T_s0, e_s0, e_phi0 = edge_outputs(mesh, problem, x)
+    f = _augmented_field(mesh, problem, P0, R0)
+    u = mesh.nodes()
+    steps = mesh.substeps
+
+    def seg(u0, u1, y0):
+        w = jnp.concatenate([y0, jnp.zeros(1, y0.dtype)])
+        hm = 0.5 * (u1 - u0)
+        h = hm / steps
+        for i in range(steps):
+            w = rk_step(f, u0 + i * h, h, w)
+        mid = w
+        for i in range(steps):
+            w = rk_step(f, u0 + hm + i * h, h, w)
+        return mid, w
+
+    mid, end = jax.vmap(seg)(u[:-1], u[1:], Y[:-1])
+    disc = jnp.max(jnp.abs(end[:, :N_STATE] - Y[1:]))
+    I_nodes = jnp.concatenate([jnp.zeros(1, x.dtype), jnp.cumsum(end[:, N_STATE])])
+    I_mid = I_nodes[:-1] + mid[:, N_STATE]
+    Q_nodes, Tp_nodes = jax.vmap(lambda uu, w: _vertical_balance(mesh, problem, P0, R0, uu, w))(u, Y)
+    u_mid = 0.5 * (u[:-1] + u[1:])
+    Q_mid, Tp_mid = jax.vmap(lambda uu, w: _vertical_balance(mesh, problem, P0, R0, uu, w))(u_mid, mid)
+    balance = jnp.concatenate([Q_nodes + I_nodes, Q_mid + I_mid]) - F
+    first_integral = jnp.max(jnp.abs(balance)) / jnp.maximum(jnp.abs(F), 1e-300)
+    alphas = jnp.concatenate([Y[:, 2], mid[:, 2]]) * problem.scale[2]
+    out = Outputs(
+        F=F, Fm=Fm, Fp=Fp, P0=P0, R0=R0, alpha0=alpha0, T_s0=T_s0, e_s0=e_s0, e_phi0=e_phi0,
+        min_T_phi=jnp.minimum(jnp.min(Tp_nodes), jnp.min(Tp_mid)),
+        first_integral_error=first_integral,
+        discretisation_error=disc,
+        max_alpha=jnp.max(jnp.abs(alphas)),
+    )
+    return out, mid[:, :N_STATE]
+
+
+def refine_root(mesh: Mesh, x: Array, midpoints: Array) -> Array:
+    """The unknowns on the mesh twice as fine (`mesh.refined()`), whose even nodes are
+    the coarse nodes and odd nodes the verification pass's mid-points."""
+    Y, p = split(mesh, x)
+    fine = jnp.zeros((2 * mesh.n_segments + 1, N_STATE), x.dtype)
+    fine = fine.at[::2].set(Y).at[1::2].set(midpoints)
+    return jnp.concatenate([fine.reshape(-1), p])
+
+
+def dense_states(mesh: Mesh, problem: Problem, x: Array, per_segment: int):
+    """Material radius (`(N per_segment + 1,)`, / Re) and physical states `(..., 5)` on
+    a dense grid: `per_segment` equal steps of the mesh coordinate in each segment,
+    integrated from the segment's node."""
+    Y, p = split(mesh, x)
+    P0, _, R0 = globals_of(p, problem)
+    u = mesh.nodes()
+
+    def f(uu, y):
+        return rhs_u(uu, y, P0, R0, problem.G, problem.scale, mesh.cluster, mesh.material)
+
+    def seg(u0, u1, y0):
+        h = (u1 - u0) / per_segment
+
+        def step(y, i):
+            return rk_step(f, u0 + i * h, h, y), y
+
+        _, ys = jax.lax.scan(step, y0, jnp.arange(per_segment))
+        return ys, u0 + h * jnp.arange(per_segment)
+
+    ys, us = jax.vmap(seg)(u[:-1], u[1:], Y[:-1])
+    ys = jnp.concatenate([ys.reshape(-1, N_STATE), Y[-1:]]) * problem.scale
+    us = jnp.concatenate([us.reshape(-1), u[-1:]])
+    g, _ = mesh_map(us, mesh.cluster)
+    return R0 + (1.0 - R0) * g, ys

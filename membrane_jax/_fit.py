@@ -50,9 +50,8 @@ import numpy as np
 import optimistix as optx
 
 from . import _validate
-from ._shooting import _any
 from ._solution import RESULTS
-from ._solve import CURVES, curve_batch, curve_check, make_config, segments_for
+from ._curves import CURVES, _any, curve_batch, curve_check, make_config, segments_for
 
 __all__ = [
     "FitResult",

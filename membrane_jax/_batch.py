@@ -1,0 +1,227 @@
+"""Batches of nondimensional problems on the core: bucketing, chunking, refinement.
+
+The only host-side work around the core (`_core`): the mesh of each case is chosen from
+its concrete inputs (`segments_for`), cases are solved in `vmap`-ed chunks of a few
+fixed sizes (so few programs are compiled), and a case whose discretisation error is
+above the tolerance is solved again on the mesh twice as fine, warm-started from its
+coarse root, whose nodes are a subset of the fine ones (discretisation continuation).
+A case whose continuation fails on a mesh below the ladder's top is tried once more,
+cold, on the next mesh (thin gravity layers need the resolution to converge at all).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _core
+from ._guess import decay_number
+from ._material import AbstractMaterial, NeoHookean
+from ._solution import RESULTS
+
+SEGMENT_LADDER = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384)
+# Segments per unit of `k (Re - a)`, `k = sqrt(rho g / T)` the guess's inverse
+# boundary-layer width: one order-8 step per segment resolves `k h` up to ~0.8.
+_SEGMENTS_PER_DECAY = 1.3
+# Small punches: the first segment must not be much longer than the punch radius,
+# where the profile varies like log R.
+_SEGMENTS_PER_INVERSE_RADIUS = 1.35
+# Cases with more decay lengths than the ladder's top resolves are reported, not tried.
+MAX_DECAY_NUMBER = SEGMENT_LADDER[-2] / _SEGMENTS_PER_DECAY
+# A root is verified when the global vertical balance holds to this (a wrong root
+# misses it by O(1); a right one meets it to about the integration accuracy).
+FIRST_INTEGRAL_TOL = 1e-6
+# The discretisation error (max over segments of the scaled local error of one step,
+# estimated by two half steps) may be this multiple of `rtol`: measured against
+# solve_bvp, the force's relative error is 30-1000x below this estimate.
+DISCRETISATION_FACTOR = 10.0
+# Lanes per compiled chunk; smaller batches are padded to a power of two.
+CHUNK = 64
+# Above this many segments, chunks have one lane each (one hard lane would hold the
+# others in lockstep, and such cases are few).
+SINGLE_LANE_ABOVE = 1024
+
+
+def segments_for(a, delta, G, contact: str = "stick") -> np.ndarray:  # noqa: ARG001
+    """Initial mesh per case from the ladder (nondimensional inputs); 0 marks a case
+    whose gravity boundary layer is too thin to attempt."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1)
+    k = decay_number(a, delta, G).reshape(a.shape)
+    thin = np.isfinite(k) & (k > MAX_DECAY_NUMBER)
+    need = _SEGMENTS_PER_DECAY * np.where(np.isfinite(k), k, 0.0)
+    need = np.maximum(need, _SEGMENTS_PER_INVERSE_RADIUS * (1.0 - a) / a)
+    ladder = np.asarray(SEGMENT_LADDER[:-1])
+    seg = ladder[np.minimum(np.searchsorted(ladder, need), len(ladder) - 1)]
+    return np.where(thin, 0, seg)
+
+
+class LaneResult(eqx.Module):
+    """One batch's results (arrays with a leading lane axis)."""
+
+    outputs: _core.Outputs
+    x: jax.Array
+    scale: jax.Array
+    pressure_scale: jax.Array
+    status: jax.Array
+    evaluations: jax.Array
+    midpoints: jax.Array
+
+
+def _lane_cold(mesh, budget, tol, a, delta, G, contact):
+    target, x_direct, x_start, delta_start = _core.target_problem(mesh, a, delta, G, contact)
+    x, status, evals, max_alpha = _core.continue_to_target(mesh, target, x_direct, x_start, delta_start, tol, budget)
+    out, mid = _core.verify(mesh, target, x)
+    out = eqx.tree_at(lambda o: o.max_alpha, out, jnp.maximum(out.max_alpha, max_alpha))
+    return LaneResult(out, x, target.scale, target.pressure_scale, status, evals, mid)
+
+
+def _lane_warm(mesh, budget, tol, a, delta, G, contact, scale, pressure_scale, x0):
+    one = jnp.ones((), x0.dtype)
+    problem = _core.Problem(a, delta, G, contact, one, scale, pressure_scale)
+    x, ok, evals = _core.newton(mesh, problem, x0, tol, budget.newton_steps)
+    out, mid = _core.verify(mesh, problem, x)
+    status = jnp.where(ok, 1, 2)
+    return LaneResult(out, x, scale, pressure_scale, status, evals, mid)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def cold_batch(mesh, budget, tol, a, delta, G, contact) -> LaneResult:
+    """Cold starts of a batch of lanes on `mesh` (the continuation driver)."""
+    return jax.vmap(functools.partial(_lane_cold, mesh, budget, tol))(a, delta, G, contact)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def warm_batch(mesh, budget, tol, a, delta, G, contact, scale, pressure_scale, x0) -> LaneResult:
+    """Newton from given unknowns on `mesh` (the refinement step)."""
+    lane = functools.partial(_lane_warm, mesh, budget, tol)
+    return jax.vmap(lane)(a, delta, G, contact, scale, pressure_scale, x0)
+
+
+def _refined_x(mesh, x, mid):
+    return jax.vmap(lambda xx, mm: _core.refine_root(mesh, xx, mm))(x, mid)
+
+
+_refined_x_jit = jax.jit(_refined_x, static_argnums=0)
+
+
+def _chunks(n: int, N: int):
+    width = 1 if N > SINGLE_LANE_ABOVE else CHUNK
+    for start in range(0, n, width):
+        stop = min(n, start + width)
+        yield start, stop, (1 << max(0, math.ceil(math.log2(stop - start))))
+
+
+def _run_chunked(fn, n_lanes: int, N: int, arrays):
+    """Call `fn(*chunk)` over chunks of the lanes (padded by repeating the last lane)."""
+    parts = []
+    for start, stop, size in _chunks(n_lanes, N):
+        def pad(v, start=start, stop=stop, size=size):
+            v = np.asarray(v)[start:stop]
+            return np.concatenate([v, np.repeat(v[-1:], size - (stop - start), axis=0)])
+
+        out = jax.device_get(fn(*(pad(v) for v in arrays)))
+        parts.append(jax.tree_util.tree_map(lambda leaf, k=stop - start: leaf[:k], out))
+    return jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *parts)
+
+
+class HostResult:
+    """Per-lane NumPy results of `solve_lanes` (nondimensional)."""
+
+    def __init__(self, n: int):
+        nan = np.full(n, np.nan)
+        self.fields = {name: nan.copy() for name in _core.Outputs.__dataclass_fields__}
+        self.result = np.full(n, RESULTS.boundary_layer_too_thin, dtype=np.int64)
+        self.iterations = np.zeros(n, dtype=np.int64)
+        self.n_segments = np.zeros(n, dtype=np.int64)
+        self.roots: dict[int, tuple[np.ndarray, LaneResult]] = {}
+
+
+def classify(out: _core.Outputs, status, rtol: float, final_mesh: bool) -> np.ndarray:
+    """Result codes from a batch's outputs and continuation status (NumPy)."""
+    folded = (np.asarray(out.max_alpha) >= 0.5 * np.pi) | (np.abs(np.asarray(out.alpha0)) >= 0.5 * np.pi)
+    converged = np.asarray(status) == 1
+    finite = np.isfinite(np.asarray(out.F)) & np.isfinite(np.asarray(out.first_integral_error))
+    fi_ok = finite & (np.asarray(out.first_integral_error) < max(FIRST_INTEGRAL_TOL, 100.0 * rtol))
+    steep = np.abs(np.asarray(out.max_alpha)) > 1.0
+    result = np.where(
+        ~converged,
+        np.where(steep, RESULTS.no_convergence_steep, RESULTS.no_convergence),
+        np.where(folded, RESULTS.edge_folded, np.where(fi_ok, RESULTS.successful, RESULTS.verification_failed)),
+    )
+    return result
+
+
+def solve_lanes(
+    a, delta, G, contact: int, rtol: float, n_segments: int | None = None,
+    material: AbstractMaterial = NeoHookean(), budget: _core.Budget = _core.Budget(),
+    keep_roots: bool = False,
+) -> HostResult:
+    """Solve the lanes `(a, delta, G)` (nondimensional, concrete, 1-D) with one contact
+    law code, choosing and refining each lane's mesh (see the module docstring)."""
+    a, delta, G = (np.asarray(v, dtype=np.float64).reshape(-1) for v in (a, delta, G))
+    n = a.size
+    res = HostResult(n)
+    if n == 0:
+        return res
+    contact_name = {v: k for k, v in _core.CONTACT_CODES.items()}[int(contact)]
+    seg = np.full(n, int(n_segments)) if n_segments else segments_for(a, delta, G, contact_name)
+    tol = np.float64(0.1 * rtol)
+    disc_tol = DISCRETISATION_FACTOR * rtol
+    codes = np.full(n, int(contact), dtype=np.int64)
+    top = int(n_segments) if n_segments else SEGMENT_LADDER[-1]
+
+    # Work queue: (mesh size, lane indices, warm start or None).
+    queue: list[tuple[int, np.ndarray, LaneResult | None]] = []
+    for N in np.unique(seg[seg > 0]):
+        # Chunks run in lockstep: similar depths together, so that the few deep lanes
+        # that need long continuations share chunks.
+        idx = np.nonzero(seg == N)[0]
+        queue.append((int(N), idx[np.argsort(delta[idx] / a[idx], kind="stable")], None))
+    cold_retried = np.zeros(n, dtype=bool)
+    while queue:
+        queue.sort(key=lambda item: item[0])
+        N, idx, warm = queue.pop(0)
+        mesh = _core.Mesh(N, material=material)
+        if warm is None:
+            fn = functools.partial(cold_batch, mesh, budget, tol)
+            out = _run_chunked(fn, idx.size, N, (a[idx], delta[idx], G[idx], codes[idx]))
+        else:
+            coarse = _core.Mesh(N // 2, material=material)
+            x0 = np.asarray(_refined_x_jit(coarse, warm.x, warm.midpoints))
+            fn = functools.partial(warm_batch, mesh, budget, tol)
+            arrays = (a[idx], delta[idx], G[idx], codes[idx], warm.scale, warm.pressure_scale, x0)
+            out = _run_chunked(fn, idx.size, N, arrays)
+        at_top = N >= top or n_segments is not None
+        result = classify(out.outputs, out.status, rtol, at_top)
+        res.iterations[idx] += np.asarray(out.evaluations)
+        disc = np.asarray(out.outputs.discretisation_error)
+        ok = result == RESULTS.successful
+        converged = np.isin(result, (RESULTS.successful, RESULTS.verification_failed))
+        refine = converged & ~(disc <= disc_tol) & (N < top) & (n_segments is None)
+        # Unverified on the top mesh: a discretisation error above tolerance fails.
+        coarse_fail = ok & ~(disc <= disc_tol) & ~refine
+        result = np.where(coarse_fail, RESULTS.verification_failed, result)
+        retry = (
+            np.isin(result, (RESULTS.no_convergence, RESULTS.no_convergence_steep, RESULTS.verification_failed))
+            & ~refine & (N < top) & (n_segments is None) & ~cold_retried[idx]
+        )
+        final = ~refine & ~retry
+        fi = idx[final]
+        res.result[fi] = result[final]
+        res.n_segments[fi] = N
+        for name in res.fields:
+            res.fields[name][fi] = np.asarray(getattr(out.outputs, name))[final]
+        if keep_roots and final.any():
+            res.roots[N] = res.roots.get(N, ()) + ((fi, jax.tree_util.tree_map(lambda v: v[final], out)),)
+        if refine.any():
+            sub = jax.tree_util.tree_map(lambda v: v[refine], out)
+            queue.append((2 * N, idx[refine], sub))
+        if retry.any():
+            cold_retried[idx[retry]] = True
+            queue.append((2 * N, idx[retry], None))
+    return res

@@ -1,0 +1,149 @@
+"""Force-depth curves on the core: the fit's model (traced, inside its jitted
+Levenberg-Marquardt program).
+
+Every point is solved by the core's driver (`_core.continue_to_target`), started from a
+warm root where the caller has one (the previous evaluation's root, moved along its
+tangent) and otherwise from the cold start; its force and the derivatives with respect
+to `(delta, G)` come from one Newton solve at the root with `ImplicitAdjoint` (the
+same derivative as `solve`'s). The mesh is fixed per call (`CurveConfig`, chosen by
+the fit from its concrete data); `curve_check` verifies roots with `solve`'s checks.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from . import _core
+from ._batch import DISCRETISATION_FACTOR, FIRST_INTEGRAL_TOL, segments_for
+from ._solution import RESULTS
+
+__all__ = ["CURVES", "CurveConfig", "CurveOutput", "curve_batch", "curve_check", "make_config", "segments_for"]
+
+CURVES = "curves"
+
+
+class CurveConfig(eqx.Module):
+    """The mesh and contact law (static) and the tolerance `rtol` (traced)."""
+
+    mesh: _core.Mesh = eqx.field(static=True)
+    contact: int = eqx.field(static=True)
+    rtol: float = 1e-10
+
+
+def make_config(contact: str, n_segments: int, rtol: float = 1e-10) -> CurveConfig:
+    return CurveConfig(_core.Mesh(int(n_segments)), _core.CONTACT_CODES[contact], rtol)
+
+
+class CurveOutput(eqx.Module):
+    """Points of a force-depth curve (nondimensional; leading axis: points).
+
+    `F`: force / (C Re); `dF` `(n, 2)`: its derivatives with respect to `(delta, G)`;
+    `x`: the scaled unknowns of the root, `dx` `(n, m, 2)` their derivatives; `scales`:
+    `(state scales (n, 5), pressure scales (n,))` of the unknowns; `factors`: unused
+    (kept so the fit's warm-start tuples keep their shape); `result`: a `RESULTS` code;
+    `evals`: residual evaluations. `F`, `dF`, `x`, `dx` are NaN where a point failed.
+    """
+
+    F: jax.Array
+    dF: jax.Array
+    x: jax.Array
+    dx: jax.Array
+    scales: tuple
+    factors: jax.Array
+    result: jax.Array
+    evals: jax.Array
+
+
+def _any(flag, axis_name):
+    """`flag` for one lane, or whether any lane of the named `vmap` axis has it."""
+    if axis_name is None:
+        return flag
+    return jax.lax.psum(flag.astype(jnp.int32), axis_name) > 0
+
+
+def _scale_vector(mesh: _core.Mesh, scale, pressure_scale):
+    return jnp.concatenate([jnp.tile(scale, mesh.n_segments + 1), jnp.stack([pressure_scale, scale[1]])])
+
+
+def _point(cfg: CurveConfig, a, delta, G, x_w, scale_w, pressure_w, use):
+    mesh = cfg.mesh
+    contact = jnp.asarray(cfg.contact)
+    target, x_direct, x_start, delta_start = _core.target_problem(mesh, a, delta, G, contact)
+    # The warm root, in this point's scales.
+    moved = x_w * _scale_vector(mesh, scale_w, pressure_w) / _scale_vector(mesh, target.scale, target.pressure_scale)
+    use = use & jnp.all(jnp.isfinite(moved))
+    x_direct = jnp.where(use, moved, x_direct)
+    tol = 0.1 * cfg.rtol
+    x, status, evals, max_alpha = _core.continue_to_target(
+        mesh, target, x_direct, x_start, delta_start, tol, _core.Budget()
+    )
+    converged = status == 1
+
+    def edge(q):
+        problem = target.at(delta=q[0], G=q[1])
+        root, _, _ = _core.newton(mesh, problem, jax.lax.stop_gradient(x), tol, 4)
+        return _core.edge_outputs(mesh, problem, root)[0], root
+
+    q = jnp.stack([delta, G])
+    F, root = edge(q)
+    dF, droot = jax.jacfwd(edge)(q)
+    alpha0 = root[2] * target.scale[2]
+    folded = converged & ((max_alpha >= 0.5 * jnp.pi) | (jnp.abs(alpha0) >= 0.5 * jnp.pi))
+    steep = max_alpha > 1.0
+    result = jnp.where(
+        ~converged,
+        jnp.where(steep, RESULTS.no_convergence_steep, RESULTS.no_convergence),
+        jnp.where(folded, RESULTS.edge_folded, RESULTS.successful),
+    )
+    ok = result == RESULTS.successful
+    nan = jnp.nan
+    return CurveOutput(
+        F=jnp.where(ok, F, nan),
+        dF=jnp.where(ok, dF, nan),
+        x=jnp.where(ok, root, nan),
+        dx=jnp.where(ok, droot, nan),
+        scales=(target.scale, target.pressure_scale),
+        factors=jnp.zeros(()),
+        result=result,
+        evals=evals + 1,
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2), static_argnames=("outer_axis",))
+def curve_batch(cfg: CurveConfig, verify: bool, sequential: bool, a, delta, G, warm=None, outer_axis=None):
+    """Points of force-depth curves with their derivatives (the fit's model).
+
+    Lanes `(a, delta, G)` (nondimensional, 1-D). `warm`: `(x, scales, factors, use)`,
+    batched, a root to start each lane from (where `use`); otherwise (and with
+    `sequential`, kept for the fit's interface) every lane starts cold. With `verify`,
+    the points get `solve`'s checks (`curve_check`)."""
+    del sequential, outer_axis
+    n = a.shape[0]
+    if warm is None:
+        m = cfg.mesh.n_unknowns
+        warm = (jnp.zeros((n, m)), (jnp.ones((n, 5)), jnp.ones(n)), jnp.zeros(n), jnp.zeros(n, bool))
+    x_w, (scale_w, pressure_w), _, use = warm
+    out = jax.vmap(functools.partial(_point, cfg))(a, delta, G, x_w, scale_w, pressure_w, use)
+    if verify:
+        out = eqx.tree_at(lambda o: o.result, out, curve_check(cfg, a, delta, G, out))
+    return out
+
+
+def curve_check(cfg: CurveConfig, a, delta, G, out: CurveOutput):
+    """`solve`'s verification of the roots of a `curve_batch` evaluation: result codes."""
+    mesh = cfg.mesh
+
+    def one(a, delta, G, x, scale, pressure_scale, result):
+        problem = _core.Problem(a, delta, G, jnp.asarray(cfg.contact), jnp.ones(()), scale, pressure_scale)
+        checks, _ = _core.verify(mesh, problem, jnp.where(jnp.isfinite(x), x, 0.0))
+        fi_ok = checks.first_integral_error < jnp.maximum(FIRST_INTEGRAL_TOL, 100.0 * cfg.rtol)
+        disc_ok = checks.discretisation_error <= DISCRETISATION_FACTOR * cfg.rtol
+        folded = checks.max_alpha >= 0.5 * jnp.pi
+        verified = jnp.where(folded, RESULTS.edge_folded, jnp.where(fi_ok & disc_ok, result, RESULTS.verification_failed))
+        return jnp.where(result == RESULTS.successful, verified, result)
+
+    return jax.vmap(one)(a, delta, G, out.x, out.scales[0], out.scales[1], out.result)
