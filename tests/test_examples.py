@@ -74,7 +74,7 @@ def test_parameter_study_example(tmp_path):
     rows = _rows(tmp_path / "parameter_study.csv")
     assert len(rows) == 2 * 4 * 4
     assert {r["contact"] for r in rows} == {"stick", "slip"}
-    assert all(r["success"] == "True" for r in rows)
+    assert all(r["success"].lower() == "true" for r in rows)
     force = {(r["contact"], float(r["E"]), float(r["depth"])): float(r["force"]) for r in rows}
     for (law, E, depth), F in force.items():
         assert F > 0
