@@ -9,7 +9,8 @@ shooting segments (the thin gravity boundary layers) and compares each with `sol
 How long: the whole grid (`--budget 0 --workers 2`) takes 70-85 min on the 2-core CPU
 machine with nothing else running; the default run stops after `--budget` (12 min);
 `--quick` takes a few minutes (mostly compilation); `--crosscheck` takes 1-10 min per
-case, `solve_bvp` at 4001 nodes being the slower side.
+case, `solve_bvp` at 4001 nodes being the slower side (the latest map has 72 successes
+at 2048 segments or more: `--limit N` takes the first N, `--resume` goes on).
 
 Where it writes: `benchmarks/results/stability_map.{csv,md,png}` (`--out DIR` elsewhere;
 `--quick` writes `stability_map_quick.*`), and `--crosscheck` writes
