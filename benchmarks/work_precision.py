@@ -67,10 +67,20 @@ import jax
 import membrane_jax as mj
 import numpy as np
 from membrane_jax._process import release_if_crowded
-from membrane_jax._solve import _padded_size
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, ROOT)
+
+
+def _padded_size(n: int) -> int:
+    """The lanes a batch of `n` cases is padded to (a power of two, at most one chunk):
+    one compiled program per padded size. Read for the plan's estimate only."""
+    try:
+        from membrane_jax._batch import CHUNK as chunk  # private: the solver's chunk width
+    except ImportError:
+        chunk = 64
+    return min(chunk, 1 << max(0, math.ceil(math.log2(max(n, 1)))))
+
 
 H0 = 1e-3
 RHO, G_ACC = 1000.0, 9.81
