@@ -67,8 +67,9 @@ def test_no_file_points_outside_the_repository():
 
 @pytest.mark.xfail(
     strict=False,
-    reason="comments in membrane_jax/_solve.py and membrane_jax/_shooting.py, which the "
-    "solver rewrite replaces, still tell the history of their constants",
+    reason="comments in the old solver's modules (membrane_jax/_legacy.py, formerly "
+    "_solve.py, and membrane_jax/_shooting.py), which the solver rewrite replaces, still "
+    "tell the history of their constants",
 )
 def test_no_file_narrates_the_development():
     found = _offending_lines(_tracked_text_files(), NARRATION, NARRATION_SCOPE)
