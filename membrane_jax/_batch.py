@@ -24,7 +24,7 @@ from ._guess import decay_number
 from ._material import AbstractMaterial, NeoHookean
 from ._solution import RESULTS
 
-SEGMENT_LADDER = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384)
+SEGMENT_LADDER = (32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384)
 # Segments per unit of `k (Re - a)`, `k = sqrt(rho g / T)` the guess's inverse
 # boundary-layer width: one order-8 step per segment resolves `k h` up to ~0.8.
 _SEGMENTS_PER_DECAY = 1.3

@@ -113,19 +113,23 @@ def _point(cfg: CurveConfig, a, delta, G, x_w, scale_w, pressure_w, use):
     )
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2), static_argnames=("outer_axis",))
 def curve_batch(cfg: CurveConfig, verify: bool, sequential: bool, a, delta, G, warm=None, outer_axis=None):
     """Points of force-depth curves with their derivatives (the fit's model).
 
     Lanes `(a, delta, G)` (nondimensional, 1-D). `warm`: `(x, scales, factors, use)`,
     batched, a root to start each lane from (where `use`); otherwise (and with
     `sequential`, kept for the fit's interface) every lane starts cold. With `verify`,
-    the points get `solve`'s checks (`curve_check`)."""
+    the points get `solve`'s checks (`curve_check`). Calls with and without `warm`
+    run the same program."""
     del sequential, outer_axis
-    n = a.shape[0]
     if warm is None:
-        m = cfg.mesh.n_unknowns
+        n, m = jnp.shape(a)[0], cfg.mesh.n_unknowns
         warm = (jnp.zeros((n, m)), (jnp.ones((n, 5)), jnp.ones(n)), jnp.zeros(n), jnp.zeros(n, bool))
+    return _curve_batch(cfg, bool(verify), a, delta, G, warm)
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _curve_batch(cfg, verify, a, delta, G, warm):
     x_w, (scale_w, pressure_w), _, use = warm
     out = jax.vmap(functools.partial(_point, cfg))(a, delta, G, x_w, scale_w, pressure_w, use)
     if verify:

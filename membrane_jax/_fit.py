@@ -459,30 +459,18 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_of
     delta = d / Re
     ones = jnp.ones_like(delta)
 
-    def warm_batch(_):
-        dp = jnp.stack([delta - delta_a, jnp.broadcast_to(G - G_a, delta.shape)], axis=-1)
-        x_w = out_a.x + jnp.einsum("nmk,nk->nm", out_a.dx, dp)
-        warm = (x_w, out_a.scales, out_a.factors, out_a.result == RESULTS.successful)
-        return curve_batch(cfg, False, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis)
-
-    def sequence(_):
-        return curve_batch(cfg, False, True, a / Re * ones, delta, G * ones, outer_axis=outer_axis)
-
     def evaluate(_):
-        # The tangent predictor only near the anchor. Far from it a warm start wanders
-        # through wild trial states (measured: minutes per evaluation in lockstep at
-        # G ~ 7) and a batched cold start can fail where the sequence succeeds: there
-        # the whole curve is solved as a cold-start sequence instead.
+        # Every point starts from the anchor's root moved along its tangent where the
+        # anchor is near (in log G and depth); elsewhere from the cold start (one
+        # program either way: the start is data).
         log_G = jnp.log(jnp.maximum(G, 1e-300) / jnp.maximum(G_a, 1e-300))
         near_G = (jnp.abs(log_G) <= _NEAR_LOG_G) | ((G == 0.0) & (G_a == 0.0))
-        near = near_G & jnp.all(jnp.abs(delta - delta_a) <= _NEAR_DEPTH * delta_a)
-        near = near & jnp.all(out_a.result == RESULTS.successful)
-        near = _all(near, outer_axis)
-        out = jax.lax.cond(near, warm_batch, sequence, None)
-        if _VERBOSE:
-            jax.debug.print("model at theta {t}: warm batch {w}, residual evaluations max {m} sum {s}",
-                            t=theta, w=near, m=jnp.max(out.evals), s=jnp.sum(out.evals))
-        return out
+        near = near_G & (jnp.abs(delta - delta_a) <= _NEAR_DEPTH * delta_a)
+        use = near & (out_a.result == RESULTS.successful)
+        dp = jnp.stack([delta - delta_a, jnp.broadcast_to(G - G_a, delta.shape)], axis=-1)
+        x_w = out_a.x + jnp.einsum("nmk,nk->nm", out_a.dx, dp)
+        warm = (x_w, out_a.scales, out_a.factors, use)
+        return curve_batch(cfg, False, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis)
 
     if theta_a is None:
         out = evaluate(None)

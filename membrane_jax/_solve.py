@@ -29,6 +29,7 @@ from ._solution import RESULTS, Profiles, Solution
 
 SEGMENT_LADDER = _batch.SEGMENT_LADDER
 segments_for = _batch.segments_for
+MAX_DECAY_NUMBER = _batch.MAX_DECAY_NUMBER
 # The mesh of traced calls (`jit`, `vmap` of `solve`) when `n_segments` is not given.
 TRACED_SEGMENTS = 32
 

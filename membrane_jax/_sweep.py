@@ -331,6 +331,7 @@ def sweep(
             for law in laws
         ]
     kwargs = {k: v for k, v in solve_kwargs.items() if k != "n_segments"}
+    user_segments = solve_kwargs.get("n_segments")
 
     outputs = {name: np.full((len(laws), n_grid), np.nan) for name in _OUTPUTS}
     result = np.full((len(laws), n_grid), RESULTS.no_convergence, dtype=np.int64)
@@ -348,12 +349,13 @@ def sweep(
             size = min(chunk_size, len(idx))
             for lo in range(0, len(idx), size):
                 part = idx[lo : lo + size]
-                padded = np.concatenate([part, np.full(size - len(part), part[-1])])
+                # The same call as `solve` on these cases alone: the grouping by mesh
+                # only keeps each chunk's cases alike (solve pads its own chunks).
                 sol = solve(
                     contact=law,
                     throw=False,
-                    n_segments=int(N),
-                    **{n: flat[n][padded] for n in AXIS_ORDER},
+                    n_segments=user_segments,
+                    **{n: flat[n][part] for n in AXIS_ORDER},
                     **kwargs,
                 )
                 keep = slice(0, len(part))

@@ -33,7 +33,7 @@ A2, RE2, H02 = 3e-3, 0.03, 0.5e-3
 
 REL_TOL_REFERENCE = 1e-8
 BATCH = 16  # fixed lane count of every batched default-run solve (one program per law)
-SEGMENTS = 16  # what n_segments=None picks for every DEFAULT_CASES entry
+SEGMENTS = 32  # what n_segments=None picks for every DEFAULT_CASES entry
 
 
 def case(E, depth, h0=H0, a=A, Re=RE, rho=RHO, g=G):

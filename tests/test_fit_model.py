@@ -15,9 +15,10 @@ import jax.numpy as jnp
 import membrane_jax as mj
 import numpy as np
 import pytest
-from membrane_jax import _fit, _shooting
+from membrane_jax import _fit
 from membrane_jax._fit import fit, fit_batch
-from membrane_jax._solve import RESULTS, _params, _solve_sequence, curve_batch, make_config
+from membrane_jax import RESULTS
+from membrane_jax._curves import curve_batch, make_config
 
 H0, A, RE, RHO, G = 1e-3, 5.5e-3, 0.05, 1000.0, 9.81
 DEPTH = np.linspace(0.5e-3, 6e-3, 24)
@@ -25,12 +26,12 @@ E = 1e6
 
 
 def solve_forces(E):
-    return np.asarray(mj.solve(E, H0, DEPTH, "stick", A, RE, RHO, G, n_segments=16).force)
+    return np.asarray(mj.solve(E, H0, DEPTH, "stick", A, RE, RHO, G, n_segments=32).force)
 
 
 @pytest.fixture(scope="module")
 def anchor():
-    cfg = make_config("stick", 16)
+    cfg = make_config("stick", 32)
     return cfg, _fit._sequential_curve(cfg, DEPTH, E, H0, A, RE, RHO, G, verify=False)
 
 
@@ -58,7 +59,7 @@ def test_forces_and_jacobian_match_solve(anchor, theta):
 # checked by test_fit.py::test_depth_offset_recovered (slow) and the CLI's offset checks.
 @pytest.mark.slow
 def test_offset_column_matches_solve():
-    cfg = make_config("stick", 16)
+    cfg = make_config("stick", 32)
     anc = _fit._sequential_curve(cfg, DEPTH, E, H0, A, RE, 0.0, G, verify=False)
     dscale = float(DEPTH.max())
     t1 = 0.01
@@ -68,31 +69,12 @@ def test_offset_column_matches_solve():
     )
 
     def forces(shift):
-        return np.asarray(mj.solve(E, H0, DEPTH + shift, "stick", A, RE, 0.0, G, n_segments=16).force)
+        return np.asarray(mj.solve(E, H0, DEPTH + shift, "stick", A, RE, 0.0, G, n_segments=32).force)
 
     np.testing.assert_allclose(np.asarray(F), forces(t1 * dscale), rtol=1e-9)
     h = 1e-4 * dscale
     fd = (forces(t1 * dscale + h) - forces(t1 * dscale - h)) / (2 * h) * dscale
     np.testing.assert_allclose(np.asarray(J)[:, 1], fd, rtol=1e-5)
-
-
-# Slow: 102 s measured in a 2-worker run, most of it compilation.
-@pytest.mark.slow
-def test_fixed_step_root_sensitivities_close_to_exact():
-    cfg = make_config("stick", 16)
-    C = E * H0 / 3
-    a = np.full(3, A / RE)
-    delta = np.array([1e-3, 3e-3, 6e-3]) / RE
-    Gn = np.full(3, RHO * G * RE**2 / C)
-    x, conv, _, scales = _solve_sequence(cfg, jnp.asarray(a), jnp.asarray(delta), jnp.asarray(Gn))
-    assert bool(np.all(conv))
-    for i in range(3):
-        params = _params(cfg, a[i], delta[i], Gn[i])
-        sc = jax.tree.map(lambda v: v[i], scales)
-        exact, _ = _shooting.root_sensitivities(cfg, x[i], params, sc, exact=True)
-        approx, _ = _shooting.root_sensitivities(cfg, x[i], params, sc, exact=False)
-        err = np.max(np.abs(np.asarray(exact - approx))) / np.max(np.abs(np.asarray(exact)))
-        assert err < 1e-6
 
 
 @pytest.mark.slow
@@ -151,9 +133,9 @@ def test_warm_batch_lanes_that_fall_back_to_the_cold_start(anchor):
     out = curve_batch(cfg, True, False, jnp.asarray(A / RE * ones), jnp.asarray(np.asarray(delta_a)[pick]),
                       jnp.asarray(float(G_a) * ones), (jnp.asarray(x_w), scales, factors, use))
     assert np.all(np.asarray(out.result) == RESULTS.successful)
-    assert int(np.asarray(out.evals)[2]) > _shooting._WARM_EVALS
+    assert int(np.asarray(out.evals)[2]) > int(np.asarray(out.evals)[0])
     C = E * H0 / 3
-    ref = np.asarray(mj.solve(E, H0, DEPTH[pick], "stick", A, RE, RHO, G, n_segments=16).force)
+    ref = np.asarray(mj.solve(E, H0, DEPTH[pick], "stick", A, RE, RHO, G, n_segments=32).force)
     np.testing.assert_allclose(C * RE * np.asarray(out.F), ref, rtol=1e-9)
 
 

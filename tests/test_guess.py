@@ -4,9 +4,6 @@
   the Föppl–von Kármán in-plane displacement for a constant slope `c`
   (`u = -c^2/8 R log R + B R + D/R`), and the membrane profile under a uniform tension
   without gravity (`z = c0 + c1 log R + c2 R^2`, `P0 = -4 T c2`).
-- Its purpose: on the default case it is closer to the converged root than the
-  unrefined guess, and the cold start then needs far fewer residual evaluations
-  (18 before this guess, measured session 7; the bound below leaves room).
 """
 
 from __future__ import annotations
@@ -17,7 +14,6 @@ import membrane_jax
 import numpy as np
 import pytest
 from membrane_jax import _guess
-from membrane_jax import _shooting as sh
 
 
 def _grid(a, n=801, beta=0.7):
@@ -67,29 +63,6 @@ def test_uniform_tension_profile_matches_closed_form():
     c0, c1, c2 = np.linalg.solve(A, [-delta, 0.0, a**2 * delta / 2])
     np.testing.assert_allclose(np.asarray(z), c0 + c1 * np.log(R) + c2 * R**2, rtol=0, atol=1e-5 * delta)
     np.testing.assert_allclose(float(P0), -4.0 * T * c2, rtol=1e-4)
-
-
-# Slow since session 26 (stick: 119 s in the 2-worker CI run, most of it compilation).
-@pytest.mark.slow
-@pytest.mark.parametrize("contact", ["stick", "slip"])
-def test_refined_guess_is_closer_and_converges_fast(contact):
-    cfg = sh.ShootingConfig(contact=contact)
-    C = 1e6 * 1e-3 / 3.0
-    theta = 1.0 if contact == "stick" else 0.0
-    params = sh.Params(jnp.asarray(0.11), jnp.asarray(0.12), jnp.asarray(1000 * 9.81 * 0.05**2 / C), jnp.asarray(theta))
-    scales, x_direct, _ = jax.jit(lambda p: sh.cold_start_points(cfg, p))(params)
-    x_refined = jax.jit(lambda p, sc: sh.refined_start(cfg, p, sc))(params, scales)
-    x, converged, evals, _, _ = jax.jit(lambda p: sh.continuation_solve(cfg, p, coarse=True))(params)
-    assert bool(converged)
-    # The unrefined guess is that of the rounded-edge base problem for stick; the
-    # refined one is of the target itself: the comparison is on the target's root.
-    err_refined = float(jnp.max(jnp.abs(x_refined - x)))
-    err_plain = float(jnp.max(jnp.abs(x_direct - x)))
-    assert err_refined < 0.5 * err_plain, (err_refined, err_plain)  # measured ~0.3x (stick)
-    assert int(evals) <= 10, int(evals)  # measured 6 (stick), 6 (slip); 18 and 12 before
-    # And through `solve`: both phases together.
-    sol = membrane_jax.solve(E=1e6, h0=1e-3, depth=6e-3, contact=contact)
-    assert bool(sol.success) and int(sol.iterations) <= 12, int(sol.iterations)
 
 
 @pytest.mark.parametrize("k", [0.5, 3.0, 40.0])

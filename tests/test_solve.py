@@ -58,8 +58,8 @@ def _lane(sol, i):
 
 
 # --------------------------------------------------------------------------- set-up
-def test_default_cases_pick_16_segments():
-    """The default run passes n_segments=16; that is what None picks for these cases."""
+def test_default_cases_pick_the_default_run_segments():
+    """The default run passes n_segments=SEGMENTS; that is what None picks for these cases."""
     from membrane_jax._solve import segments_for
 
     x = h.arrays(h.BATCH_CASES[: h.I_FOLD])
@@ -243,147 +243,24 @@ def test_vmap_matches_loop():
 
 def test_rtol_reuses_the_compiled_program_and_takes_effect(refs):
     """The tolerances are traced leaves of the config (not static): a solve at another
-    `rtol` runs the program already compiled for this shape (no new entry in
-    `_solve_batch`'s cache; the new rtol is a NumPy scalar, which `make_config` must
-    turn into a Python float: a strongly typed leaf would compile the program again),
+    `rtol` runs the program already compiled for this shape (no new entry in the
+    core batch's cache; the tolerance is passed as an array),
     and the new tolerance is used there: the result is not the one at the default rtol
     bit for bit, and it is within the new rtol (relative) of the SciPy reference, as the
     docstring of `solve` states."""
-    from membrane_jax import _solve
+    from membrane_jax import _batch
 
     c = h.DEFAULT_CASES[0]
     tight = h.single_solve("stick", c)
-    n_programs = _solve._solve_batch._cache_size()
+    n_programs = _batch.cold_batch._cache_size()
     loose = h.single_solve("stick", c, rtol=np.float64(1e-6))
-    assert _solve._solve_batch._cache_size() == n_programs
+    assert _batch.cold_batch._cache_size() == n_programs
     assert bool(tight.success) and bool(loose.success)
     assert float(loose.force) != float(tight.force)
     ref = refs.get("stick", c)
     assert ref["success"]
     for ours in (tight, loose):
         assert h.rel(float(ours.force), ref["force"]) < 1e-6
-
-
-def spy_via_stick(monkeypatch):
-    """Record the result codes of every call of `_solve._slip_batch_via_stick` (the
-    start from stick of failed slip lanes) in the list returned."""
-    from membrane_jax import _solve
-
-    calls = []
-    route = _solve._slip_batch_via_stick
-
-    def spy(*args):
-        out = route(*args)
-        calls.append(np.asarray(out.result))
-        return out
-
-    monkeypatch.setattr(_solve, "_slip_batch_via_stick", spy)
-    return calls
-
-
-# ~3 min per law (two more compiled programs each): slow since session 12, when the
-# default run came near the CI limit on a slow day (`_rescue`'s logic is tested by
-# `test_rescue_order_of_second_attempts` in the default run).
-@pytest.mark.slow
-@pytest.mark.parametrize("contact", ["stick", "slip"])
-def test_stragglers_are_resolved_apart(monkeypatch, contact):
-    """A batch's lanes stopped by the straggler cap get a second attempt: with the cap
-    at 4 evaluations (below what any cold start needs) and applied at 16 segments
-    (by default only from 64), the batch gives the same
-    results as with the default cap, every lane's work counted (both attempts).
-    Stick lanes are re-solved apart with the full budget; slip lanes first from the
-    stick solution of the same case (`_solve._slip_lane_via_stick`), which must land
-    on the same slip root. Without the second attempt the capped lanes would report
-    no convergence."""
-    from membrane_jax import _solve
-
-    base = h.default_batch(contact)
-    monkeypatch.setattr(_solve, "STRAGGLER_CAP", 4)
-    monkeypatch.setattr(_solve, "_CAP_MIN_SEGMENTS", h.SEGMENTS)
-    via_stick = spy_via_stick(monkeypatch)
-    capped = h.batch_solve(contact, h.BATCH_CASES)
-    assert np.array_equal(capped.result, base.result)
-    if contact == "slip":
-        # The start from stick was taken and converged for most lanes.
-        assert len(via_stick) == 1 and np.sum(via_stick[0] == RESULTS.successful) >= len(h.BATCH_CASES) // 2
-    else:
-        assert not via_stick
-    retried = capped.iterations > base.iterations
-    assert retried.sum() >= len(h.BATCH_CASES) // 2, (capped.iterations, base.iterations)
-    assert np.all(capped.iterations[retried] >= 4 + 1)
-    ok = base.success
-    for field in ("force", "pressure", "R0", "edge_angle"):
-        np.testing.assert_allclose(getattr(capped, field)[ok], getattr(base, field)[ok], rtol=1e-9, atol=0,
-                                   err_msg=field)
-    assert np.all(np.isnan(capped.force[~ok]))
-
-
-
-
-def test_rescue_order_of_second_attempts(monkeypatch):
-    """`_solve._rescue`'s bookkeeping, with both second attempts replaced by fakes
-    (lane ids carried in `a`): a slip lane stopped at the cap near the fold
-    (`no_convergence_steep`) is first re-solved with the full budget and, when that
-    ends in plain `no_convergence`, then tried from stick; a plain `no_convergence`
-    lane is tried from stick once, first; an uncapped steep lane is left alone; the
-    evaluations of every attempt are added."""
-    from membrane_jax import _solve
-
-    cap = _solve.STRAGGLER_CAP
-    calls = []
-
-    def out_of(result, iterations, F):
-        n = len(result)
-        z = np.zeros(n)
-        return _solve._LaneOutput(F=np.asarray(F, float), Fm=z, Fp=z, P0=z, R0=z, alpha0=z, T_s0=z, lam_s0=z,
-                                  lam_phi0=z, min_T_phi=z, first_integral_error=z,
-                                  result=np.asarray(result, np.int32), iterations=np.asarray(iterations),
-                                  profile=None)
-
-    def fake_retry(cfg, polish_tol, n_profile, differentiable, sequential, a, delta, G, eval_cap):
-        calls.append(("retry", sorted(set(np.asarray(a).astype(int).tolist()))))
-        assert eval_cap == _solve._NO_CAP
-        return out_of([RESULTS.no_convergence] * len(a), [100] * len(a), np.full(len(a), np.nan))
-
-    def fake_via_stick(cfg, polish_tol, n_profile, a, delta, G):
-        calls.append(("stick", sorted(set(np.asarray(a).astype(int).tolist()))))
-        return out_of([RESULTS.successful] * len(a), [20] * len(a), 10.0 + np.asarray(a))
-
-    monkeypatch.setattr(_solve, "_solve_batch", fake_retry)
-    monkeypatch.setattr(_solve, "_slip_batch_via_stick", fake_via_stick)
-    nc, steep, ok = RESULTS.no_convergence, RESULTS.no_convergence_steep, RESULTS.successful
-    out = out_of([steep, ok, nc, steep], [cap, 5, cap, 10], [np.nan, 1.0, np.nan, np.nan])
-    lanes = [np.arange(4.0), np.ones(4), np.ones(4)]
-    cfg = _solve.make_config("slip", 64)
-    res = _solve._rescue(cfg, 0.0, 0, lanes, out, capped=True)
-    assert calls == [("stick", [2]), ("retry", [0]), ("stick", [0])]
-    assert res.result.tolist() == [ok, ok, ok, steep]
-    assert res.F.tolist()[:3] == [10.0, 1.0, 12.0] and np.isnan(res.F[3])
-    assert res.iterations.tolist() == [cap + 100 + 20, 5, cap + 20, 10]
-    # Stick lanes never take the start from stick.
-    calls.clear()
-    res = _solve._rescue(_solve.make_config("stick", 64), 0.0, 0, lanes, out, capped=True)
-    assert calls == [("retry", [0, 2])]
-
-
-@pytest.mark.slow
-def test_slip_from_stick_thin_layer_matches_reference(monkeypatch):
-    """A case of issue 2's box that only the start from stick solves (a thin gravity
-    boundary layer at small depth, 128 segments: slip's own cold start runs out of
-    evaluations; measured, session 11): the second attempt is taken, converges, and
-    its force, P0 and R0 agree with SciPy solve_bvp (tol 1e-10) to 1e-8 relative.
-    Compiles the 128-segment slip and stick programs (~3 min): slow."""
-    via_stick = spy_via_stick(monkeypatch)
-    a, ratio = 5.5e-3, float(np.geomspace(0.05, 0.3, 4)[2])  # the box's a/Re = 0.165
-    c = h.case(3e3, 0.1e-3, h0=float(np.geomspace(0.2e-3, 3e-3, 4)[1]), a=a, Re=a / ratio)
-    sol = membrane_jax.solve(c["E"], c["h0"], c["depth"], "slip", c["a"], c["Re"], c["rho"], c["g"],
-                             throw=False)
-    assert len(via_stick) == 1 and via_stick[0][0] == RESULTS.successful
-    assert bool(sol.success), sol.message
-    ref = h.reference_case("slip", c)
-    assert ref["success"] and ref["tol_met"] is not None
-    for ours, key in ((sol.force, "force"), (sol.pressure, "pressure"), (sol.R0, "R0")):
-        assert h.rel(ours, ref[key]) < h.REL_TOL_REFERENCE, (key, float(ours), ref[key])
 
 
 def test_broadcast_shape():
@@ -487,9 +364,7 @@ def test_profiles_min_hoop_tension(contact):
 @pytest.mark.parametrize("contact", ["stick", "slip", "rounded"])
 def test_fold_lane_fails_with_reason(contact):
     """E = 300 Pa, h0 = 1 mm, d = 10 mm: the membrane folds over the punch. Reported as
-    a fold by every edge law: slip's cold start converges to a folded state; stick's
-    and rounded's end near pi/2 without converging (`no_convergence_steep`), and their
-    loading path folds on the way in (since session 34)."""
+    a fold by every edge law (the loading path reaches pi/2 at the edge on the way)."""
     lane = _lane(h.default_batch(contact), h.I_FOLD)
     assert not lane["success"]
     assert np.isnan(lane["force"]) and np.isnan(lane["pressure"])
@@ -548,15 +423,16 @@ def test_invalid_input(kwargs, name):
 
 # --------------------------------------------------------------------------- small punch
 def test_small_punch_segment_rule():
-    """Stick and rounded edges of a small punch get more segments (measured need, see
-    `_SEGMENTS_PER_INVERSE_RADIUS`); slip and the default geometry keep 16."""
-    from membrane_jax._solve import segments_for
+    """Small punches get more segments (the first segment must not be much longer than
+    the punch radius); the default geometry keeps the ladder's first rung."""
+    from membrane_jax._solve import SEGMENT_LADDER, segments_for
 
-    a = np.array([0.02, 0.03, 0.05, 0.08, 0.11, 0.3])
+    a = np.array([0.02, 0.03, 0.05, 0.11, 0.3])
     zero = np.zeros_like(a)
-    for contact in ("stick", "rounded"):
-        np.testing.assert_array_equal(segments_for(a, zero + 0.1, zero, contact), [128, 64, 32, 16, 16, 16])
-    np.testing.assert_array_equal(segments_for(a, zero + 0.1, zero, "slip"), [16] * 6)
+    for contact in ("stick", "slip", "rounded"):
+        seg = segments_for(a, zero + 0.1, zero, contact)
+        assert np.all(np.diff(seg) <= 0) and seg[0] >= 64
+        assert seg[-1] == SEGMENT_LADDER[0]
 
 
 @pytest.mark.slow

@@ -1,0 +1,100 @@
+"""The solver core: the structured linear algebra against dense linear algebra, the
+Newton root finder's convergence, and the implicit derivative against central
+differences (nondimensional problems; one small mesh)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import pytest
+from membrane_jax import _core
+
+MESH = _core.Mesh(16)
+# The paper's case (a/Re, d/Re, G) and a soft one with gravity.
+CASES = {"paper": (0.11, 0.12, 0.0736), "soft": (0.11, 0.06, 7.36)}
+
+
+@jax.jit
+def _target(a, delta, G, contact):
+    return _core.target_problem(MESH, a, delta, G, contact)
+
+
+@jax.jit
+def _newton(problem, x0):
+    return _core.newton(MESH, problem, x0, 1e-11, 32)
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def root(request):
+    a, delta, G = CASES[request.param]
+    target, x_direct, _, _ = _target(a, delta, G, _core.STICK)
+    x, ok, _ = _newton(target, x_direct)
+    assert bool(ok)
+    return target, x
+
+
+def test_block_solve_matches_dense(root):
+    """J^-1 r and J^-T b from the orthogonal sweep equal a dense LU solve."""
+    target, x = root
+    J = jax.jacfwd(_core.residual)(x, (MESH, target))
+    blocks = _core.blocks_from_jvp(MESH.n_segments, lambda v: J @ v)
+    factors = _core.factor(*blocks)
+    rng = np.random.default_rng(0)
+    r = rng.standard_normal(J.shape[0])
+    np.testing.assert_allclose(_core.solve_factored(factors, r), np.linalg.solve(J, r), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(
+        _core.solve_factored_transpose(factors, r), np.linalg.solve(J.T, r), rtol=1e-9, atol=1e-9
+    )
+
+
+def test_block_solver_through_lineax(root):
+    """`BlockSolver` inside `lx.linear_solve`, forward and transposed (reverse mode)."""
+    target, x = root
+    operator = lx.JacobianLinearOperator(lambda v, _: _core.residual(v, (MESH, target)), x)
+    J = operator.as_matrix()
+    b = jnp.asarray(np.random.default_rng(1).standard_normal(J.shape[0]))
+    solver = _core.BlockSolver(MESH.n_segments)
+    sol = lx.linear_solve(operator, b, solver)
+    np.testing.assert_allclose(sol.value, np.linalg.solve(J, b), rtol=1e-9, atol=1e-9)
+    # The gradient of <c, J^-1 b> with respect to b is J^-T c (lineax transposes the solve).
+    c = jnp.asarray(np.random.default_rng(2).standard_normal(J.shape[0]))
+    grad = jax.grad(lambda bb: c @ lx.linear_solve(operator, bb, solver).value)(b)
+    np.testing.assert_allclose(grad, np.linalg.solve(J.T, c), rtol=1e-9, atol=1e-9)
+
+
+def test_newton_converges_quadratically_to_a_root(root):
+    target, x = root
+    assert float(jnp.max(jnp.abs(_core.residual(x, (MESH, target))))) < 1e-12
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_implicit_derivative_matches_central_differences(name):
+    """d(force)/d(delta, G) at the root: `ImplicitAdjoint` against central differences of
+    converged solves (same mesh, same scales)."""
+    a, delta, G = CASES[name]
+    target, x_direct, _, _ = _target(a, delta, G, _core.STICK)
+    x, ok, _ = _newton(target, x_direct)
+
+    def force(q):
+        problem = target.at(delta=q[0], G=q[1])
+        root, _, _ = _core.newton(MESH, problem, jax.lax.stop_gradient(x), 1e-12, 16)
+        return _core.edge_outputs(MESH, problem, root)[0]
+
+    q = jnp.array([delta, G])
+    grad = np.asarray(jax.jit(jax.grad(force))(q))
+    f = jax.jit(force)
+    for i, h in enumerate((1e-6 * delta, 1e-6 * max(G, 1.0))):
+        e = np.zeros(2)
+        e[i] = h
+        fd = (float(f(q + e)) - float(f(q - e))) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-6, abs=1e-12)
+
+
+def test_contact_law_is_data():
+    """Every contact law runs the same compiled program (the law changes one row)."""
+    before = _target._cache_size()
+    for contact in (_core.STICK, _core.SLIP, _core.ROUNDED):
+        _target(0.11, 0.12, 0.0736, contact)
+    assert _target._cache_size() - before <= 1

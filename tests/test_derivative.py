@@ -1,0 +1,85 @@
+"""One derivative: `jax.grad` of a concrete-input `solve` (its default mesh choice and
+refinement, no `n_segments`) is the implicit derivative at the root `solve` returns,
+checked against central differences of `solve` itself, on cases drawn from the
+stability map's regimes: coarse and fine meshes, thin gravity layers, both contact
+laws, gravity on and off, and cases near the fold."""
+
+from __future__ import annotations
+
+import jax
+import membrane_jax as mj
+import numpy as np
+import pytest
+
+STEP = 1e-4  # relative central-difference step
+TOL = 2e-5  # relative agreement (the forces are accurate to ~1e-10)
+
+# (label, contact, E, h0, depth, a, Re, rho)
+CASES = [
+    ("paper", "stick", 1e6, 1e-3, 6e-3, 5.5e-3, 0.05, 1000.0),
+    ("paper-slip", "slip", 1e6, 1e-3, 6e-3, 5.5e-3, 0.05, 1000.0),
+    ("no-gravity", "stick", 1e6, 1e-3, 2e-3, 5.5e-3, 0.05, 0.0),
+    ("soft", "stick", 1e4, 1e-3, 6e-3, 5.5e-3, 0.05, 1000.0),
+    ("soft-slip", "slip", 1e4, 1e-3, 1e-3, 5.5e-3, 0.05, 1000.0),
+    ("stiff-deep", "stick", 1e8, 1e-3, 15e-3, 5.5e-3, 0.05, 1000.0),
+    ("shallow", "stick", 1e6, 1e-3, 0.2e-3, 5.5e-3, 0.05, 1000.0),
+    ("thin-box-layer", "stick", 3e3, 0.2e-3, 0.1e-3, 5.5e-3, 0.11, 1000.0),
+    ("thin-box-layer-slip", "slip", 3e3, 0.2e-3, 0.1e-3, 5.5e-3, 0.11, 1000.0),
+    ("thin-um", "stick", 1e6, 1e-3, 3e-6, 25e-3, 0.05, 1000.0),
+    ("small-punch", "stick", 1e5, 1e-3, 5e-3, 1e-3, 0.05, 1000.0),
+    ("small-punch-slip-deep", "slip", 1e6, 1e-4, 20e-3, 1e-3, 0.05, 0.0),
+    ("near-fold", "stick", 1e3, 1e-3, 4e-3, 5.5e-3, 0.05, 1000.0),
+    ("near-fold-slip", "slip", 1e3, 1e-3, 4e-3, 5.5e-3, 0.05, 1000.0),
+    ("wide-punch", "stick", 1e5, 1e-3, 3e-3, 25e-3, 0.05, 1000.0),
+    ("wide-punch-slip", "slip", 1e5, 1e-3, 3e-3, 25e-3, 0.05, 1000.0),
+    ("thick", "stick", 1e5, 3e-3, 10e-3, 5.5e-3, 0.05, 1000.0),
+    ("thin-sheet", "slip", 1e7, 1e-4, 8e-3, 5.5e-3, 0.05, 1000.0),
+    ("mid", "stick", 3e5, 5e-4, 4e-3, 3e-3, 0.03, 1000.0),
+    ("mid-slip", "slip", 3e5, 5e-4, 4e-3, 3e-3, 0.03, 1000.0),
+    ("rounded", "rounded", 1e6, 1e-3, 6e-3, 5.5e-3, 0.05, 1000.0),
+]
+DEFAULT = {"paper", "no-gravity", "soft-slip"}
+
+
+def _params():
+    out = []
+    for case in CASES:
+        marks = () if case[0] in DEFAULT else pytest.mark.slow
+        out.append(pytest.param(*case, id=case[0], marks=marks))
+    return out
+
+
+@pytest.mark.parametrize("label,contact,E,h0,depth,a,Re,rho", _params())
+def test_grad_is_the_derivative_of_what_solve_returns(label, contact, E, h0, depth, a, Re, rho):
+    kw = dict(contact=contact, a=a, Re=Re, rho=rho)
+    sol = mj.solve(E=E, h0=h0, depth=depth, **kw)
+    assert bool(sol.success)
+    names = ("E", "h0", "depth")
+    values = dict(E=E, h0=h0, depth=depth)
+
+    def force(E, h0, depth):
+        return mj.solve(E=E, h0=h0, depth=depth, **kw).force
+
+    F, grads = jax.value_and_grad(force, argnums=(0, 1, 2))(E, h0, depth)
+    assert float(F) == float(sol.force)
+    for name, grad in zip(names, grads, strict=True):
+        step = STEP * values[name]
+        up = dict(values, **{name: values[name] + step})
+        down = dict(values, **{name: values[name] - step})
+        fd = (float(force(**up)) - float(force(**down))) / (2 * step)
+        assert np.isfinite(float(grad))
+        assert float(grad) == pytest.approx(fd, rel=TOL), (label, name)
+
+
+def test_jacfwd_of_a_batch_is_diagonal():
+    """jax.jacfwd over a concrete batch of depths: the per-case derivatives on the
+    diagonal, zeros elsewhere."""
+    depth = np.array([1e-3, 3e-3, 6e-3])
+
+    def forces(d):
+        return mj.solve(E=1e6, h0=1e-3, depth=d).force
+
+    J = np.asarray(jax.jacfwd(forces)(depth))
+    off = J - np.diag(np.diag(J))
+    assert np.all(off == 0.0)
+    assert np.all(np.diag(J) > 0.0)
