@@ -69,7 +69,7 @@ def test_the_python_blocks_run_in_order(tmp_path):
         text=True, timeout=1800,
     )  # fmt: skip
     assert done.returncode == 0, f"the README's Python failed:\n{done.stdout}\n{done.stderr}"
-    assert "dF/dE" in done.stdout and "E*h0" in done.stdout
+    assert "dF/dE" in done.stdout and "success: yes" in done.stdout  # the fit converged
     assert (tmp_path / "study.csv").exists() and (tmp_path / "curve.csv").exists()
 
 
