@@ -65,12 +65,6 @@ def test_no_file_points_outside_the_repository():
     assert not found, "files that refer to a folder outside the repository:\n" + "\n".join(found)
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="comments in the old solver's modules (membrane_jax/_legacy.py, formerly "
-    "_solve.py, and membrane_jax/_shooting.py), which the solver rewrite replaces, still "
-    "tell the history of their constants",
-)
 def test_no_file_narrates_the_development():
     found = _offending_lines(_tracked_text_files(), NARRATION, NARRATION_SCOPE)
     assert not found, "lines that narrate the project's development:\n" + "\n".join(found)
