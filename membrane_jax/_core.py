@@ -401,6 +401,59 @@ class _NewtonState(eqx.Module):
     failed: Array
 
 
+class Step(eqx.Module):
+    """What one damped Newton step did."""
+
+    size: Array  # rms of the full correction
+    damping: Array  # the damping factor accepted (or the previous one, if none was)
+    evaluations: Array  # residual evaluations
+    converged: Array
+    failed: Array
+
+
+def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 / 256.0, trials: int = 5):
+    """One Newton step on `f` from `y`, damped by the natural monotonicity test.
+
+    The Jacobian is linearised and factored once (`blocks_from_jvp`, `factor`); trial
+    points `y - lam dy` start from `lam = min(1, 4 * damping)` and are accepted when
+    the simplified correction `J^-1 f(trial)` is below `(1 - lam/4) |dy|` (rms), with
+    `lam` quartered otherwise. Converged when a full step's simplified correction is
+    below `atol`; the simplified correction is then applied too.
+
+    **Returns:** `(new_y, Step)`."""
+    fy, lin = jax.linearize(f, y)
+    factors = factor(*blocks_from_jvp(n_segments, lin))
+    dy = solve_factored(factors, fy)
+    size = _rms(dy)
+    finite = jnp.isfinite(size)
+    lam0 = jnp.minimum(1.0, 4.0 * damping)
+
+    def trial_cond(c):
+        lam, _, _, _, ok, i = c
+        return ~ok & (i < trials) & (lam >= min_damping) & finite
+
+    def trial_body(c):
+        lam, _, _, _, _, i = c
+        trial = y - lam * dy
+        dbar = solve_factored(factors, f(trial))
+        sbar = _rms(dbar)
+        ok = jnp.isfinite(sbar) & (sbar <= (1.0 - 0.25 * lam) * size)
+        return jnp.where(ok, lam, lam / 4.0), trial, dbar, sbar, ok, i + 1
+
+    init = (lam0, y, jnp.zeros_like(y), size * jnp.inf, ~finite & finite, jnp.zeros_like(size, dtype=jnp.int32))
+    lam, trial, dbar, sbar, ok, n_trials = jax.lax.while_loop(trial_cond, trial_body, init)
+    converged = ok & (lam == 1.0) & (sbar <= atol)
+    already = finite & (size <= 0.01 * atol)
+    new_y = jnp.where(converged, trial - dbar, jnp.where(ok, trial, y))
+    return new_y, Step(
+        size=size,
+        damping=jnp.where(ok, lam, damping),
+        evaluations=1 + n_trials,
+        converged=converged | already,
+        failed=~ok & ~already,
+    )
+
+
 class DampedNewton(optx.AbstractRootFinder):
     """Newton's method damped by the natural monotonicity test (Deuflhard): a trial
     point `y - lam dy` is accepted when its simplified correction `J^-1 F(trial)`
@@ -426,40 +479,15 @@ class DampedNewton(optx.AbstractRootFinder):
         )
 
     def step(self, fn, y, args, options, state, tags):
-        f, lin = jax.linearize(lambda v: fn(v, args)[0], y)
-        factors = factor(*blocks_from_jvp(self.n_segments, lin))
-        dy = solve_factored(factors, f)
-        size = self.norm(dy)
-        finite = jnp.isfinite(size)
-        lam0 = jnp.minimum(1.0, 4.0 * state.damping)
-
-        def trial_cond(c):
-            lam, _, _, _, ok, i = c
-            return ~ok & (i < self.trials) & (lam >= self.min_damping) & finite
-
-        def trial_body(c):
-            lam, _, _, _, _, i = c
-            trial = y - lam * dy
-            ft = fn(trial, args)[0]
-            dbar = solve_factored(factors, ft)
-            sbar = self.norm(dbar)
-            ok = jnp.isfinite(sbar) & (sbar <= (1.0 - 0.25 * lam) * size)
-            lam_next = jnp.where(ok, lam, lam / 4.0)
-            return lam_next, trial, dbar, sbar, ok, i + 1
-
-        lam, trial, dbar, sbar, ok, n_trials = jax.lax.while_loop(
-            trial_cond, trial_body, (lam0, y, jnp.zeros_like(y), jnp.array(jnp.inf, y.dtype), jnp.array(False), 0)
+        new_y, step = damped_step(
+            lambda v: fn(v, args)[0], y, state.damping, self.atol, self.n_segments, self.min_damping, self.trials
         )
-        converged = ok & (lam == 1.0) & (sbar <= self.atol)
-        # A converged full step: take the simplified correction too (it is free, and
-        # the convergence is quadratic there).
-        new_y = jnp.where(converged, trial - dbar, jnp.where(ok, trial, y))
         new_state = _NewtonState(
-            step_size=size,
-            damping=jnp.where(ok, lam, state.damping),
-            evaluations=state.evaluations + 1 + n_trials,
-            converged=converged | (finite & (size <= 0.01 * self.atol)),
-            failed=~ok & ~(finite & (size <= 0.01 * self.atol)),
+            step_size=step.size,
+            damping=step.damping,
+            evaluations=state.evaluations + step.evaluations,
+            converged=step.converged,
+            failed=step.failed,
         )
         return new_y, new_state, None
 
@@ -475,21 +503,34 @@ class DampedNewton(optx.AbstractRootFinder):
 def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differentiable: bool = False):
     """Damped Newton on `residual` from `x0`: `(root, converged, evaluations)`.
 
-    With `differentiable`, the root carries the implicit derivative with respect to
-    `problem` (`ImplicitAdjoint` with `BlockSolver`, at the root)."""
-    solver = DampedNewton(rtol=0.0, atol=tol, n_segments=mesh.n_segments)
-    adjoint = optx.ImplicitAdjoint(linear_solver=BlockSolver(mesh.n_segments))
-    sol = optx.root_find(
-        residual,
-        solver,
-        x0,
-        args=(mesh, problem),
-        max_steps=max_steps,
-        throw=False,
-        adjoint=adjoint,
-    )
-    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-    return sol.value, ok, sol.state.evaluations
+    With `differentiable`, through `optx.root_find` with `DampedNewton`, so that the
+    root carries the implicit derivative with respect to `problem` (`ImplicitAdjoint`
+    with `BlockSolver`, at the root); otherwise the same steps in a plain loop."""
+    if differentiable:
+        solver = DampedNewton(rtol=0.0, atol=tol, n_segments=mesh.n_segments)
+        adjoint = optx.ImplicitAdjoint(linear_solver=BlockSolver(mesh.n_segments))
+        sol = optx.root_find(
+            residual, solver, x0, args=(mesh, problem), max_steps=max_steps, throw=False, adjoint=adjoint
+        )
+        ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+        return sol.value, ok, sol.state.evaluations
+
+    def f(v):
+        return residual(v, (mesh, problem))
+
+    def cond(c):
+        _, _, converged, failed, _, i = c
+        return ~converged & ~failed & (i < max_steps)
+
+    def body(c):
+        x, damping, _, _, evals, i = c
+        x, step = damped_step(f, x, damping, tol, mesh.n_segments)
+        return x, step.damping, step.converged, step.failed, evals + step.evaluations, i + 1
+
+    zero = jnp.zeros_like(x0[0], dtype=jnp.int32)
+    init = (x0, jnp.ones_like(x0[0]), zero.astype(bool), zero.astype(bool), zero, zero)
+    x, _, converged, _, evals, _ = jax.lax.while_loop(cond, body, init)
+    return x, converged & jnp.all(jnp.isfinite(x)), evals
 
 
 # ---------------------------------------------------------------------------------
@@ -575,7 +616,7 @@ class Budget(eqx.Module):
     """
 
     newton_steps: int = eqx.field(static=True, default=32)
-    max_steps: int = eqx.field(static=True, default=160)
+    max_steps: int = eqx.field(static=True, default=160)  # correctors
     first_step: float = eqx.field(static=True, default=0.25)
     min_step: float = eqx.field(static=True, default=1e-3)
     path_tol: float = eqx.field(static=True, default=1e-7)
@@ -605,16 +646,20 @@ def path_problem(target: Problem, s, delta_start):
 
 
 class Continuation(eqx.Module):
-    x: Array
-    x_prev: Array
+    it: Array  # the Newton iterate of the current corrector
+    s_try: Array  # where on the path the current corrector solves
+    damping: Array
+    iterations: Array  # Newton iterations of the current corrector
+    x: Array  # the last accepted root and where it lies on the path
     s: Array
+    x_prev: Array  # the one before (secant predictor)
     s_prev: Array
     have_prev: Array
     ds: Array
     mode: Array
     status: Array
     evaluations: Array
-    steps: Array
+    steps: Array  # correctors finished
     max_alpha: Array
 
 
@@ -624,67 +669,89 @@ def continue_to_target(
     """Predictor-corrector continuation from the easy problem to `target`.
 
     First a direct attempt on the target from `x_direct`; if it fails, the easy problem
-    from `x_start`, then steps along `path_problem` with a secant predictor, halving the
-    step on a failed corrector and doubling it after a quick one. Stops when an accepted
-    state has its edge angle at pi/2 (a fold). One lane; not differentiated.
+    from `x_start`, then steps along `path_problem` with a secant predictor, the step
+    quartered after a failed corrector and doubled after a quick one (at most 4
+    iterations). Stops when an accepted state has its edge angle at pi/2 (a fold). One
+    flat loop of damped Newton steps (`damped_step`): a lane of a batch never waits
+    inside a nested loop. One lane; not differentiated.
 
     **Returns:** `(x, status, evaluations, max_alpha)` with status 1 done, 2 failed.
     """
+    N = mesh.n_segments
 
     def cond(c: Continuation):
         return (c.status == _RUNNING) & (c.steps < budget.max_steps)
 
     def body(c: Continuation):
+        problem = path_problem(target, c.s_try, delta_start)
+        at_target = c.s_try >= 1.0
+        tol_here = jnp.where(at_target, tol, budget.path_tol)
+        x_new, step = damped_step(lambda v: residual(v, (mesh, problem)), c.it, c.damping, tol_here, N)
+        iterations = c.iterations + 1
+        ok = step.converged & jnp.all(jnp.isfinite(x_new))
+        finished = ok | step.failed | (iterations >= budget.newton_steps)
         direct, start = c.mode == _DIRECT, c.mode == _START
-        s_try = jnp.where(direct, 1.0, jnp.where(start, 0.0, jnp.minimum(1.0, c.s + c.ds)))
-        slope = (c.x - c.x_prev) / jnp.where(c.have_prev, c.s - c.s_prev, 1.0)
-        predicted = c.x + jnp.where(c.have_prev, s_try - c.s, 0.0) * slope
-        x0 = jnp.where(direct, x_direct, jnp.where(start, x_start, predicted))
-        problem = path_problem(target, s_try, delta_start)
-        at_target = s_try >= 1.0
-        x, ok, evals = newton(mesh, problem, x0, jnp.where(at_target, tol, budget.path_tol), budget.newton_steps)
-        alpha0 = x[2] * target.scale[2]
+        alpha0 = x_new[2] * target.scale[2]
         folded = ok & (alpha0 >= 0.5 * jnp.pi)
-        quick = evals <= 4
-        # Mode transitions.
+        quick = iterations <= 4
+        # Transitions when a corrector finishes.
         mode = jnp.where(direct, jnp.where(ok, _DIRECT, _START), jnp.where(start & ok, _PATH, c.mode))
-        status = jnp.where(
-            folded | (ok & at_target & ~start),
-            _DONE,
-            jnp.where(start & ~ok, _FAILED, _RUNNING),
-        )
+        status = jnp.where(folded | (ok & at_target & ~start), _DONE, jnp.where(start & ~ok, _FAILED, _RUNNING))
         accept = ok & ~direct
-        ds_next = jnp.where(
-            start, budget.first_step, jnp.where(ok, jnp.where(quick, 2.0 * c.ds, c.ds), 0.25 * c.ds)
-        )
-        status = jnp.where((c.mode == _PATH) & ~ok & (ds_next < budget.min_step), _FAILED, status)
-        new = Continuation(
-            x=jnp.where(accept | (direct & ok), x, c.x),
-            x_prev=jnp.where(accept, c.x, c.x_prev),
-            s=jnp.where(accept, s_try, c.s),
-            s_prev=jnp.where(accept, c.s, c.s_prev),
-            have_prev=jnp.where(accept, ~start, c.have_prev),
-            ds=jnp.where(direct, c.ds, ds_next),
-            mode=mode,
-            status=status,
-            evaluations=c.evaluations + evals,
-            steps=c.steps + 1,
+        ds = jnp.where(start, budget.first_step, jnp.where(ok, jnp.where(quick, 2.0 * c.ds, c.ds), 0.25 * c.ds))
+        ds = jnp.where(direct, c.ds, ds)
+        status = jnp.where((c.mode == _PATH) & ~ok & (ds < budget.min_step), _FAILED, status)
+        x = jnp.where(accept | (direct & ok), x_new, c.x)
+        x_prev = jnp.where(accept, c.x, c.x_prev)
+        s = jnp.where(accept, c.s_try, c.s)
+        s_prev = jnp.where(accept, c.s, c.s_prev)
+        have_prev = jnp.where(accept, ~start, c.have_prev)
+        # The next corrector's start: the easy problem's guess, or the secant predictor.
+        s_next = jnp.where(mode == _START, 0.0, jnp.minimum(1.0, s + ds))
+        slope = (x - x_prev) / jnp.where(have_prev, s - s_prev, 1.0)
+        predicted = x + jnp.where(have_prev, s_next - s, 0.0) * slope
+        it_next = jnp.where(mode == _START, x_start, predicted)
+
+        def pick(after, during):
+            return jnp.where(finished, after, during)
+
+        return Continuation(
+            it=pick(it_next, x_new),
+            s_try=pick(s_next, c.s_try),
+            damping=pick(jnp.ones_like(c.damping), step.damping),
+            iterations=pick(jnp.zeros_like(iterations), iterations),
+            x=pick(x, c.x),
+            s=pick(s, c.s),
+            x_prev=pick(x_prev, c.x_prev),
+            s_prev=pick(s_prev, c.s_prev),
+            have_prev=pick(have_prev, c.have_prev),
+            ds=pick(ds, c.ds),
+            mode=pick(mode, c.mode),
+            status=pick(status, c.status),
+            evaluations=c.evaluations + step.evaluations,
+            steps=c.steps + finished.astype(c.steps.dtype),
             max_alpha=jnp.where(ok, jnp.maximum(c.max_alpha, jnp.abs(alpha0)), c.max_alpha),
         )
-        return new
 
-    z = jnp.zeros((), x_direct.dtype)
+    # Every carry is derived from the (batched) inputs, so that `vmap` batches the loop
+    # once instead of re-tracing it until the carry's batching settles.
+    z = jnp.zeros_like(x_direct[0])
+    zi = z.astype(jnp.int32)
     init = Continuation(
+        it=x_direct,
+        s_try=z + 1.0,
+        damping=z + 1.0,
+        iterations=zi,
         x=x_direct,
-        x_prev=x_direct,
         s=z,
+        x_prev=x_direct,
         s_prev=z,
-        have_prev=jnp.array(False),
-        ds=jnp.asarray(budget.first_step, x_direct.dtype),
-        mode=jnp.array(_DIRECT),
-        status=jnp.array(_RUNNING),
-        evaluations=jnp.array(0),
-        steps=jnp.array(0),
+        have_prev=z > 1.0,
+        ds=z + budget.first_step,
+        mode=zi + _DIRECT,
+        status=zi + _RUNNING,
+        evaluations=zi,
+        steps=zi,
         max_alpha=z,
     )
     out = jax.lax.while_loop(cond, body, init)

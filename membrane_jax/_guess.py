@@ -168,20 +168,16 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
     e = mean_strain(dz, R_coarse)
 
     # Without gravity the tension does not enter the profile: no fixed point needed.
-    # Under `vmap` the loop runs until every lane has converged (a guess needs no
-    # more than three digits of the mean strain).
-    def cond(c):
-        i, _, done = c
-        return (i < n_fixed_point) & ~np.all(done)
-
-    def body(c):
-        i, e, done = c
+    def body(_, c):
+        e, done = c
         k = np.sqrt(G / (5.0 * e))
         _, dz, _ = _profile(R_coarse, R0, a, delta, k)
         e_new = np.where(done, e, np.sqrt(e * mean_strain(dz, R_coarse)))
-        return i + 1, e_new, done | (np.abs(e_new - e) <= 1e-3 * np.abs(e))
+        return e_new, done | (np.abs(e_new - e) <= 1e-3 * np.abs(e))
 
-    _, e, _ = jax.lax.while_loop(cond, body, (0, e, ~(G > 0)))
+    # A fixed number of passes (a guess needs no more than three digits of the mean
+    # strain); a fixed-count loop is cheaper to trace and batch than a while loop.
+    e, _ = jax.lax.fori_loop(0, n_fixed_point, body, (e, ~(G > 0)))
     T = 5.0 * e
     k = np.sqrt(G / T)
     z, dz, c = _profile(R, R0, a, delta, k)
