@@ -1,4 +1,4 @@
-"""The membrane's governing ODEs (model.md, eqs. 1–2), nondimensional.
+"""The membrane's governing ODEs (docs/model.md, eqs. 1–2), nondimensional.
 
 Lengths are divided by `Re`, tensions by `C = E h0 / 3`, pressure by `C / Re`; the
 gravity number is `G = rho g Re^2 / C`. The state is

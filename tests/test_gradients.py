@@ -26,8 +26,8 @@ POINTS = {
     "stick": [h.case(1e6, 6e-3), h.case(1e5, 2e-3)],
     "slip": [h.case(1e6, 6e-3)],
 }
-# The slip gradient compiles one more program (~1 min): slow; so is the second stick point
-# since session 26 (84-165 s each in the 2-worker CI run).
+# The slip gradient and the second stick point are slow (tests/test_derivative.py covers
+# more cases, without a fixed mesh).
 _SLOW = {"slip": pytest.mark.slow}
 
 
@@ -90,10 +90,8 @@ def test_grad_exact_without_gravity(contact):
 
 @pytest.mark.slow
 def test_grad_exact_at_1024_segments():
-    """At 1024 segments the ODE step cap per segment is 64 (`segment_max_steps`); the
-    variational pass behind `jax.grad` (its steps follow the tangents too) must still
-    give finite, exact derivatives: dF/dE = F/E without gravity (measured 6.6e-15;
-    ~2 min here, mostly compilation)."""
+    """At 1024 segments (a fixed mesh, under `jit`) the implicit derivative is still
+    exact: dF/dE = F/E without gravity."""
     def force(E):
         return membrane_jax.solve(E=E, h0=1e-3, depth=6e-3, rho=0.0, throw=False, n_segments=1024).force
 

@@ -1,12 +1,9 @@
-"""Thin gravity layers at small depth: cold starts that failed until the unrefined
-guess took its strains from the tension (`_shooting.guess_nodes`), cross-checked
-against SciPy `solve_bvp`.
+"""Thin gravity layers at small depth, cross-checked against SciPy `solve_bvp`.
 
 At 3 um depth on a stiff membrane (E = 1 MPa, h0 1 mm, a/Re 0.5, Re 50 mm, gravity)
 the deformation sits in layers ~80 times thinner than Re - a, and the membrane is drawn
 in towards the punch: its strains (~5e-7) are a hundred times below the slope's
-`alpha^2 / 2`. From the slope's strains, stick and slip ended in `no_convergence`
-after 210 and 422 evaluations (the stability map's gravity failures at <= 6 um).
+`alpha^2 / 2` (the cold start's guess takes them from the gravity layer's tension).
 """
 
 from __future__ import annotations
@@ -44,9 +41,8 @@ def _matches_reference(contact, case):
 @pytest.mark.slow
 @pytest.mark.parametrize("contact", ["slip", "stick"])
 def test_soft_wide_punch_layer_matches_reference(contact):
-    # Outside issue 2's box (a = 15 mm, Re = 50 mm; E = 3 kPa, h0 0.2 mm, depth 0.1 mm,
-    # k (1 - a) = 167, 256 segments): slip ended in no_convergence at 64-256 segments
-    # until session 18 (measured after: slip 20 evaluations, stick 11).
+    # A wide punch (a = 15 mm, Re = 50 mm; E = 3 kPa, h0 0.2 mm, depth 0.1 mm,
+    # k (1 - a) = 167): a thin layer on both sides of a short membrane.
     _matches_reference(contact, WIDE_PUNCH)
 
 
