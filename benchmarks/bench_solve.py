@@ -1,20 +1,24 @@
-"""Forward-solver benchmark: compile time, latency, batch throughput, gradient cost,
-and SciPy `solve_bvp` (the independent reference in tests/) on the same cases.
+"""Speed against SciPy `solve_bvp` at matched tolerance, on a batch of stick cases.
 
-What it measures: the paper's case solved alone (first call with compilation, then warm),
-batches of random paper-like cases (gravity on, E 0.1-10 MPa, depth 1-12 mm, h0 1 mm),
-`jax.grad` of the force in `E` against a solve, and `solve_bvp` (tol 1e-10) on the
-first `--scipy-cases` of them. Every timing is the best of several repeats after
-`block_until_ready`; compile time (first call) is reported separately; the relative
-force error against `solve_bvp` is printed next to each time.
+What it measures: `--cases` stick cases on water (E log-uniform 1e4-1e7 Pa, depth
+uniform 2-10 mm, h0 1 mm, a 5.5 mm, Re 50 mm; fixed seed), solved by
 
-How long: ~3 min on the 2-core CPU machine with the defaults (mostly compilation), ~5 min
-with `--batches 100 1000 10000`.
+- `membrane_jax.solve` batched (all cases in one call) and one case alone, at
+  `rtol` 1e-6 and at the default 1e-10: compile time (first call) apart, run time the
+  best of `--repeats` after `block_until_ready`;
+- `jax.grad` of the force in `E` for one case, against a solve of that case;
+- SciPy `solve_bvp` set up as a user would (the paper's parabolic guess, 401 nodes,
+  `tol` equal to our `rtol`, stick), on the first `--scipy-cases` cases;
+
+and the largest relative force error of each against `solve_bvp` at tol 1e-10
+(where it converged). Printed next to every time: the error.
+
+How long: ~3-6 min on the 2-core CPU machine (compilation and `solve_bvp` at 1e-10).
 
 Where it writes: the table to stdout and to `benchmarks/results/bench_solve.txt`
 (`--out FILE` elsewhere, `--out -` for stdout only).
 
-Usage: python benchmarks/bench_solve.py [--repeats 5] [--scipy-cases 10] [--batches 100 1000]
+Usage: python benchmarks/bench_solve.py [--cases 200] [--scipy-cases 20] [--repeats 5]
 """
 
 from __future__ import annotations
@@ -31,106 +35,129 @@ import membrane_jax as mj
 import numpy as np
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path.insert(0, ROOT)
+A, RE, H0, RHO, G = 5.5e-3, 0.05, 1e-3, 1000.0, 9.81
 
 
 def best_of(fn, repeats):
-    times = []
-    out = None
+    times, out = [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        jax.block_until_ready(out.force if hasattr(out, "force") else out)
-        times.append(time.perf_counter() - t0)
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
     return min(times), out
+
+
+def timed_first(fn):
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    return time.perf_counter() - t, out
+
+
+def scipy_user_solve(E, depth, tol):
+    """`solve_bvp` as a user would set it up: stick, the parabola of the paper's eq. 9
+    through z(a) = -d, z(Re) = 0 with zero volume change, 401 nodes, tol as given.
+    Nondimensional (lengths / Re, tensions / C); returns the force in N or NaN."""
+    from scipy.integrate import solve_bvp
+
+    C = E * H0 / 3.0
+    a, d, Gn = A / RE, depth / RE, RHO * G * RE**2 / C
+
+    def tensions(ls, lp):
+        inv = 1.0 / (ls * lp) ** 3
+        return ls / lp - inv, lp / ls - inv, 1.0 / lp + 3.0 * inv / ls, -ls / lp**2 + 3.0 * inv / lp
+
+    def f(R, y, p):
+        ls, lp, al, z, _ = y
+        Ts, Tp, dTs_s, dTs_p = tensions(ls, lp)
+        r = R * lp
+        dlp = (ls * np.cos(al) - lp) / R
+        dal = -ls * (p[0] - Gn * z + Tp * np.sin(al) / r) / Ts
+        dls = (ls * np.cos(al) * (Tp - Ts) / r - dTs_p * dlp) / dTs_s
+        return np.vstack([dls, dlp, dal, ls * np.sin(al), 2 * np.pi * r * z * ls * np.cos(al)])
+
+    def bc(y0, y1, p):
+        return np.array([y0[1] - 1.0, y0[3] + d, y0[4], y1[3], y1[1] - 1.0, y1[4] - np.pi * a**2 * d])
+
+    # Parabola z = c1 R^2 + c2 R + c3 with z(a) = -d, z(1) = 0, zero volume change.
+    M = np.array([[a**2, a, 1.0], [1.0, 1.0, 1.0], [(1 - a**4) / 4, (1 - a**3) / 3, (1 - a**2) / 2]])
+    c = np.linalg.solve(M, [-d, 0.0, a**2 * d / 2])
+    R = np.linspace(a, 1.0, 401)
+    z = c[0] * R**2 + c[1] * R + c[2]
+    dz = 2 * c[0] * R + c[1]
+    al = np.arctan(dz)
+    ls = np.sqrt(1 + dz**2) * (1 + 1e-3)  # "slightly above 1"
+    V = np.concatenate([[0.0], np.cumsum(np.diff(R) * 0.5 * (2 * np.pi * R * z)[1:] + np.diff(R) * 0.5 * (2 * np.pi * R * z)[:-1])])
+    y = np.vstack([ls, np.ones_like(R), al, z, V])
+    sol = solve_bvp(f, bc, R, y, p=[1e-3], tol=tol, max_nodes=100000)
+    if sol.status != 0:
+        return np.nan
+    ls0, lp0, al0 = sol.y[0, 0], sol.y[1, 0], sol.y[2, 0]
+    Ts0 = tensions(ls0, lp0)[0]
+    F = 2 * np.pi * a * Ts0 * np.sin(al0) + np.pi * a**2 * (sol.p[0] + Gn * d)
+    return F * C * RE
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", type=int, default=200)
+    parser.add_argument("--scipy-cases", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--scipy-cases", type=int, default=10)
-    parser.add_argument("--batches", type=int, nargs="*", default=[100, 1000])
-    parser.add_argument("--contact", default="stick")
-    parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "bench_solve.txt"),
-                        help="also write the report here ('-': stdout only)")
-    argv = sys.argv[1:] if argv is None else list(argv)
+    parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "bench_solve.txt"))
     args = parser.parse_args(argv)
-    from tests.reference_scipy import reference_solve  # test-only dependency (scipy)
 
+    rng = np.random.default_rng(0)
+    E = 10 ** rng.uniform(4, 7, args.cases)
+    d = rng.uniform(2e-3, 10e-3, args.cases)
+    k = min(args.scipy_cases, args.cases)
     lines = [
-        f"# python benchmarks/bench_solve.py {' '.join(argv)}".rstrip()
-        + f", {datetime.datetime.now().isoformat(timespec='minutes')}",
-        f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "
-        f"jax {jax.__version__} on {jax.devices()[0].platform}, python {platform.python_version()}",
+        f"# python benchmarks/bench_solve.py --cases {args.cases} --scipy-cases {args.scipy_cases}",
+        f"# {datetime.datetime.now().isoformat(timespec='seconds')}, {platform.machine()} "
+        f"{platform.processor() or ''} ({os.cpu_count()} cores), load {os.getloadavg()[0]:.1f}, "
+        f"JAX {jax.__version__} on {jax.default_backend()}",
+        "",
     ]
-    print("\n".join(lines), flush=True)
-    contact = args.contact
-    # Paper-like cases, gravity on: E 0.1-10 MPa, depth 1-12 mm, h0 1 mm (16 segments).
-    rng = np.random.default_rng(1)
 
-    def cases(n):
-        return dict(E=10 ** rng.uniform(5, 7, n), h0=np.full(n, 1e-3), depth=rng.uniform(1e-3, 12e-3, n))
+    t = time.perf_counter()
+    ref = np.array([scipy_user_solve(E[i], d[i], 1e-10) for i in range(k)])
+    t_ref = (time.perf_counter() - t) / k
+    ok = np.isfinite(ref)
 
-    rows = []
-    t0 = time.perf_counter()
-    sol = mj.solve(E=1e6, h0=1e-3, depth=6e-3, contact=contact)
-    compile_s = time.perf_counter() - t0
-    single_s, sol = best_of(lambda: mj.solve(E=1e6, h0=1e-3, depth=6e-3, contact=contact), args.repeats)
-    ref = reference_solve(1e6, 1e-3, 6e-3, contact, tol=1e-10)
-    err = abs(float(sol.force) / ref["force"] - 1)
-    rows.append(("single solve (compile, first call)", compile_s, None, None))
-    rows.append(("single solve (warm)", single_s, 1.0 / single_s, err))
+    def err(F):
+        F = np.asarray(F)[:k]
+        return float(np.max(np.abs(F[ok] / ref[ok] - 1.0))) if ok.any() else float("nan")
 
-    for n in args.batches:
-        c = cases(n)
-        t0 = time.perf_counter()
-        mj.solve(contact=contact, throw=False, **c)
-        first = time.perf_counter() - t0
-        t, out = best_of(lambda c=c: mj.solve(contact=contact, throw=False, **c), max(2, args.repeats // 2))
-        ok = np.asarray(out.success).mean()
-        rows.append((f"batch of {n} (compile, first call)", first, None, None))
-        rows.append((f"batch of {n} (warm), success {ok:.0%}", t, n / t, None))
-
-    f = lambda E: mj.solve(E=E, h0=1e-3, depth=6e-3, contact=contact, throw=False, n_segments=16).force
-    grad = jax.jit(jax.grad(f))
-    t0 = time.perf_counter()
-    jax.block_until_ready(grad(1e6))
-    grad_compile = time.perf_counter() - t0
-    base_s, _ = best_of(lambda: mj.solve(E=1e6, h0=1e-3, depth=6e-3, contact=contact, n_segments=16), args.repeats)
-    gtimes = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(grad(1e6))
-        gtimes.append(time.perf_counter() - t0)
-    rows.append(("grad dF/dE (compile)", grad_compile, None, None))
-    rows.append((f"grad dF/dE (warm) = {min(gtimes) / base_s:.2f} x solve", min(gtimes), 1 / min(gtimes), None))
-
-    # SciPy solve_bvp on the first cases of a batch, and our batch on the same cases.
-    c = cases(args.scipy_cases)
-    t0 = time.perf_counter()
-    refs = [reference_solve(E, h, d, contact, tol=1e-10) for E, h, d in zip(c["E"], c["h0"], c["depth"])]
-    scipy_s = (time.perf_counter() - t0) / len(refs)
-    ours_t, ours = best_of(lambda: mj.solve(contact=contact, throw=False, **c), max(2, args.repeats // 2))
-    F_ref = np.array([r["force"] for r in refs])
-    good = np.array([r["success"] for r in refs]) & np.asarray(ours.success)
-    errs = np.abs(np.asarray(ours.force)[good] / F_ref[good] - 1)
-    rows.append((f"scipy solve_bvp tol 1e-10, per case ({len(refs)} cases)", scipy_s, 1 / scipy_s, None))
-    rows.append((f"membrane_jax same {len(refs)} cases batched, per case", ours_t / len(refs), len(refs) / ours_t, errs.max()))
-
-    table = ["", "| what | time (s) | cases/s | rel. force error vs solve_bvp |", "|---|---|---|---|"]
-    for name, t, rate, e in rows:
-        table.append(f"| {name} | {t:.4g} | {'' if rate is None else f'{rate:.3g}'} | "
-                     f"{'' if e is None else f'{e:.1e}'} |")
-    per_case_batch = [t / n for (name, t, _, _), n in zip(rows[3:3 + 2 * len(args.batches):2], args.batches)]
-    if per_case_batch:
-        table.append(f"\nspeed-up per case, largest batch vs solve_bvp: {scipy_s / per_case_batch[-1]:.0f}x;"
-                     f" single warm solve vs solve_bvp: {scipy_s / single_s:.0f}x")
-    print("\n".join(table))
+    rows = [("method", "setting", "compile s", "one case ms", "per case batched ms", "max force err")]
+    for rtol in (1e-6, 1e-10):
+        comp_b, _ = timed_first(lambda r=rtol: mj.solve(E=E, h0=H0, depth=d, rtol=r, throw=False).force)
+        tb, Fb = best_of(lambda r=rtol: mj.solve(E=E, h0=H0, depth=d, rtol=r, throw=False).force, args.repeats)
+        comp_1, _ = timed_first(lambda r=rtol: mj.solve(E=E[0], h0=H0, depth=d[0], rtol=r).force)
+        t1, _ = best_of(lambda r=rtol: mj.solve(E=E[0], h0=H0, depth=d[0], rtol=r).force, args.repeats)
+        rows.append(("membrane_jax.solve", f"rtol {rtol:g}", f"{comp_b + comp_1:.1f}", f"{1e3 * t1:.2f}",
+                     f"{1e3 * tb / args.cases:.3f}", f"{err(Fb):.1e}"))
+    grad = jax.grad(lambda e: mj.solve(E=e, h0=H0, depth=d[0]).force)
+    comp_g, _ = timed_first(lambda: grad(E[0]))
+    tg, _ = best_of(lambda: grad(E[0]), args.repeats)
+    rows.append(("jax.grad of the force in E", "default", f"{comp_g:.1f}", f"{1e3 * tg:.2f}", "-", "-"))
+    for tol in (1e-6, 1e-10):
+        if tol == 1e-10:
+            t_s, F_s = t_ref, ref
+        else:
+            t = time.perf_counter()
+            F_s = np.array([scipy_user_solve(E[i], d[i], tol) for i in range(k)])
+            t_s = (time.perf_counter() - t) / k
+        rows.append(("SciPy solve_bvp", f"tol {tol:g}, 401 nodes", "-", f"{1e3 * t_s:.1f}", "-",
+                     "reference" if tol == 1e-10 else f"{err(F_s):.1e}"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        lines.append("| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |")
+    lines.append("")
+    lines.append(f"solve_bvp converged on {int(ok.sum())} of {k} cases at tol 1e-10 (errors over those).")
+    text = "\n".join(lines) + "\n"
+    print(text)
     if args.out != "-":
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as fh:
-            fh.write("\n".join(lines + table) + "\n")
-        print(f"wrote {args.out}")
+            fh.write(text)
     return 0
 
 

@@ -27,6 +27,8 @@ same program serves a concrete call, `jit`, `vmap`, `grad` and `jacfwd`.
 
 from __future__ import annotations
 
+import functools
+
 import diffrax
 import equinox as eqx
 import jax
@@ -531,6 +533,27 @@ def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differe
     init = (x0, jnp.ones_like(x0[0]), zero.astype(bool), zero.astype(bool), zero, zero)
     x, _, converged, _, evals, _ = jax.lax.while_loop(cond, body, init)
     return x, converged & jnp.all(jnp.isfinite(x)), evals
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def root_at(mesh: Mesh, problem: Problem, x: Array) -> Array:
+    """The converged root `x` of `problem`, carrying the implicit derivative
+    `dx = -J^-1 (dR/dproblem) dproblem` (the Jacobian at `x`, factored by the block
+    sweep), whatever path found it. The same derivative as `newton(...,
+    differentiable=True)` (optimistix's `ImplicitAdjoint` with `BlockSolver`), without
+    lineax's runtime check, whose host callback would keep the program out of the
+    persistent compilation cache."""
+    return x
+
+
+@root_at.defjvp
+def _root_at_jvp(mesh, primals, tangents):
+    problem, x = primals
+    d_problem, _ = tangents
+    _, d_residual = jax.jvp(lambda p: residual(x, (mesh, p)), (problem,), (d_problem,))
+    _, lin = jax.linearize(lambda v: residual(v, (mesh, problem)), x)
+    factors = factor(*blocks_from_jvp(mesh.n_segments, lin))
+    return x, -solve_factored(factors, d_residual)
 
 
 # ---------------------------------------------------------------------------------

@@ -4,8 +4,8 @@ Levenberg-Marquardt program).
 Every point is solved by the core's driver (`_core.continue_to_target`), started from a
 warm root where the caller has one (the previous evaluation's root, moved along its
 tangent) and otherwise from the cold start; its force and the derivatives with respect
-to `(delta, G)` come from one Newton solve at the root with `ImplicitAdjoint` (the
-same derivative as `solve`'s). The mesh is fixed per call (`CurveConfig`, chosen by
+to `(delta, G)` are the implicit derivative at the root (`_core.root_at`, the same
+derivative as `solve`'s). The mesh is fixed per call (`CurveConfig`, chosen by
 the fit from its concrete data); `curve_check` verifies roots with `solve`'s checks.
 """
 
@@ -85,7 +85,7 @@ def _point(cfg: CurveConfig, a, delta, G, x_w, scale_w, pressure_w, use):
 
     def edge(q):
         problem = target.at(delta=q[0], G=q[1])
-        root, _, _ = _core.newton(mesh, problem, jax.lax.stop_gradient(x), tol, 4)
+        root = _core.root_at(mesh, problem, jax.lax.stop_gradient(x))
         return _core.edge_outputs(mesh, problem, root)[0], root
 
     q = jnp.stack([delta, G])

@@ -8,8 +8,8 @@ one mesh, for traced inputs (`jit`, `vmap`) -> SI outputs.
 One derivative: the outputs at the punch edge (force, pressure, `R0`, edge angle,
 tension and stretches) are a `jax.custom_jvp` function of the nondimensional inputs
 whose tangent is the implicit derivative at the root that the forward solve returned
-(`optx.root_find` with `ImplicitAdjoint` and the core's block solver, started at that
-root), whatever path found it. Derivatives with respect to E, h0, depth, a, Re, rho
+(`_core.root_at`: one linear solve with the Jacobian at that root, factored by the
+core's block sweep), whatever path found it. Derivatives with respect to E, h0, depth, a, Re, rho
 and g follow by the chain rule of the nondimensionalisation.
 """
 
@@ -109,16 +109,17 @@ def _forward(a, delta, G, config: _Config):
 
 
 def _polish_lane(mesh, tol, a, delta, G, contact, scale, pressure_scale, x):
+    del tol
     one = jnp.ones((), x.dtype)
     problem = _core.Problem(a, delta, G, contact, one, scale, pressure_scale)
-    root, _, _ = _core.newton(mesh, problem, jax.lax.stop_gradient(x), tol, 4)
+    root = _core.root_at(mesh, problem, jax.lax.stop_gradient(x))
     return _core.edge_outputs(mesh, problem, root)
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def _polish_batch(mesh, tol, a, delta, G, contact, scale, pressure_scale, x):
-    """The edge outputs at roots, through one Newton solve started at each root: the
-    implicit derivative (`ImplicitAdjoint`) of the root with respect to `(a, delta, G)`."""
+    """The edge outputs at roots, carrying the implicit derivative of each root with
+    respect to `(a, delta, G)` (`_core.root_at`)."""
     return jax.vmap(functools.partial(_polish_lane, mesh, tol))(a, delta, G, contact, scale, pressure_scale, x)
 
 

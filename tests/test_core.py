@@ -71,8 +71,9 @@ def test_newton_converges_quadratically_to_a_root(root):
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_implicit_derivative_matches_central_differences(name):
-    """d(force)/d(delta, G) at the root: `ImplicitAdjoint` against central differences of
-    converged solves (same mesh, same scales)."""
+    """d(force)/d(delta, G) at the root (`root_at`, and optimistix's `ImplicitAdjoint`
+    with `BlockSolver`) against central differences of converged solves (same mesh,
+    same scales)."""
     a, delta, G = CASES[name]
     target, x_direct, _, _ = _target(a, delta, G, _core.STICK)
     x, ok, _ = _newton(target, x_direct)
@@ -80,10 +81,17 @@ def test_implicit_derivative_matches_central_differences(name):
     def force(q):
         problem = target.at(delta=q[0], G=q[1])
         root, _, _ = _core.newton(MESH, problem, jax.lax.stop_gradient(x), 1e-12, 16)
+        return _core.edge_outputs(MESH, problem, _core.root_at(MESH, problem, root))[0]
+
+    def force_optimistix(q):
+        problem = target.at(delta=q[0], G=q[1])
+        root, _, _ = _core.newton(MESH, problem, jax.lax.stop_gradient(x), 1e-12, 16, differentiable=True)
         return _core.edge_outputs(MESH, problem, root)[0]
 
     q = jnp.array([delta, G])
     grad = np.asarray(jax.jit(jax.grad(force))(q))
+    # The same derivative as optimistix's ImplicitAdjoint with the block solver.
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(force_optimistix))(q)), grad, rtol=1e-10)
     f = jax.jit(force)
     for i, h in enumerate((1e-6 * delta, 1e-6 * max(G, 1.0))):
         e = np.zeros(2)
