@@ -36,7 +36,7 @@ H0 = 1e-3
 DEPTH = np.linspace(0.5e-3, 6e-3, 24)
 
 
-def forward(E, contact="stick", rho=0.0, n_segments=16):
+def forward(E, contact="stick", rho=0.0, n_segments=None):
     kw = {} if n_segments is None else {"n_segments": n_segments}
     return np.asarray(mj.solve(E, H0, DEPTH, contact, rho=rho, **kw).force)
 

@@ -141,19 +141,22 @@ class HostResult:
         self.roots: dict[int, tuple[np.ndarray, LaneResult]] = {}
 
 
-def classify(out: _core.Outputs, status, rtol: float, final_mesh: bool) -> np.ndarray:
-    """Result codes from a batch's outputs and continuation status (NumPy)."""
-    folded = (np.asarray(out.max_alpha) >= 0.5 * np.pi) | (np.abs(np.asarray(out.alpha0)) >= 0.5 * np.pi)
-    converged = np.asarray(status) == 1
-    finite = np.isfinite(np.asarray(out.F)) & np.isfinite(np.asarray(out.first_integral_error))
-    fi_ok = finite & (np.asarray(out.first_integral_error) < max(FIRST_INTEGRAL_TOL, 100.0 * rtol))
-    steep = np.abs(np.asarray(out.max_alpha)) > 1.0
-    result = np.where(
+def result_codes(out: _core.Outputs, converged, rtol, xp=jnp):
+    """Result codes of roots from their checks (`_core.verify`) and whether the
+    continuation converged: folded, first integral, discretisation error. The one
+    classification of `solve`, `sweep` and the fit (`xp`: `numpy` on the host, or
+    `jax.numpy` inside a program)."""
+    folded = (out.max_alpha >= 0.5 * np.pi) | (xp.abs(out.alpha0) >= 0.5 * np.pi)
+    finite = xp.isfinite(out.F) & xp.isfinite(out.first_integral_error)
+    fi_ok = finite & (out.first_integral_error < xp.maximum(FIRST_INTEGRAL_TOL, 100.0 * rtol))
+    disc_ok = out.discretisation_error <= DISCRETISATION_FACTOR * rtol
+    steep = xp.abs(out.max_alpha) > 1.0
+    verified = xp.where(fi_ok, xp.where(disc_ok, RESULTS.successful, RESULTS.mesh_too_coarse), RESULTS.verification_failed)
+    return xp.where(
         ~converged,
-        np.where(steep, RESULTS.no_convergence_steep, RESULTS.no_convergence),
-        np.where(folded, RESULTS.edge_folded, np.where(fi_ok, RESULTS.successful, RESULTS.verification_failed)),
+        xp.where(steep, RESULTS.no_convergence_steep, RESULTS.no_convergence),
+        xp.where(folded, RESULTS.edge_folded, verified),
     )
-    return result
 
 
 def solve_lanes(
@@ -196,19 +199,19 @@ def solve_lanes(
             fn = functools.partial(warm_batch, mesh, budget, tol)
             arrays = (a[idx], delta[idx], G[idx], codes[idx], warm.scale, warm.pressure_scale, x0)
             out = _run_chunked(fn, idx.size, N, arrays)
-        at_top = N >= top or n_segments is not None
-        result = classify(out.outputs, out.status, rtol, at_top)
+        out_np = jax.tree_util.tree_map(np.asarray, out.outputs)
+        result = result_codes(out_np, np.asarray(out.status) == 1, rtol, xp=np)
         res.iterations[idx] += np.asarray(out.evaluations)
-        disc = np.asarray(out.outputs.discretisation_error)
-        ok = result == RESULTS.successful
-        converged = np.isin(result, (RESULTS.successful, RESULTS.verification_failed))
-        refine = converged & ~(disc <= disc_tol) & (N < top) & (n_segments is None)
-        # Unverified on the top mesh: a discretisation error above tolerance fails.
-        coarse_fail = ok & ~(disc <= disc_tol) & ~refine
-        result = np.where(coarse_fail, RESULTS.verification_failed, result)
+        auto = (N < top) and n_segments is None
+        # Converged but not accurate enough: the mesh twice as fine, from this root.
+        refine = np.isin(result, (RESULTS.mesh_too_coarse, RESULTS.verification_failed)) & ~(
+            out_np.discretisation_error <= disc_tol
+        ) & auto
+        # Not converged (or a wrong root) on a mesh that resolves the case: once more,
+        # cold, on the mesh twice as fine.
         retry = (
             np.isin(result, (RESULTS.no_convergence, RESULTS.no_convergence_steep, RESULTS.verification_failed))
-            & ~refine & (N < top) & (n_segments is None) & ~cold_retried[idx]
+            & ~refine & auto & ~cold_retried[idx]
         )
         final = ~refine & ~retry
         fi = idx[final]

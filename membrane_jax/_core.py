@@ -475,7 +475,7 @@ class DampedNewton(optx.AbstractRootFinder):
         return _NewtonState(
             step_size=jnp.array(jnp.inf, dtype),
             damping=jnp.array(1.0, dtype),
-            evaluations=jnp.array(0),
+            evaluations=jnp.array(0, jnp.int32),
             converged=jnp.array(False),
             failed=jnp.array(False),
         )

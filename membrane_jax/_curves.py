@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _core
-from ._batch import DISCRETISATION_FACTOR, FIRST_INTEGRAL_TOL, segments_for
+from ._batch import result_codes, segments_for
 from ._solution import RESULTS
 
 __all__ = ["CURVES", "CurveConfig", "CurveOutput", "curve_batch", "curve_check", "make_config", "segments_for"]
@@ -144,10 +144,7 @@ def curve_check(cfg: CurveConfig, a, delta, G, out: CurveOutput):
     def one(a, delta, G, x, scale, pressure_scale, result):
         problem = _core.Problem(a, delta, G, jnp.asarray(cfg.contact), jnp.ones(()), scale, pressure_scale)
         checks, _ = _core.verify(mesh, problem, jnp.where(jnp.isfinite(x), x, 0.0))
-        fi_ok = checks.first_integral_error < jnp.maximum(FIRST_INTEGRAL_TOL, 100.0 * cfg.rtol)
-        disc_ok = checks.discretisation_error <= DISCRETISATION_FACTOR * cfg.rtol
-        folded = checks.max_alpha >= 0.5 * jnp.pi
-        verified = jnp.where(folded, RESULTS.edge_folded, jnp.where(fi_ok & disc_ok, result, RESULTS.verification_failed))
+        verified = result_codes(checks, jnp.ones((), bool), cfg.rtol)
         return jnp.where(result == RESULTS.successful, verified, result)
 
     return jax.vmap(one)(a, delta, G, out.x, out.scales[0], out.scales[1], out.result)

@@ -8,37 +8,76 @@ import numpy as np
 from ._custom_types import Array
 
 
-class RESULTS:
-    """Integer result codes carried by every lane, and their messages."""
-
-    successful = 0
-    no_convergence = 1
-    no_convergence_steep = 2
-    edge_folded = 3
-    verification_failed = 4
-    invalid_input = 5
-    boundary_layer_too_thin = 6
-
-    messages = (
-        "",
+# The result codes, in order: (name, message). Names and messages are one table, so
+# they cannot drift apart; `RESULTS.<name>` is the integer code.
+_RESULT_TABLE = (
+    ("successful", ""),
+    (
+        "no_convergence",
         "no convergence: the shooting Newton iteration and its continuation did not "
-        "converge from the cold start (a numerical failure; more shooting segments, "
-        "n_segments=..., may help)",
+        "converge from the cold start (a numerical failure of this solver)",
+    ),
+    (
+        "no_convergence_steep",
         "no convergence while the edge angle approached pi/2: the membrane is close to "
         "folding over the punch, where the model stops",
+    ),
+    (
+        "edge_folded",
         "outside the model: the meridian angle reaches pi/2 (the membrane folds over "
         "the punch, at this depth or on the way to it); no number is returned",
+    ),
+    (
+        "verification_failed",
         "verification failed: the converged state breaks the global vertical balance "
-        "(first integral) or the final Newton check",
-        "invalid input: a parameter is non-finite or out of range",
+        "(first integral)",
+    ),
+    ("invalid_input", "invalid input: a parameter is non-finite or out of range"),
+    (
+        "boundary_layer_too_thin",
         "not attempted: the gravity boundary layer (width Re/k, k = sqrt(rho g / T)) is "
         "thinner than this solver resolves (k (Re - a) / Re > 6302, beyond 8192 shooting "
-        "segments; a numerical limit of this solver, not of the model; pass n_segments=... to force a try)",
-    )
+        "segments; a numerical limit of this solver, not of the model; pass "
+        "n_segments=... to force a try)",
+    ),
+    (
+        "mesh_too_coarse",
+        "mesh too coarse: the estimated discretisation error is above rtol on the finest "
+        "mesh tried (with a fixed n_segments, pass a larger one, or None to refine)",
+    ),
+)
+
+
+class RESULTS:
+    """Integer result codes carried by every lane, and their messages.
+
+    `RESULTS.successful`, `RESULTS.edge_folded`, ... are the codes (ints);
+    `RESULTS.names[code]` and `RESULTS.message(code)` their name and message.
+    """
+
+    names = tuple(name for name, _ in _RESULT_TABLE)
+    messages = tuple(message for _, message in _RESULT_TABLE)
+    successful: int
+    no_convergence: int
+    no_convergence_steep: int
+    edge_folded: int
+    verification_failed: int
+    invalid_input: int
+    boundary_layer_too_thin: int
+    mesh_too_coarse: int
 
     @classmethod
     def message(cls, code: int) -> str:
         return cls.messages[int(code)]
+
+    @classmethod
+    def name(cls, code: int) -> str:
+        return cls.names[int(code)]
+
+
+for _code, (_name, _) in enumerate(_RESULT_TABLE):
+    setattr(RESULTS, _name, _code)
+del _code, _name
 
 
 class Profiles(eqx.Module):
@@ -79,10 +118,8 @@ class Solution(eqx.Module):
     - `first_integral_error`: largest relative violation of the global vertical
       balance `Q(R) + int pi rho g r^2 dz = F` along the membrane (-).
     - `success`, `result` (code, see `RESULTS`), `message` (property),
-      `iterations` (cold-start Newton iterations, i.e. residual evaluations, all
-      continuation steps together; for a cold start, the coarse and the accurate
-      phase's evaluations added, though a coarse one costs several times less; a
-      lane that took a second attempt, see `solve`, counts both).
+      `iterations` (residual evaluations of the damped Newton steps, the
+      continuation's and every mesh's together).
     - `contact`: the edge law used ("stick", "slip" (A4) or "rounded").
     - `profiles`: `Profiles` when requested, else None.
 

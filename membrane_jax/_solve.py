@@ -92,16 +92,7 @@ def _forward(a, delta, G, config: _Config):
     tol = jnp.asarray(0.1 * config.rtol)
     lanes = _batch.cold_batch(mesh, _core.Budget(), tol, a, delta, G, codes)
     o = lanes.outputs
-    folded = (o.max_alpha >= 0.5 * jnp.pi) | (jnp.abs(o.alpha0) >= 0.5 * jnp.pi)
-    converged = lanes.status == 1
-    fi_ok = jnp.isfinite(o.F) & (o.first_integral_error < max(_batch.FIRST_INTEGRAL_TOL, 100.0 * config.rtol))
-    disc_ok = o.discretisation_error <= _batch.DISCRETISATION_FACTOR * config.rtol
-    steep = o.max_alpha > 1.0
-    result = jnp.where(
-        ~converged,
-        jnp.where(steep, RESULTS.no_convergence_steep, RESULTS.no_convergence),
-        jnp.where(folded, RESULTS.edge_folded, jnp.where(fi_ok & disc_ok, RESULTS.successful, RESULTS.verification_failed)),
-    )
+    result = _batch.result_codes(o, lanes.status == 1, config.rtol)
     ok = result == RESULTS.successful
     out = [jnp.where(ok, getattr(o, name), jnp.nan) for name in _EDGE + _CHECKS[:1]]
     out += [o.first_integral_error, result.astype(jnp.float64), lanes.evaluations.astype(jnp.float64)]
@@ -241,7 +232,7 @@ def solve(
     to any numeric parameter give the implicit derivative at the returned root. Under
     `jit` or `vmap` (traced inputs) the mesh is `n_segments` (default 32) and the
     inputs are not validated; a case that needs a finer mesh then reports
-    `verification_failed`.
+    `mesh_too_coarse`.
 
     **Arguments:**
 

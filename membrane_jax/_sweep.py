@@ -243,12 +243,10 @@ def sweep(
     cases; each case succeeds or fails on its own (failed values are NaN, see
     `success` and `message`).
 
-    Speed: each distinct configuration (contact law, number of shooting segments,
-    chunk size, `solve_kwargs`) compiles one XLA program, once per process (tens of
-    seconds); chunks are padded to the chunk size so all chunks of a configuration
-    share it. By default every case starts cold, so the cases of a chunk are
-    independent; `sequential=True` (passed on to `solve`) solves each chunk as one
-    warm-started sequence in `(a/Re, depth, G)` order, faster along depth curves.
+    Each chunk is one call of `solve` on its cases, so a case gets exactly the outcome
+    `solve` gives it (a case beyond what the solver resolves is reported, not raised).
+    Cases are grouped by the mesh `solve` will start them on, so that a chunk holds
+    alike cases; compiled programs are shared between chunks and with `solve`.
 
     **Arguments:**
 

@@ -3,9 +3,8 @@
 Compile cost drives the layout: every distinct (contact, n_segments, solver, rtol,
 profiles, batch shape) compiles a new XLA program (tens of seconds on the 2-core
 machine). So the default run solves each contact law's cases in ONE batch of a fixed
-width `BATCH` (padded by repeating the last case), with `n_segments=16` -- which is what
-the default `n_segments=None` picks for every case in `DEFAULT_CASES` (checked by
-`test_default_cases_pick_16_segments`) -- and reuses those programs across tests.
+width `BATCH` (padded by repeating the last case), with the solver's own choice of mesh
+(`n_segments=None`, refined where needed), and reuses those programs across tests.
 
 The reference values (SciPy `solve_bvp`, ~0.5-3 s per case) are computed in a spawned
 worker process while the main process compiles the JAX programs.
@@ -33,7 +32,7 @@ A2, RE2, H02 = 3e-3, 0.03, 0.5e-3
 
 REL_TOL_REFERENCE = 1e-8
 BATCH = 16  # fixed lane count of every batched default-run solve (one program per law)
-SEGMENTS = 32  # what n_segments=None picks for every DEFAULT_CASES entry
+SEGMENTS = None  # the solver chooses and refines the mesh, as for a user
 
 
 def case(E, depth, h0=H0, a=A, Re=RE, rho=RHO, g=G):
@@ -170,8 +169,8 @@ _BATCH_CACHE: dict = {}
 def batch_solve(contact, cases, profiles=None):
     """One batched `solve` of up to `BATCH` cases (padded), sliced back to `len(cases)`.
 
-    Uses the default-run program of `contact` (n_segments=SEGMENTS, fixed width), so
-    every call with the same contact reuses one compiled program within the process.
+    Uses the default-run programs of `contact` (fixed width), so every call with the
+    same contact reuses the compiled programs within the process.
     """
     import jax
     import membrane_jax
@@ -192,7 +191,7 @@ def default_batch(contact):
 
 
 def single_solve(contact, c, **kw):
-    """One scalar `solve` (shape ()), n_segments=SEGMENTS unless given."""
+    """One scalar `solve` (shape ())."""
     import membrane_jax
 
     kw.setdefault("n_segments", SEGMENTS)

@@ -31,7 +31,7 @@ H0 = 1e-3
 DEPTH = np.linspace(0.5e-3, 6e-3, 24)
 
 
-def forward(E, contact="stick", rho=0.0, depth=DEPTH, n_segments=16):
+def forward(E, contact="stick", rho=0.0, depth=DEPTH, n_segments=None):
     import membrane_jax as mj
 
     kw = {} if n_segments is None else {"n_segments": n_segments}

@@ -242,7 +242,7 @@ def curve():
     """Noise-free gravity-free stick curve at E = 1 MPa (as in tests/test_fit.py)."""
     import membrane_jax as mj
 
-    return np.asarray(mj.solve(1e6, H0, DEPTH, "stick", rho=0.0, n_segments=16).force)
+    return np.asarray(mj.solve(1e6, H0, DEPTH, "stick", rho=0.0).force)
 
 
 def _noisy_non_monotone(curve):

@@ -1,9 +1,8 @@
 """Gradients of the force: implicit differentiation vs central finite differences,
 the exact no-gravity laws dF/dE = F/E and dF/dh0 = F/h0, and jacfwd over a batch.
 
-All solves pass n_segments=16 (what the concrete default picks for these cases; under
-a transform the default would be 32) so that the finite differences reuse the
-default-run batch program of `helpers.batch_solve`.
+The solves use the solver's own mesh choice, so that the finite differences reuse the
+default-run batch programs of `helpers.batch_solve`.
 """
 
 from __future__ import annotations

@@ -90,8 +90,8 @@ def test_material_is_used_by_solve():
     """A subclass with only `strain_energy` runs through solve (autodiff tensions)
     and matches the closed-form neo-Hookean force (compiles one more program: slow)."""
     args = (1e6, 1e-3, 6e-3, "stick")
-    base = membrane_jax.solve(*args, n_segments=16, throw=False)
-    other = membrane_jax.solve(*args, n_segments=16, throw=False, material=AutodiffNeoHookean())
+    base = membrane_jax.solve(*args, throw=False)
+    other = membrane_jax.solve(*args, throw=False, material=AutodiffNeoHookean())
     assert bool(other.success)
     np.testing.assert_allclose(other.force, base.force, rtol=1e-10)
 

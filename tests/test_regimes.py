@@ -55,8 +55,8 @@ def test_soft_deep_case_folds():
 def test_too_thin_layer_is_reported_by_solve_and_sweep():
     """A layer beyond the ladder: `solve` reports it; `sweep` reports it in its grid
     (with an ordinary case beside it) instead of raising."""
-    E = np.array([1e6, 3.0])
-    kw = dict(h0=1e-5, depth=1e-6, a=1e-3, Re=0.05)
+    E = np.array([1e9, 3.0])  # 64 segments; beyond the ladder
+    kw = dict(h0=1e-3, depth=1e-6)
     sol = mj.solve(E=E, throw=False, **kw)
     assert int(sol.result[1]) == RESULTS.boundary_layer_too_thin
     sw = mj.sweep(E=E, **kw)

@@ -1,8 +1,8 @@
 """Forward solver: cross-check against SciPy solve_bvp, exact identities, batching,
-profiles and failure reasons (issue 2, item 7).
+profiles and failure reasons.
 
-Default run: one batched solve per contact law (`helpers.default_batch`, 16 lanes,
-n_segments=16) plus one scalar program for stick; the SciPy reference for the default
+Default run: one batched solve per contact law (`helpers.default_batch`, 16 lanes)
+plus one scalar program for stick; the SciPy reference for the default
 cases is computed in a spawned worker while JAX compiles. The full grid is `slow`.
 """
 
@@ -58,16 +58,6 @@ def _lane(sol, i):
 
 
 # --------------------------------------------------------------------------- set-up
-def test_default_cases_pick_the_default_run_segments():
-    """The default run passes n_segments=SEGMENTS; that is what None picks for these cases."""
-    from membrane_jax._solve import segments_for
-
-    x = h.arrays(h.BATCH_CASES[: h.I_FOLD])
-    C = x["E"] * x["h0"] / 3.0
-    seg = segments_for(x["a"] / x["Re"], x["depth"] / x["Re"], x["rho"] * x["g"] * x["Re"] ** 2 / C)
-    assert np.all(seg == h.SEGMENTS)
-
-
 # --------------------------------------------------------------------------- reference
 def _record(contact, c, ours, ref):
     """Keep the measured disagreement (written out if MEMBRANE_REFERENCE_REPORT is set)."""

@@ -1,5 +1,5 @@
 """`membrane_jax.sweep`: grid layout, chunking, progress, CSV (fake solver), and one
-real batched sweep (one compiled program: stick, 16 segments, 16 lanes)."""
+real batched sweep against `solve`."""
 
 from __future__ import annotations
 
@@ -61,8 +61,8 @@ def test_grid_shape_axes_and_values(fake):
     np.testing.assert_allclose(res.force, want, rtol=0, atol=0)
     np.testing.assert_allclose(res.force_pressure_ratio, 0.1)
     assert res.success.all() and res.wrinkled.all()
-    # 6 cases in chunks of 4: two calls, both padded to 4 lanes (one compiled program).
-    assert [c["n"] for c in fake.calls] == [4, 4]
+    # 6 cases in chunks of at most 4 (solve pads its own batches).
+    assert sorted(c["n"] for c in fake.calls) == [2, 4]
     assert all(c["throw"] is False for c in fake.calls)
     assert res.cases_per_second > 0
 
@@ -95,12 +95,10 @@ def test_progress_bar_goes_to_the_stream(fake):
     assert quiet.getvalue() == ""
 
 
-def test_segments_grouping_and_solve_kwargs(fake, monkeypatch):
-    monkeypatch.setattr(_solve, "segments_for", lambda a, d, G, contact="stick": np.where(d > 0.1, 32, 16))
+def test_solve_kwargs_are_passed_on(fake):
     sweep(E=1e6, depth=[1e-3, 2e-3, 6e-3, 7e-3], Re=0.05, rtol=1e-8, progress=False)
-    # depth/Re > 0.1 for the last two: two configurations, two calls.
-    assert sorted((c["n_segments"], c["n"]) for c in fake.calls) == [(16, 2), (32, 2)]
-    assert all(c["rtol"] == 1e-8 for c in fake.calls)
+    assert sum(c["n"] for c in fake.calls) == 4
+    assert all(c["rtol"] == 1e-8 and c["n_segments"] is None for c in fake.calls)
     fake.calls.clear()
     sweep(E=[1e6, 2e6], n_segments=64, progress=False)
     assert fake.calls[0]["n_segments"] == 64
@@ -147,7 +145,7 @@ def test_real_sweep_matches_solve_and_scales_with_E():
     per_E = res.force / E[:, None]
     np.testing.assert_allclose(per_E, np.broadcast_to(per_E[1], per_E.shape), rtol=1e-7)
     EE, DD = np.meshgrid(E, d, indexing="ij")
-    direct = membrane_jax.solve(EE.ravel(), 1e-3, DD.ravel(), rho=0.0, n_segments=16)
+    direct = membrane_jax.solve(EE.ravel(), 1e-3, DD.ravel(), rho=0.0)
     np.testing.assert_allclose(res.force.ravel(), np.asarray(direct.force), rtol=1e-12)
     np.testing.assert_allclose(res.pressure.ravel(), np.asarray(direct.pressure), rtol=1e-12)
     assert res.force[0, 0] > 0 and np.all(np.diff(res.force, axis=1) > 0)
