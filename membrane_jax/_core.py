@@ -12,8 +12,8 @@ same program serves a concrete call, `jit`, `vmap`, `grad` and `jacfwd`.
   law), 5 continuity rows per segment and 3 at the clamp. The contact law changes one
   row only, so every law runs the same program.
 - **Linear algebra** (`BlockSolver`): the Jacobian is block bidiagonal with two
-  dense global columns. It is recovered from 12 Jacobian-vector products (nodes
-  coloured even/odd) and factored by a structured orthogonal (Householder) sweep along
+  dense global columns. It is recovered from 7 Jacobian-vector products (one per
+  state component at every node, and the two globals) and factored by a structured orthogonal (Householder) sweep along
   the mesh, which is stable across the exponentially growing and decaying modes of
   thin gravity layers where condensing into single shooting overflows. The transposed
   solve (for reverse-mode derivatives) reuses the same factors.
@@ -131,16 +131,21 @@ _RK_A, _RK_C, _RK_B = _rk_coefficients()
 
 
 def rk_step(f, t0, h, y0):
-    """One explicit Runge-Kutta step (order 8); stages in a `fori_loop` so that the
-    vector field is traced once."""
+    """One explicit Runge-Kutta step (order 8) of `dy/dt = f(t, y)`, with the state
+    on the leading axis of `y0` (`(5, ...)`: every segment of a mesh at once). The
+    stages run in a `fori_loop` (the vector field is traced once) and combine by
+    products and sums over the leading stage axis, so that each stage is a few fused
+    elementwise kernels over contiguous rows."""
     n = _RK_B.shape[0]
     a, c, b = (jnp.asarray(v, jnp.result_type(y0)) for v in (_RK_A, _RK_C, _RK_B))
+    expand = (slice(None),) + (None,) * y0.ndim
 
     def stage(i, ks):
-        return ks.at[..., i].set(f(t0 + c[i] * h, y0 + h * (ks @ a[i])))
+        y = y0 + h * jnp.sum(a[i][expand] * ks, axis=0)
+        return ks.at[i].set(f(t0 + c[i] * h, y))
 
-    ks = jax.lax.fori_loop(0, n, stage, jnp.zeros(y0.shape + (n,), y0.dtype))
-    return y0 + h * (ks @ b)
+    ks = jax.lax.fori_loop(0, n, stage, jnp.zeros((n,) + y0.shape, y0.dtype))
+    return y0 + h * jnp.sum(b[expand] * ks, axis=0)
 
 
 def globals_of(p: Array, problem: Problem):
@@ -150,18 +155,22 @@ def globals_of(p: Array, problem: Problem):
     return P0, rho, problem.a / (1.0 + rho)
 
 
-def segment_end(mesh: Mesh, u0, u1, y0, P0, R0, problem: Problem, steps: int | None = None):
-    """Scaled state at `u1` from `y0` at `u0` after `steps` (default `mesh.substeps`) steps."""
+def segment_ends(mesh: Mesh, Y: Array, P0, R0, problem: Problem, steps: int | None = None) -> Array:
+    """Scaled states at the ends of all segments (`(N, 5)`) from those at their starts
+    `Y` (`(N, 5)`), after `steps` (default `mesh.substeps`) steps each. The segments
+    are integrated together, the state on the leading axis (`(5, N)`)."""
     steps = mesh.substeps if steps is None else steps
-    h = (u1 - u0) / steps
+    u = mesh.nodes()
+    h = (u[1:] - u[:-1]) / steps
+    scale = problem.scale[:, None]
 
-    def f(u, y):
-        return rhs_u(u, y, P0, R0, problem.G, problem.scale, mesh.cluster, mesh.material)
+    def f(uu, y):
+        return rhs_u(uu, y, P0, R0, problem.G, scale, mesh.cluster, mesh.material)
 
-    y = y0
+    y = Y.T
     for i in range(steps):
-        y = rk_step(f, u0 + i * h, h, y)
-    return y
+        y = rk_step(f, u[:-1] + i * h, h, y)
+    return y.T
 
 
 def split(mesh: Mesh, x: Array) -> tuple[Array, Array]:
@@ -204,8 +213,7 @@ def residual(x: Array, args) -> Array:
     mesh, problem = args
     Y, p = split(mesh, x)
     P0, _, R0 = globals_of(p, problem)
-    u = mesh.nodes()
-    ends = jax.vmap(lambda u0, u1, y: segment_end(mesh, u0, u1, y, P0, R0, problem))(u[:-1], u[1:], Y[:-1])
+    ends = segment_ends(mesh, Y[:-1], P0, R0, problem)
     return jnp.concatenate(
         [edge_rows(mesh, Y[0], p, problem), (Y[1:] - ends).reshape(-1), clamp_rows(Y[-1], problem)]
     )
@@ -245,30 +253,35 @@ class Factors(eqx.Module):
 
 
 def blocks_from_jvp(n_segments: int, jvp) -> tuple[Array, ...]:
-    """The Jacobian's blocks from 12 products `jvp(v) = J v`: the node columns
-    coloured even/odd (a node touches only its two neighbouring continuity blocks)
-    and the two global columns."""
+    """The Jacobian's blocks from 7 products `jvp(v) = J v`.
+
+    A continuity row is `Y_k+1 - end_k(Y_k, p)`, so its block on `Y_k+1` is the
+    identity and only `D_k = d cont_k / d Y_k` must be found: one probe per state
+    component, set at every node at once (each `end_k` sees only its own `Y_k`), gives
+    `e_i + D_k e_i` for every segment, and the edge and clamp rows' columns on `Y_0`
+    and `Y_N`; two probes give the global columns."""
     N = n_segments
     n = N_STATE * (N + 1) + N_GLOBAL
-    probes = np.zeros((2 * N_STATE + N_GLOBAL, n))
-    for color in range(2):
-        for i in range(N_STATE):
-            probes[N_STATE * color + i, N_STATE * np.arange(color, N + 1, 2) + i] = 1.0
+    probes = np.zeros((N_STATE + N_GLOBAL, n))
+    for i in range(N_STATE):
+        probes[i, N_STATE * np.arange(N + 1) + i] = 1.0
     for g in range(N_GLOBAL):
-        probes[2 * N_STATE + g, N_STATE * (N + 1) + g] = 1.0
-    out = jax.vmap(jvp)(jnp.asarray(probes))  # (12, m)
-    node = out[: 2 * N_STATE].reshape(2, N_STATE, -1)  # (color, component, row)
-    glob = out[2 * N_STATE :]  # (2, row)
+        probes[N_STATE + g, N_STATE * (N + 1) + g] = 1.0
+    out = jax.vmap(jvp)(jnp.asarray(probes))  # (7, m)
+    node, glob = out[:N_STATE], out[N_STATE:]
     cont = slice(N_LEFT, N_LEFT + N_STATE * N)
-    even = node[0, :, cont].reshape(N_STATE, N, N_STATE)  # (component, k, row in block)
-    odd = node[1, :, cont].reshape(N_STATE, N, N_STATE)
-    k_even = (jnp.arange(N) % 2 == 0)[None, :, None]
-    D = jnp.where(k_even, even, odd).transpose(1, 2, 0)  # d cont_k / d Y_k
-    E = jnp.where(k_even, odd, even).transpose(1, 2, 0)  # d cont_k / d Y_k+1
+    D = node[:, cont].reshape(N_STATE, N, N_STATE).transpose(1, 2, 0) - jnp.eye(N_STATE, dtype=out.dtype)
+    E = jnp.broadcast_to(jnp.eye(N_STATE, dtype=out.dtype), D.shape)
     F = glob[:, cont].reshape(N_GLOBAL, N, N_STATE).transpose(1, 2, 0)
-    L = jnp.concatenate([node[0, :, :N_LEFT].T, glob[:, :N_LEFT].T], axis=1)
-    R = jnp.concatenate([node[N % 2, :, -N_RIGHT:].T, glob[:, -N_RIGHT:].T], axis=1)
+    L = jnp.concatenate([node[:, :N_LEFT].T, glob[:, :N_LEFT].T], axis=1)
+    R = jnp.concatenate([node[:, -N_RIGHT:].T, glob[:, -N_RIGHT:].T], axis=1)
     return L, D, E, F, R
+
+
+def jacobian_blocks(f, x: Array, n_segments: int) -> tuple[Array, tuple[Array, ...]]:
+    """`f(x)` and the blocks of its Jacobian (`blocks_from_jvp`), each product a
+    forward-mode `jvp` (under `vmap`, far cheaper here than `jax.linearize`)."""
+    return f(x), blocks_from_jvp(n_segments, lambda v: jax.jvp(f, (x,), (v,))[1])
 
 
 def factor(L, D, E, F, R) -> Factors:
@@ -352,7 +365,7 @@ def solve_factored_transpose(f: Factors, b: Array) -> Array:
 
 class BlockSolver(lx.AbstractLinearSolver):
     """A lineax solver for the shooting Jacobian (square; rows and unknowns in the
-    layout of `residual`): blocks from coloured Jacobian-vector products, the
+    layout of `residual`): blocks from 7 Jacobian-vector products, the
     orthogonal sweep `factor`, and its transpose for reverse-mode derivatives."""
 
     n_segments: int = eqx.field(static=True)
@@ -423,8 +436,8 @@ def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 /
     below `atol`; the simplified correction is then applied too.
 
     **Returns:** `(new_y, Step)`."""
-    fy, lin = jax.linearize(f, y)
-    factors = factor(*blocks_from_jvp(n_segments, lin))
+    fy, blocks = jacobian_blocks(f, y, n_segments)
+    factors = factor(*blocks)
     dy = solve_factored(factors, fy)
     size = _rms(dy)
     finite = jnp.isfinite(size)
@@ -551,8 +564,8 @@ def _root_at_jvp(mesh, primals, tangents):
     problem, x = primals
     d_problem, _ = tangents
     _, d_residual = jax.jvp(lambda p: residual(x, (mesh, p)), (problem,), (d_problem,))
-    _, lin = jax.linearize(lambda v: residual(v, (mesh, problem)), x)
-    factors = factor(*blocks_from_jvp(mesh.n_segments, lin))
+    _, blocks = jacobian_blocks(lambda v: residual(v, (mesh, problem)), x, mesh.n_segments)
+    factors = factor(*blocks)
     return x, -solve_factored(factors, d_residual)
 
 

@@ -106,3 +106,22 @@ def test_contact_law_is_data():
     for contact in (_core.STICK, _core.SLIP, _core.ROUNDED):
         _target(0.11, 0.12, 0.0736, contact)
     assert _target._cache_size() - before <= 1
+
+
+def test_sincos_matches_numpy_to_an_ulp():
+    """The vector field's own sine and cosine (elementwise arithmetic) against NumPy's
+    libm, over the range of angles a solve meets and far beyond; its derivative is the
+    exact one; non-finite input gives NaN."""
+    from membrane_jax._ode import sincos
+
+    x = np.concatenate([np.linspace(-40.0, 40.0, 400_001), np.geomspace(1e-300, 1e4, 2000)])
+    x = np.concatenate([x, -x])
+    s, c = jax.jit(sincos)(x)
+    np.testing.assert_allclose(np.asarray(s), np.sin(x), rtol=0, atol=3e-16 * np.maximum(1.0, np.abs(x) / 1e3))
+    np.testing.assert_allclose(np.asarray(c), np.cos(x), rtol=0, atol=3e-16 * np.maximum(1.0, np.abs(x) / 1e3))
+    small = np.geomspace(1e-300, 1e-3, 50)
+    np.testing.assert_allclose(np.asarray(jax.jit(sincos)(small)[0]), small, rtol=1e-15)
+    ds = jax.jit(jax.vmap(jax.grad(lambda v: sincos(v)[0])))(x[:1000])
+    np.testing.assert_allclose(np.asarray(ds), np.cos(x[:1000]), rtol=0, atol=3e-16)
+    bad = jax.jit(sincos)(np.array([np.nan, np.inf, -np.inf]))
+    assert np.all(np.isnan(np.asarray(bad)))
