@@ -117,9 +117,16 @@ def main(argv=None) -> int:
         "",
     ]
 
-    t = time.perf_counter()
-    ref = np.array([scipy_user_solve(E[i], d[i], 1e-10) for i in range(k)])
-    t_ref = (time.perf_counter() - t) / k
+    def scipy_run(tol):
+        """Forces and per-case times of `solve_bvp` on the first k cases."""
+        F, times = [], []
+        for i in range(k):
+            t = time.perf_counter()
+            F.append(scipy_user_solve(E[i], d[i], tol))
+            times.append(time.perf_counter() - t)
+        return np.array(F), np.array(times)
+
+    ref, ref_times = scipy_run(1e-10)
     ok = np.isfinite(ref)
 
     def err(F):
@@ -139,13 +146,11 @@ def main(argv=None) -> int:
     tg, _ = best_of(lambda: grad(E[0]), args.repeats)
     rows.append(("jax.grad of the force in E", "default", f"{comp_g:.1f}", f"{1e3 * tg:.2f}", "-", "-"))
     for tol in (1e-6, 1e-10):
-        if tol == 1e-10:
-            t_s, F_s = t_ref, ref
-        else:
-            t = time.perf_counter()
-            F_s = np.array([scipy_user_solve(E[i], d[i], tol) for i in range(k)])
-            t_s = (time.perf_counter() - t) / k
-        rows.append(("SciPy solve_bvp", f"tol {tol:g}, 401 nodes", "-", f"{1e3 * t_s:.1f}", "-",
+        F_s, times = (ref, ref_times) if tol == 1e-10 else scipy_run(tol)
+        conv = np.isfinite(F_s)
+        rows.append(("SciPy solve_bvp", f"tol {tol:g}, 401 nodes", "-",
+                     f"{1e3 * np.median(times):.1f} (median; mean {1e3 * times.mean():.0f}, "
+                     f"{int(conv.sum())}/{k} converged)", "-",
                      "reference" if tol == 1e-10 else f"{err(F_s):.1e}"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for r in rows:

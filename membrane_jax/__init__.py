@@ -18,14 +18,6 @@ from ._cache import setup_cache as _setup_cache  # noqa: E402
 
 _setup_cache()
 
-from ._fit import FitBatch as FitBatch  # noqa: E402
-from ._fit import FitResult as FitResult  # noqa: E402
-from ._fit import IdentifiabilityError as IdentifiabilityError  # noqa: E402
-from ._fit import fit as fit  # noqa: E402
-from ._fit import fit_batch as fit_batch  # noqa: E402
-from ._fit import fit_contacts as fit_contacts  # noqa: E402
-from ._fit import fit_stiffness as fit_stiffness  # noqa: E402
-from ._fit import plot_fit as plot_fit  # noqa: E402
 from ._material import AbstractMaterial as AbstractMaterial  # noqa: E402
 from ._material import Gent as Gent  # noqa: E402
 from ._material import MooneyRivlin as MooneyRivlin  # noqa: E402
@@ -33,10 +25,33 @@ from ._material import NeoHookean as NeoHookean  # noqa: E402
 from ._solution import RESULTS as RESULTS  # noqa: E402
 from ._solution import Profiles as Profiles  # noqa: E402
 from ._solution import Solution as Solution  # noqa: E402
-from ._solve import SolverError as SolverError  # noqa: E402
-from ._solve import solve as solve  # noqa: E402
-from ._sweep import SweepResult as SweepResult  # noqa: E402
-from ._sweep import sweep as sweep  # noqa: E402
 from ._validate import CONTACT_LAWS as CONTACT_LAWS  # noqa: E402
+
+# The solver, the fit and the sweep are imported on first use (PEP 562): they pull in
+# optimistix, diffrax and lineax, which a process that only reads results, or prints
+# `--help`, need not pay for.
+_LAZY = {
+    "solve": "_solve", "SolverError": "_solve",
+    "sweep": "_sweep", "SweepResult": "_sweep",
+    "fit": "_fit", "fit_batch": "_fit", "fit_contacts": "_fit", "fit_stiffness": "_fit",
+    "plot_fit": "_fit", "FitResult": "_fit", "FitBatch": "_fit", "IdentifiabilityError": "_fit",
+}  # fmt: skip
+__all__ = sorted(
+    ["AbstractMaterial", "Gent", "MooneyRivlin", "NeoHookean", "RESULTS", "Profiles", "Solution",
+     "CONTACT_LAWS", "cache_dir", *_LAZY]
+)  # fmt: skip
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __version__ = importlib.metadata.version("membrane_jax")

@@ -75,11 +75,8 @@ def _forward(a, delta, G, config: _Config):
             config.n_segments, config.material, keep_roots=True,
         )
         ok = res.result == RESULTS.successful
-        out = []
-        for name in _EDGE + _CHECKS[:2]:
-            v = res.fields[name]
-            out.append(jnp.asarray(np.where(ok | (name == "first_integral_error"), v, np.nan)))
-        out += [jnp.asarray(res.result.astype(np.float64)), jnp.asarray(res.iterations.astype(np.float64))]
+        out = [np.where(ok | (name == "first_integral_error"), res.fields[name], np.nan) for name in _EDGE + _CHECKS[:2]]
+        out += [res.result.astype(np.float64), res.iterations.astype(np.float64)]
         groups = [
             (idx, _core.Mesh(N, material=config.material), lanes)
             for N, parts in res.roots.items()
@@ -99,8 +96,7 @@ def _forward(a, delta, G, config: _Config):
     return tuple(out), [(np.arange(n), mesh, lanes)]
 
 
-def _polish_lane(mesh, tol, a, delta, G, contact, scale, pressure_scale, x):
-    del tol
+def _polish_lane(mesh, a, delta, G, contact, scale, pressure_scale, x):
     one = jnp.ones((), x.dtype)
     problem = _core.Problem(a, delta, G, contact, one, scale, pressure_scale)
     root = _core.root_at(mesh, problem, jax.lax.stop_gradient(x))
@@ -108,40 +104,59 @@ def _polish_lane(mesh, tol, a, delta, G, contact, scale, pressure_scale, x):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _polish_batch(mesh, tol, a, delta, G, contact, scale, pressure_scale, x):
-    """The edge outputs at roots, carrying the implicit derivative of each root with
-    respect to `(a, delta, G)` (`_core.root_at`)."""
-    return jax.vmap(functools.partial(_polish_lane, mesh, tol))(a, delta, G, contact, scale, pressure_scale, x)
+def _edge_sensitivities(mesh, a, delta, G, contact, scale, pressure_scale, x):
+    """`d(edge outputs)/d(a, delta, G)` of each lane at its root `x` on `mesh`, `(n, 9, 3)`:
+    the implicit derivative at the root (`_core.root_at`, one factorisation of the
+    Jacobian, three solves). Computed from the primal values alone, so that under
+    `grad` the tangents meet only the small linear map of `_apply_sensitivities`."""
+    x = jnp.where(jnp.isfinite(x), x, 0.0)
+
+    def lane(a, delta, G, contact, scale, pressure_scale, x):
+        def edge(q):
+            return jnp.stack(_polish_lane(mesh, q[0], q[1], q[2], contact, scale, pressure_scale, x))
+
+        return jax.jacfwd(edge)(jnp.stack([a, delta, G]))
+
+    return jax.vmap(lane)(a, delta, G, contact, scale, pressure_scale, x)
+
+
+@jax.jit
+def _apply_sensitivities(parts, order, ok, tangents):
+    """The edge outputs' tangents in input order (`order` inverts the concatenated
+    groups and then the lanes without a root), NaN where a lane failed; zeros for the
+    checks."""
+    n = order.shape[0]
+    pad = n - sum(p.shape[0] for p in parts)
+    S = jnp.concatenate(parts + (jnp.zeros((pad,) + parts[0].shape[1:], parts[0].dtype),))[order]
+    t = jnp.stack([jnp.broadcast_to(v, (n,)) for v in tangents], axis=1)
+    t_edge = jnp.where(ok[:, None], jnp.einsum("njk,nk->nj", S, t), jnp.nan)
+    return tuple(t_edge.T) + tuple(jnp.zeros(n, t_edge.dtype) for _ in _CHECKS)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
 def _outputs(a, delta, G, config: _Config):
-    return _forward(a, delta, G, config)[0]
+    return tuple(jnp.asarray(v) for v in _forward(a, delta, G, config)[0])
 
 
 @_outputs.defjvp
 def _outputs_jvp(config, primals, tangents):
-    a, delta, G = primals
-    out, groups = _forward(a, delta, G, config)
+    out, groups = _forward(*primals, config)
+    out = tuple(jnp.asarray(v) for v in out)
     ok = out[len(_EDGE) + 2] == RESULTS.successful
-    tol = jnp.asarray(0.1 * config.rtol)
-    t_edge = [jnp.zeros_like(a) for _ in _EDGE]
-    for idx, mesh, lanes in groups:
-        if len(idx) == 0:
-            continue
-        sub = tuple(v[idx] for v in primals)
-        dsub = tuple(jnp.broadcast_to(t, a.shape)[idx] for t in tangents)
-        contact = jnp.full((len(idx),), config.code)
-        x = jnp.where(jnp.isfinite(lanes.x), lanes.x, 0.0)
-
-        def edge(a_, d_, G_, mesh=mesh, lanes=lanes, contact=contact, x=x):
-            return _polish_batch(mesh, tol, a_, d_, G_, contact, lanes.scale, lanes.pressure_scale, x)
-
-        _, t_sub = jax.jvp(edge, sub, dsub)
-        t_edge = [t.at[idx].set(ts, unique_indices=True) for t, ts in zip(t_edge, t_sub)]
-    t_edge = [jnp.where(ok, t, jnp.nan) for t in t_edge]
-    t_rest = [jnp.zeros_like(a) for _ in _CHECKS]
-    return out, tuple(t_edge + t_rest)
+    groups = [(idx, mesh, lanes) for idx, mesh, lanes in groups if len(idx)]
+    a, delta, G = primals
+    parts = tuple(
+        _edge_sensitivities(mesh, a[idx], delta[idx], G[idx], jnp.full((len(idx),), config.code),
+                            lanes.scale, lanes.pressure_scale, lanes.x)
+        for idx, mesh, lanes in groups
+    )
+    if not parts:  # no lane reached a root
+        nan = jnp.full_like(a, jnp.nan)
+        return out, tuple(nan for _ in _EDGE) + tuple(jnp.zeros_like(nan) for _ in _CHECKS)
+    solved = np.concatenate([np.asarray(idx) for idx, _, _ in groups])
+    rest = np.setdiff1d(np.arange(a.shape[0]), solved)
+    order = np.argsort(np.concatenate([solved, rest]))
+    return out, _apply_sensitivities(parts, jnp.asarray(order), ok, tangents)
 
 
 def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, R0_nd, e_phi0, ok, Re, C, n_under=16):
@@ -196,6 +211,51 @@ def _dense_batch(mesh, per_segment, a, delta, G, contact, scale, pressure_scale,
         return _core.dense_states(mesh, problem, x, per_segment)
 
     return jax.vmap(lane)(a, delta, G, contact, scale, pressure_scale, x)
+
+
+_SI_INPUTS = ("E", "h0", "depth", "a", "Re", "rho", "g")
+
+
+def _nondimensional(xp, E, h0, depth, a, Re, rho, g):
+    """`(C, Re, a/Re, d/Re, G)` per case (1-D), `C = E h0 / 3` (N/m), `G = rho g Re^2 / C`."""
+    C = E * h0 / 3.0
+    return C, Re, a / Re, depth / Re, rho * g * Re**2 / C
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _nondimensional_jit(shape, *values):
+    values = [jnp.reshape(jnp.broadcast_to(jnp.asarray(v, jnp.float64), shape), -1) for v in values]
+    return _nondimensional(jnp, *values)
+
+
+def _dimensional(xp, shape, out, C, Re):
+    """`Solution`'s fields (SI, shaped) from the core's nondimensional outputs."""
+    F, Fm, Fp, P0, R0, alpha0, T_s0, e_s0, e_phi0, min_T_phi, fi, result, iterations = out
+
+    def shaped(v):
+        return xp.reshape(v, shape)
+
+    result = xp.asarray(result).astype(xp.int64)
+    return dict(
+        force=shaped(F * C * Re),
+        force_membrane=shaped(Fm * C * Re),
+        force_pressure=shaped(Fp * C * Re),
+        pressure=shaped(P0 * C / Re),
+        R0=shaped(R0 * Re),
+        edge_angle=shaped(alpha0),
+        edge_tension=shaped(T_s0 * C),
+        lam_s0=shaped(1.0 + e_s0),
+        lam_phi0=shaped(1.0 + e_phi0),
+        min_hoop_tension=shaped(min_T_phi * C),
+        wrinkled=shaped(min_T_phi < 0.0),
+        first_integral_error=shaped(fi),
+        success=shaped(result == RESULTS.successful),
+        result=shaped(result),
+        iterations=shaped(xp.asarray(iterations).astype(xp.int64)),
+    )
+
+
+_dimensional_jit = jax.jit(functools.partial(_dimensional, jnp), static_argnums=0)
 
 
 def solve(
@@ -265,63 +325,37 @@ def solve(
     del sequential
     numeric = dict(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, g=g)
     concrete = _is_concrete(*numeric.values())
+    config = _Config(_validate.check_contact(contact), rtol, None if n_segments is None else int(n_segments), material)
     if concrete:
+        # Concrete inputs: NumPy on the host around the batched core (no JAX
+        # dispatch per field).
         checked = _validate.check_parameters(contact=contact, **numeric)
-        contact = checked.pop("contact")
+        del checked["contact"]
         shape = np.shape(checked["E"])
-        values = {k: np.reshape(np.asarray(v, dtype=np.float64), -1) for k, v in checked.items()}
-        xp = np
-    else:
-        contact = _validate.check_contact(contact)
-        arrays = jnp.broadcast_arrays(*[jnp.asarray(v, dtype=jnp.float64) for v in numeric.values()])
-        shape = arrays[0].shape
-        values = {k: jnp.reshape(v, -1) for k, v in zip(numeric, arrays)}
-        xp = jnp
-    E_, h0_, d_, a_, Re_, rho_, g_ = (values[k] for k in ("E", "h0", "depth", "a", "Re", "rho", "g"))
-    C = E_ * h0_ / 3.0
-    a_nd, delta, G = a_ / Re_, d_ / Re_, rho_ * g_ * Re_**2 / C
-    config = _Config(contact, rtol, None if n_segments is None else int(n_segments), material)
-    if concrete:
+        values = [np.reshape(np.asarray(checked[k], dtype=np.float64), -1) for k in _SI_INPUTS]
+        C, Re_, a_nd, delta, G = _nondimensional(np, *values)
         out, groups = _forward(a_nd, delta, G, config)
+        fields = {k: jnp.asarray(v) for k, v in _dimensional(np, shape, out, C, Re_).items()}
     else:
+        # Traced inputs (`jit`, `vmap`, `grad`): the conversions are one compiled call
+        # each, so that a transformation sees three operations, not a hundred.
+        shape = jnp.broadcast_shapes(*(jnp.shape(v) for v in numeric.values()))
+        C, Re_, a_nd, delta, G = _nondimensional_jit(shape, *(numeric[k] for k in _SI_INPUTS))
         out = _outputs(a_nd, delta, G, config)
         groups = None
-    F, Fm, Fp, P0, R0, alpha0, T_s0, e_s0, e_phi0, min_T_phi, fi, result, iterations = out
-    result = (np.asarray(result) if concrete else result).astype(np.int64 if concrete else jnp.int64)
-    iterations = (np.asarray(iterations) if concrete else iterations).astype(np.int64 if concrete else jnp.int64)
-    del xp
-
-    def shaped(v):
-        return jnp.reshape(jnp.asarray(v), shape)
-
+        fields = _dimensional_jit(shape, out, C, Re_)
     profs = None
     if profiles:
         if groups is None:
             _, groups = _forward(jax.lax.stop_gradient(a_nd), jax.lax.stop_gradient(delta),
                                  jax.lax.stop_gradient(G), config)
-        ok = jnp.asarray(result) == RESULTS.successful
-        profs = _profiles_si(config, groups, a_nd.shape[0], int(n_profile_points), a_nd, delta, G,
-                             R0, e_phi0, ok, jnp.asarray(Re_), jnp.asarray(C))
+        ok = jnp.reshape(fields["success"], -1)
+        R0_nd, e_phi0 = jnp.asarray(out[4]), jnp.asarray(out[8])
+        profs = _profiles_si(config, groups, a_nd.shape[0], int(n_profile_points), jnp.asarray(a_nd),
+                             jnp.asarray(delta), jnp.asarray(G), R0_nd, e_phi0, ok, jnp.asarray(Re_),
+                             jnp.asarray(C))
         profs = jax.tree_util.tree_map(lambda v: jnp.reshape(v, shape + v.shape[-1:]), profs)
-    sol = Solution(
-        force=shaped(F * C * Re_),
-        force_membrane=shaped(Fm * C * Re_),
-        force_pressure=shaped(Fp * C * Re_),
-        pressure=shaped(P0 * C / Re_),
-        R0=shaped(R0 * Re_),
-        edge_angle=shaped(alpha0),
-        edge_tension=shaped(T_s0 * C),
-        lam_s0=shaped(1.0 + e_s0),
-        lam_phi0=shaped(1.0 + e_phi0),
-        min_hoop_tension=shaped(min_T_phi * C),
-        wrinkled=shaped(min_T_phi < 0.0),
-        first_integral_error=shaped(fi),
-        success=shaped(result == RESULTS.successful),
-        result=shaped(result),
-        iterations=shaped(iterations),
-        contact=contact,
-        profiles=profs,
-    )
+    sol = Solution(**fields, contact=config.contact, profiles=profs)
     if throw and _is_concrete(sol.result):
         codes = np.reshape(np.asarray(sol.result), -1)
         bad = np.nonzero(codes != RESULTS.successful)[0]
