@@ -95,3 +95,14 @@ def test_the_commands_run(tmp_path):
         )
         assert run.returncode == 0, f"membrane-jax {' '.join(args)}:\n{run.stdout}\n{run.stderr}"
         assert run.stdout.strip()
+
+
+def test_the_result_code_table_lists_every_code():
+    """The README's table of result codes has one row per code, in order, under the
+    names `RESULTS` gives them."""
+    from membrane_jax import RESULTS
+
+    with open(README) as fh:
+        text = fh.read()
+    rows = re.findall(r"^\| (\d+) \| `(\w+)` \|", text, flags=re.M)
+    assert [(int(code), name) for code, name in rows] == list(enumerate(RESULTS.names))
