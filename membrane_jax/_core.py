@@ -659,7 +659,7 @@ class Budget(eqx.Module):
 
 
 _RUNNING, _DONE, _FAILED = 0, 1, 2
-_DIRECT, _START, _PATH = 0, 1, 2
+_DIRECT, _THIN, _START, _PATH = 0, 1, 2, 3
 
 
 # The easy problem's depth / Re: deeper targets are reached along their loading path
@@ -704,8 +704,10 @@ def continue_to_target(
 ):
     """Predictor-corrector continuation from the easy problem to `target`.
 
-    First a direct attempt on the target from `x_direct`; if it fails, the easy problem
-    from `x_start`, then steps along `path_problem` with a secant predictor, the step
+    First a direct attempt on the target from `x_direct`; if it fails and the target has
+    a thin gravity layer (more than `THIN_LAYER_DECAY` decay lengths), a second one from
+    the unrefined guess, whose strains are the layer's (the refined guess's
+    finite-difference profile is poor there); then the easy problem from `x_start`, then steps along `path_problem` with a secant predictor, the step
     quartered after a failed corrector and doubled after a quick one (at most 4
     iterations). Stops when an accepted state has its edge angle at pi/2 (a fold). One
     flat loop of damped Newton steps (`damped_step`): a lane of a batch never waits
@@ -714,6 +716,13 @@ def continue_to_target(
     **Returns:** `(x, status, evaluations, max_alpha)` with status 1 done, 2 failed.
     """
     N = mesh.n_segments
+    from ._guess import traced_decay_number
+
+    one = jnp.ones((), x_direct.dtype)
+    nodes, P0, rho = cold_start(mesh, target.a, target.delta, target.G, target.contact, one, refined=False)
+    x_thin = pack(nodes, P0, rho, target)
+    a, delta, G = (jnp.reshape(jax.lax.stop_gradient(v), (1,)) for v in (target.a, target.delta, target.G))
+    thin = traced_decay_number(a, delta, G)[0] > THIN_LAYER_DECAY
 
     def cond(c: Continuation):
         return (c.status == _RUNNING) & (c.steps < budget.max_steps)
@@ -726,12 +735,14 @@ def continue_to_target(
         iterations = c.iterations + 1
         ok = step.converged & jnp.all(jnp.isfinite(x_new))
         finished = ok | step.failed | (iterations >= budget.newton_steps)
-        direct, start = c.mode == _DIRECT, c.mode == _START
+        first, start = c.mode == _DIRECT, c.mode == _START
+        direct = first | (c.mode == _THIN)
         alpha0 = x_new[2] * target.scale[2]
         folded = ok & (alpha0 >= 0.5 * jnp.pi)
         quick = iterations <= 4
         # Transitions when a corrector finishes.
-        mode = jnp.where(direct, jnp.where(ok, _DIRECT, _START), jnp.where(start & ok, _PATH, c.mode))
+        failed_direct = jnp.where(first & thin, _THIN, _START)
+        mode = jnp.where(direct, jnp.where(ok, c.mode, failed_direct), jnp.where(start & ok, _PATH, c.mode))
         status = jnp.where(folded | (ok & at_target & ~start), _DONE, jnp.where(start & ~ok, _FAILED, _RUNNING))
         accept = ok & ~direct
         ds = jnp.where(start, budget.first_step, jnp.where(ok, jnp.where(quick, 2.0 * c.ds, c.ds), 0.25 * c.ds))
@@ -743,10 +754,10 @@ def continue_to_target(
         s_prev = jnp.where(accept, c.s, c.s_prev)
         have_prev = jnp.where(accept, ~start, c.have_prev)
         # The next corrector's start: the easy problem's guess, or the secant predictor.
-        s_next = jnp.where(mode == _START, 0.0, jnp.minimum(1.0, s + ds))
+        s_next = jnp.where(mode == _START, 0.0, jnp.where(mode == _THIN, 1.0, jnp.minimum(1.0, s + ds)))
         slope = (x - x_prev) / jnp.where(have_prev, s - s_prev, 1.0)
         predicted = x + jnp.where(have_prev, s_next - s, 0.0) * slope
-        it_next = jnp.where(mode == _START, x_start, predicted)
+        it_next = jnp.where(mode == _START, x_start, jnp.where(mode == _THIN, x_thin, predicted))
 
         def pick(after, during):
             return jnp.where(finished, after, during)
