@@ -117,8 +117,9 @@ def test_sincos_matches_numpy_to_an_ulp():
     x = np.concatenate([np.linspace(-40.0, 40.0, 400_001), np.geomspace(1e-300, 1e4, 2000)])
     x = np.concatenate([x, -x])
     s, c = jax.jit(sincos)(x)
-    np.testing.assert_allclose(np.asarray(s), np.sin(x), rtol=0, atol=3e-16 * np.maximum(1.0, np.abs(x) / 1e3))
-    np.testing.assert_allclose(np.asarray(c), np.cos(x), rtol=0, atol=3e-16 * np.maximum(1.0, np.abs(x) / 1e3))
+    bound = 3e-16 * np.maximum(1.0, np.abs(x) / 1e3)  # the reduction loses digits far out
+    assert np.all(np.abs(np.asarray(s) - np.sin(x)) <= bound)
+    assert np.all(np.abs(np.asarray(c) - np.cos(x)) <= bound)
     small = np.geomspace(1e-300, 1e-3, 50)
     np.testing.assert_allclose(np.asarray(jax.jit(sincos)(small)[0]), small, rtol=1e-15)
     ds = jax.jit(jax.vmap(jax.grad(lambda v: sincos(v)[0])))(x[:1000])
