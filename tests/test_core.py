@@ -121,7 +121,7 @@ def test_sincos_matches_numpy_to_an_ulp():
     assert np.all(np.abs(np.asarray(s) - np.sin(x)) <= bound)
     assert np.all(np.abs(np.asarray(c) - np.cos(x)) <= bound)
     small = np.geomspace(1e-300, 1e-3, 50)
-    np.testing.assert_allclose(np.asarray(jax.jit(sincos)(small)[0]), small, rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(jax.jit(sincos)(small)[0]), np.sin(small), rtol=2e-16)
     ds = jax.jit(jax.vmap(jax.grad(lambda v: sincos(v)[0])))(x[:1000])
     np.testing.assert_allclose(np.asarray(ds), np.cos(x[:1000]), rtol=0, atol=3e-16)
     bad = jax.jit(sincos)(np.array([np.nan, np.inf, -np.inf]))
