@@ -574,7 +574,8 @@ def _root_at_jvp(mesh, primals, tangents):
 
 
 def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool):
-    """Guessed node states (physical, `(N + 1, 5)`), `P0` and `rho` for one lane.
+    """Guessed node states (physical, `(N + 1, 5)`), `P0`, `rho` and whether the lane has a
+    thin gravity layer (more than `THIN_LAYER_DECAY` decay lengths in `Re - a`).
 
     The profile is the membrane under uniform tension on the liquid
     (`_guess.profile_guess`); `refined` adds the in-plane displacement and a
@@ -593,6 +594,8 @@ def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool):
     z, dz, e_mean, T_guess, P0 = profile_guess(R[None], a, delta, G)
     z, dz, e_mean, T_guess, P0 = z[0], dz[0], e_mean[0], T_guess[0], P0[0]
     free = jnp.where(contact == STICK, 1.0 - theta, 1.0)
+    k = jnp.sqrt(G / T_guess)
+    thin = k * (1.0 - a) > THIN_LAYER_DECAY
     if refined:
         edge_law = jnp.where(contact == STICK, theta, 0.0)
         e_s, e_phi, alpha, z, P0 = refine_profile(R, z, a, delta, G, edge_law, mesh.material)
@@ -600,8 +603,6 @@ def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool):
         alpha = jnp.arctan(dz)
         e_s = jnp.sqrt(1.0 + dz**2) - 1.0
         e_phi0 = free * e_mean
-        k = jnp.sqrt(G / T_guess)
-        thin = k * (1.0 - a) > THIN_LAYER_DECAY
         _, stiffness, _ = mesh.material.tension_s_derivatives_from_strains(jnp.zeros(()), jnp.zeros(()))
         e_layer = T_guess / stiffness
         e_s = jnp.where(thin, jnp.full_like(e_s, e_layer), e_s)
@@ -613,7 +614,7 @@ def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool):
     f = 2.0 * jnp.pi * r * z * dr
     V = jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (f[1:] + f[:-1]) * jnp.diff(R))])
     nodes = jnp.stack([e_s, e_phi, alpha, z, V], axis=1)[::per_segment]
-    return nodes, P0, e_phi[0]
+    return nodes, P0, e_phi[0], thin
 
 
 # Beyond this many decay lengths `1/k` in `Re - a` the unrefined guess takes the
@@ -716,13 +717,9 @@ def continue_to_target(
     **Returns:** `(x, status, evaluations, max_alpha)` with status 1 done, 2 failed.
     """
     N = mesh.n_segments
-    from ._guess import traced_decay_number
-
     one = jnp.ones((), x_direct.dtype)
-    nodes, P0, rho = cold_start(mesh, target.a, target.delta, target.G, target.contact, one, refined=False)
+    nodes, P0, rho, thin = cold_start(mesh, target.a, target.delta, target.G, target.contact, one, refined=False)
     x_thin = pack(nodes, P0, rho, target)
-    a, delta, G = (jnp.reshape(jax.lax.stop_gradient(v), (1,)) for v in (target.a, target.delta, target.G))
-    thin = traced_decay_number(a, delta, G)[0] > THIN_LAYER_DECAY
 
     def cond(c: Continuation):
         return (c.status == _RUNNING) & (c.steps < budget.max_steps)
@@ -809,12 +806,12 @@ def continue_to_target(
 def target_problem(mesh: Mesh, a, delta, G, contact):
     """The target problem with its scales, and the two cold starts (direct, easy)."""
     one = jnp.ones((), jnp.result_type(float))
-    nodes, P0, rho = cold_start(mesh, a, delta, G, contact, one, refined=True)
+    nodes, P0, rho, _ = cold_start(mesh, a, delta, G, contact, one, refined=True)
     scale, pressure_scale = scales_of(nodes, P0, a, delta)
     target = Problem(a=a, delta=delta, G=G, contact=contact, theta=one, scale=scale, pressure_scale=pressure_scale)
     x_direct = pack(nodes, P0, rho, target)
     delta_start = jnp.minimum(delta, EASY_DEPTH)
-    nodes0, P00, rho0 = cold_start(mesh, a, delta_start, 0.0 * G, contact, 0.0 * one, refined=False)
+    nodes0, P00, rho0, _ = cold_start(mesh, a, delta_start, 0.0 * G, contact, 0.0 * one, refined=False)
     x_start = pack(nodes0, P00, rho0, target)
     return target, x_direct, x_start, delta_start
 
