@@ -21,7 +21,7 @@ import numpy as np
 
 from . import _core
 from ._guess import decay_number
-from ._material import AbstractMaterial, NeoHookean
+from ._material import AbstractMaterial, NeoHookean, Prestretched
 from ._solution import RESULTS
 
 SEGMENT_LADDER = (32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384)
@@ -47,17 +47,23 @@ CHUNK = 64
 SINGLE_LANE_ABOVE = 1024
 
 
-def segments_for(a, delta, G, contact: str = "stick") -> np.ndarray:  # noqa: ARG001
-    """Initial mesh per case from the ladder (nondimensional inputs); 0 marks a case
-    whose gravity boundary layer is too thin to attempt."""
+def segments_for(a, delta, G, contact: str = "stick", T0=0.0) -> np.ndarray:  # noqa: ARG001
+    """Initial mesh per case from the ladder (nondimensional inputs; `T0` the flat
+    membrane's tension / C, a pre-stretch's); 0 marks a case whose gravity boundary
+    layer is too thin to attempt."""
     a = np.asarray(a, dtype=np.float64).reshape(-1)
-    k = decay_number(a, delta, G).reshape(a.shape)
+    k = decay_number(a, delta, G, T0).reshape(a.shape)
     thin = np.isfinite(k) & (k > MAX_DECAY_NUMBER)
     need = _SEGMENTS_PER_DECAY * np.where(np.isfinite(k), k, 0.0)
     need = np.maximum(need, _SEGMENTS_PER_INVERSE_RADIUS * (1.0 - a) / a)
     ladder = np.asarray(SEGMENT_LADDER[:-1])
     seg = ladder[np.minimum(np.searchsorted(ladder, need), len(ladder) - 1)]
     return np.where(thin, 0, seg)
+
+
+def _flat_tension(material, prestretch):
+    """The flat pre-stretched membrane's tension / C."""
+    return _core.tension_under_punch(Prestretched(material, prestretch), jnp.zeros_like(prestretch))
 
 
 class LaneResult(eqx.Module):
@@ -72,17 +78,17 @@ class LaneResult(eqx.Module):
     midpoints: jax.Array
 
 
-def _lane_cold(mesh, budget, tol, a, delta, G, contact):
-    target, x_direct, x_start, delta_start = _core.target_problem(mesh, a, delta, G, contact)
+def _lane_cold(mesh, budget, tol, a, delta, G, prestretch, contact):
+    target, x_direct, x_start, delta_start = _core.target_problem(mesh, a, delta, G, contact, prestretch)
     x, status, evals, max_alpha = _core.continue_to_target(mesh, target, x_direct, x_start, delta_start, tol, budget)
     out, mid = _core.verify(mesh, target, x)
     out = eqx.tree_at(lambda o: o.max_alpha, out, jnp.maximum(out.max_alpha, max_alpha))
     return LaneResult(out, x, target.scale, target.pressure_scale, status, evals, mid)
 
 
-def _lane_warm(mesh, budget, tol, a, delta, G, contact, scale, pressure_scale, x0):
+def _lane_warm(mesh, budget, tol, a, delta, G, prestretch, contact, scale, pressure_scale, x0):
     one = jnp.ones((), x0.dtype)
-    problem = _core.Problem(a, delta, G, contact, one, scale, pressure_scale)
+    problem = _core.Problem(a, delta, G, contact, one, scale, pressure_scale, prestretch)
     x, ok, evals = _core.newton(mesh, problem, x0, tol, budget.newton_steps)
     out, mid = _core.verify(mesh, problem, x)
     status = jnp.where(ok, 1, 2)
@@ -90,16 +96,16 @@ def _lane_warm(mesh, budget, tol, a, delta, G, contact, scale, pressure_scale, x
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def cold_batch(mesh, budget, tol, a, delta, G, contact) -> LaneResult:
+def cold_batch(mesh, budget, tol, a, delta, G, prestretch, contact) -> LaneResult:
     """Cold starts of a batch of lanes on `mesh` (the continuation driver)."""
-    return jax.vmap(functools.partial(_lane_cold, mesh, budget, tol))(a, delta, G, contact)
+    return jax.vmap(functools.partial(_lane_cold, mesh, budget, tol))(a, delta, G, prestretch, contact)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def warm_batch(mesh, budget, tol, a, delta, G, contact, scale, pressure_scale, x0) -> LaneResult:
+def warm_batch(mesh, budget, tol, a, delta, G, prestretch, contact, scale, pressure_scale, x0) -> LaneResult:
     """Newton from given unknowns on `mesh` (the refinement step)."""
     lane = functools.partial(_lane_warm, mesh, budget, tol)
-    return jax.vmap(lane)(a, delta, G, contact, scale, pressure_scale, x0)
+    return jax.vmap(lane)(a, delta, G, prestretch, contact, scale, pressure_scale, x0)
 
 
 def _refined_x(mesh, x, mid):
@@ -162,17 +168,24 @@ def result_codes(out: _core.Outputs, converged, rtol, xp=jnp):
 def solve_lanes(
     a, delta, G, contact: int, rtol: float, n_segments: int | None = None,
     material: AbstractMaterial = NeoHookean(), budget: _core.Budget = _core.Budget(),
-    keep_roots: bool = False,
+    keep_roots: bool = False, prestretch=1.0,
 ) -> HostResult:
-    """Solve the lanes `(a, delta, G)` (nondimensional, concrete, 1-D) with one contact
-    law code, choosing and refining each lane's mesh (see the module docstring)."""
-    a, delta, G = (np.asarray(v, dtype=np.float64).reshape(-1) for v in (a, delta, G))
+    """Solve the lanes `(a, delta, G, prestretch)` (nondimensional, concrete, 1-D) with
+    one contact law code, choosing and refining each lane's mesh (see the module
+    docstring)."""
+    a, delta, G, prestretch = (
+        np.asarray(v, dtype=np.float64).reshape(-1) for v in np.broadcast_arrays(a, delta, G, prestretch)
+    )
     n = a.size
     res = HostResult(n)
     if n == 0:
         return res
     contact_name = {v: k for k, v in _core.CONTACT_CODES.items()}[int(contact)]
-    seg = np.full(n, int(n_segments)) if n_segments else segments_for(a, delta, G, contact_name)
+    if n_segments:
+        seg = np.full(n, int(n_segments))
+    else:
+        T0 = 0.0 if np.all(prestretch == 1.0) else np.asarray(jax.vmap(_flat_tension, in_axes=(None, 0))(material, prestretch))
+        seg = segments_for(a, delta, G, contact_name, T0)
     tol = np.float64(0.1 * rtol)
     disc_tol = DISCRETISATION_FACTOR * rtol
     codes = np.full(n, int(contact), dtype=np.int64)
@@ -192,12 +205,12 @@ def solve_lanes(
         mesh = _core.Mesh(N, material=material)
         if warm is None:
             fn = functools.partial(cold_batch, mesh, budget, tol)
-            out = _run_chunked(fn, idx.size, N, (a[idx], delta[idx], G[idx], codes[idx]))
+            out = _run_chunked(fn, idx.size, N, (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx]))
         else:
             coarse = _core.Mesh(N // 2, material=material)
             x0 = np.asarray(_refined_x_jit(coarse, warm.x, warm.midpoints))
             fn = functools.partial(warm_batch, mesh, budget, tol)
-            arrays = (a[idx], delta[idx], G[idx], codes[idx], warm.scale, warm.pressure_scale, x0)
+            arrays = (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx], warm.scale, warm.pressure_scale, x0)
             out = _run_chunked(fn, idx.size, N, arrays)
         out_np = jax.tree_util.tree_map(np.asarray, out.outputs)
         result = result_codes(out_np, np.asarray(out.status) == 1, rtol, xp=np)

@@ -258,6 +258,7 @@ def _format_single(record: dict[str, Any]) -> str:
         "Re": "Re (membrane radius)",
         "rho": "rho (liquid density)",
         "g": "g (gravity)",
+        "prestretch": "prestretch lam_pre",
     }
     for key in NUMERIC_PARAMETERS:
         lines.append(f"    {labels[key]:<24} {_num(record[key])} {UNITS[key]}")
@@ -409,6 +410,7 @@ def add_solve_command(subparsers: Any) -> argparse.ArgumentParser:
         "Re": "membrane (clamp) radius, m",
         "rho": "liquid density, kg/m^3 (0 switches gravity off)",
         "g": "gravitational acceleration, m/s^2",
+        "prestretch": "equibiaxial pre-stretch of the membrane before clamping, dimensionless, 1-3 (1: none)",
     }
     for key in NUMERIC_PARAMETERS:
         single.add_argument(
@@ -434,7 +436,7 @@ def add_solve_command(subparsers: Any) -> argparse.ArgumentParser:
         "--cases",
         metavar="FILE.csv",
         default=None,
-        help="CSV of cases, header any of E,h0,depth,contact,a,Re,rho,g (missing "
+        help="CSV of cases, header any of E,h0,depth,contact,a,Re,rho,g,prestretch (missing "
         "columns take the defaults); solved as batches, reported in row order",
     )
     p.add_argument("--json", action="store_true", help="print JSON instead of a summary")

@@ -39,7 +39,7 @@ import numpy as np
 import optimistix as optx
 
 from ._custom_types import Array
-from ._material import AbstractMaterial, NeoHookean
+from ._material import AbstractMaterial, NeoHookean, Prestretched
 from ._ode import mesh_map, rhs_R, rhs_u
 
 STICK, SLIP, ROUNDED = 0, 1, 2
@@ -85,7 +85,8 @@ class Problem(eqx.Module):
     `theta` blends the edge law from the rounded edge (0) to the contact law (1).
     `scale` holds the magnitudes of `(e_s, e_phi, alpha, z, V)` and `pressure_scale`
     that of `P0`; the unknowns are divided by them, and they are held fixed
-    (not differentiated) during a solve.
+    (not differentiated) during a solve. `prestretch` is the equibiaxial pre-stretch
+    (1: none); the strains are measured from the pre-stretched flat state.
     """
 
     a: Array
@@ -95,6 +96,7 @@ class Problem(eqx.Module):
     theta: Array
     scale: Array
     pressure_scale: Array
+    prestretch: Array
 
     def at(self, delta=None, G=None, theta=None) -> "Problem":
         return Problem(
@@ -105,7 +107,13 @@ class Problem(eqx.Module):
             theta=self.theta if theta is None else theta,
             scale=self.scale,
             pressure_scale=self.pressure_scale,
+            prestretch=self.prestretch,
         )
+
+
+def material_of(mesh: Mesh, problem: Problem) -> AbstractMaterial:
+    """The strain-energy law of `problem`: the mesh's material, pre-stretched."""
+    return Prestretched(mesh.material, problem.prestretch)
 
 
 # ---------------------------------------------------------------------------------
@@ -164,8 +172,10 @@ def segment_ends(mesh: Mesh, Y: Array, P0, R0, problem: Problem, steps: int | No
     h = (u[1:] - u[:-1]) / steps
     scale = problem.scale[:, None]
 
+    material = material_of(mesh, problem)
+
     def f(uu, y):
-        return rhs_u(uu, y, P0, R0, problem.G, scale, mesh.cluster, mesh.material)
+        return rhs_u(uu, y, P0, R0, problem.G, scale, mesh.cluster, material)
 
     y = Y.T
     for i in range(steps):
@@ -190,8 +200,9 @@ def edge_rows(mesh: Mesh, y0: Array, p: Array, problem: Problem) -> Array:
     e_s, e_phi, alpha = y0[0] * sc[0], y0[1] * sc[1], y0[2] * sc[2]
     _, rho, _ = globals_of(p, problem)
     theta = problem.theta
-    T_s, _ = mesh.material.tensions_from_strains(e_s, e_phi)
-    corner = tension_under_punch(mesh.material, rho) - T_s * jnp.cos(alpha)  # A4
+    material = material_of(mesh, problem)
+    T_s, _ = material.tensions_from_strains(e_s, e_phi)
+    corner = tension_under_punch(material, rho) - T_s * jnp.cos(alpha)  # A4
     rounded = e_s - rho
     law = jnp.select(
         [problem.contact == STICK, problem.contact == SLIP],
@@ -573,7 +584,7 @@ def _root_at_jvp(mesh, primals, tangents):
 # Cold start.
 
 
-def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool):
+def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool, prestretch=1.0):
     """Guessed node states (physical, `(N + 1, 5)`), `P0`, `rho` and whether the lane has a
     thin gravity layer (more than `THIN_LAYER_DECAY` decay lengths in `Re - a`).
 
@@ -582,29 +593,33 @@ def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool):
     variable tension (`_guess.refine_profile`), far closer at large depth. Unrefined,
     material points move vertically (`lam_s = 1 / cos(alpha)`), except in a thin
     gravity layer, where the strains are the uniform ones of the guess's tension.
+    With a pre-stretch the guess's tension starts from the pre-stretch's, `T0`.
     Not differentiated."""
     from ._guess import profile_guess, refine_profile
 
-    a, delta, G, theta = jax.lax.stop_gradient((a, delta, G, theta))
+    a, delta, G, theta, prestretch = jax.lax.stop_gradient((a, delta, G, theta, prestretch))
+    material = Prestretched(mesh.material, prestretch)
+    zero = jnp.zeros_like(a)
+    T0 = tension_under_punch(material, zero)
     N = mesh.n_segments
     per_segment = max(2, -(-2048 // N))
     u = jnp.linspace(0.0, 1.0, N * per_segment + 1)
     g, _ = mesh_map(u, mesh.cluster)
     R = a + (1.0 - a) * g
-    z, dz, e_mean, T_guess, P0 = profile_guess(R[None], a, delta, G)
+    z, dz, e_mean, T_guess, P0 = profile_guess(R[None], a, delta, G, T0)
     z, dz, e_mean, T_guess, P0 = z[0], dz[0], e_mean[0], T_guess[0], P0[0]
     free = jnp.where(contact == STICK, 1.0 - theta, 1.0)
     k = jnp.sqrt(G / T_guess)
     thin = k * (1.0 - a) > THIN_LAYER_DECAY
     if refined:
         edge_law = jnp.where(contact == STICK, theta, 0.0)
-        e_s, e_phi, alpha, z, P0 = refine_profile(R, z, a, delta, G, edge_law, mesh.material)
+        e_s, e_phi, alpha, z, P0 = refine_profile(R, z, a, delta, G, edge_law, material)
     else:
         alpha = jnp.arctan(dz)
         e_s = jnp.sqrt(1.0 + dz**2) - 1.0
         e_phi0 = free * e_mean
-        _, stiffness, _ = mesh.material.tension_s_derivatives_from_strains(jnp.zeros(()), jnp.zeros(()))
-        e_layer = T_guess / stiffness
+        _, stiffness, _ = material.tension_s_derivatives_from_strains(zero, zero)
+        e_layer = (T_guess - T0) / stiffness
         e_s = jnp.where(thin, jnp.full_like(e_s, e_layer), e_s)
         e_phi0 = jnp.where(thin, free * e_layer, e_phi0)
         e_phi = e_phi0 * (1.0 - g)
@@ -718,7 +733,9 @@ def continue_to_target(
     """
     N = mesh.n_segments
     one = jnp.ones((), x_direct.dtype)
-    nodes, P0, rho, thin = cold_start(mesh, target.a, target.delta, target.G, target.contact, one, refined=False)
+    nodes, P0, rho, thin = cold_start(
+        mesh, target.a, target.delta, target.G, target.contact, one, refined=False, prestretch=target.prestretch
+    )
     x_thin = pack(nodes, P0, rho, target)
 
     def cond(c: Continuation):
@@ -803,15 +820,20 @@ def continue_to_target(
     return out.x, status, out.evaluations, out.max_alpha
 
 
-def target_problem(mesh: Mesh, a, delta, G, contact):
+def target_problem(mesh: Mesh, a, delta, G, contact, prestretch):
     """The target problem with its scales, and the two cold starts (direct, easy)."""
     one = jnp.ones((), jnp.result_type(float))
-    nodes, P0, rho, _ = cold_start(mesh, a, delta, G, contact, one, refined=True)
+    nodes, P0, rho, _ = cold_start(mesh, a, delta, G, contact, one, refined=True, prestretch=prestretch)
     scale, pressure_scale = scales_of(nodes, P0, a, delta)
-    target = Problem(a=a, delta=delta, G=G, contact=contact, theta=one, scale=scale, pressure_scale=pressure_scale)
+    target = Problem(
+        a=a, delta=delta, G=G, contact=contact, theta=one, scale=scale, pressure_scale=pressure_scale,
+        prestretch=prestretch,
+    )
     x_direct = pack(nodes, P0, rho, target)
     delta_start = jnp.minimum(delta, EASY_DEPTH)
-    nodes0, P00, rho0, _ = cold_start(mesh, a, delta_start, 0.0 * G, contact, 0.0 * one, refined=False)
+    nodes0, P00, rho0, _ = cold_start(
+        mesh, a, delta_start, 0.0 * G, contact, 0.0 * one, refined=False, prestretch=prestretch
+    )
     x_start = pack(nodes0, P00, rho0, target)
     return target, x_direct, x_start, delta_start
 
@@ -844,7 +866,7 @@ def edge_outputs(mesh: Mesh, problem: Problem, x: Array):
     Y, p = split(mesh, x)
     P0, rho, R0 = globals_of(p, problem)
     y0 = Y[0] * problem.scale
-    T_s0, _ = mesh.material.tensions_from_strains(y0[0], y0[1])
+    T_s0, _ = material_of(mesh, problem).tensions_from_strains(y0[0], y0[1])
     Fm = 2.0 * jnp.pi * problem.a * T_s0 * jnp.sin(y0[2])
     Fp = jnp.pi * problem.a**2 * (P0 + problem.G * problem.delta)
     return Fm + Fp, Fm, Fp, P0, R0, y0[2], T_s0, y0[0], y0[1]
@@ -853,13 +875,14 @@ def edge_outputs(mesh: Mesh, problem: Problem, x: Array):
 def _augmented_field(mesh: Mesh, problem: Problem, P0, R0):
     """`d/du` of `(y / scale, I)` with `I = int pi G r^2 dz` (the first integral's
     gravity term)."""
+    material = material_of(mesh, problem)
 
     def f(u, w):
         g, dg = mesh_map(u, mesh.cluster)
         R = R0 + (1.0 - R0) * g
         dR = (1.0 - R0) * dg
         y = w[:N_STATE] * problem.scale
-        dy = rhs_R(R, y, P0, problem.G, mesh.material)
+        dy = rhs_R(R, y, P0, problem.G, material)
         r = R * (1.0 + y[1])
         dI = jnp.pi * problem.G * r**2 * dy[3]
         return jnp.concatenate([dy / problem.scale, dI[None]]) * dR
@@ -872,7 +895,7 @@ def _vertical_balance(mesh: Mesh, problem: Problem, P0, R0, u, w):
     g, _ = mesh_map(u, mesh.cluster)
     R = R0 + (1.0 - R0) * g
     y = w[:N_STATE] * problem.scale
-    T_s, T_phi = mesh.material.tensions_from_strains(y[0], y[1])
+    T_s, T_phi = material_of(mesh, problem).tensions_from_strains(y[0], y[1])
     r = R * (1.0 + y[1])
     pressure = P0 - problem.G * y[3]
     return 2.0 * jnp.pi * r * T_s * jnp.sin(y[2]) + jnp.pi * pressure * r**2, T_phi
@@ -940,9 +963,10 @@ def dense_states(mesh: Mesh, problem: Problem, x: Array, per_segment: int):
     Y, p = split(mesh, x)
     P0, _, R0 = globals_of(p, problem)
     u = mesh.nodes()
+    material = material_of(mesh, problem)
 
     def f(uu, y):
-        return rhs_u(uu, y, P0, R0, problem.G, problem.scale, mesh.cluster, mesh.material)
+        return rhs_u(uu, y, P0, R0, problem.G, problem.scale, mesh.cluster, material)
 
     def seg(u0, u1, y0):
         h = (u1 - u0) / per_segment

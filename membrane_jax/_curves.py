@@ -4,7 +4,7 @@ Levenberg-Marquardt program).
 Every point is solved by the core's driver (`_core.continue_to_target`), started from a
 warm root where the caller has one (the previous evaluation's root, moved along its
 tangent) and otherwise from the cold start; its force and the derivatives with respect
-to `(delta, G)` are the implicit derivative at the root (`_core.root_at`, the same
+to `(delta, G, prestretch)` are the implicit derivative at the root (`_core.root_at`, the same
 derivative as `solve`'s). The mesh is fixed per call (`CurveConfig`, chosen by
 the fit from its concrete data); `curve_check` verifies roots with `solve`'s checks.
 """
@@ -41,8 +41,9 @@ def make_config(contact: str, n_segments: int, rtol: float = 1e-10) -> CurveConf
 class CurveOutput(eqx.Module):
     """Points of a force-depth curve (nondimensional; leading axis: points).
 
-    `F`: force / (C Re); `dF` `(n, 2)`: its derivatives with respect to `(delta, G)`;
-    `x`: the scaled unknowns of the root, `dx` `(n, m, 2)` their derivatives; `scales`:
+    `F`: force / (C Re); `dF` `(n, 3)`: its derivatives with respect to
+    `(delta, G, prestretch)`; `x`: the scaled unknowns of the root, `dx` `(n, m, 3)`
+    their derivatives; `scales`:
     `(state scales (n, 5), pressure scales (n,))` of the unknowns; `factors`: unused
     (kept so the fit's warm-start tuples keep their shape); `result`: a `RESULTS` code;
     `evals`: residual evaluations. `F`, `dF`, `x`, `dx` are NaN where a point failed.
@@ -69,10 +70,10 @@ def _scale_vector(mesh: _core.Mesh, scale, pressure_scale):
     return jnp.concatenate([jnp.tile(scale, mesh.n_segments + 1), jnp.stack([pressure_scale, scale[1]])])
 
 
-def _point(cfg: CurveConfig, a, delta, G, x_w, scale_w, pressure_w, use):
+def _point(cfg: CurveConfig, a, delta, G, lp, x_w, scale_w, pressure_w, use):
     mesh = cfg.mesh
     contact = jnp.asarray(cfg.contact)
-    target, x_direct, x_start, delta_start = _core.target_problem(mesh, a, delta, G, contact)
+    target, x_direct, x_start, delta_start = _core.target_problem(mesh, a, delta, G, contact, lp)
     # The warm root, in this point's scales.
     moved = x_w * _scale_vector(mesh, scale_w, pressure_w) / _scale_vector(mesh, target.scale, target.pressure_scale)
     use = use & jnp.all(jnp.isfinite(moved))
@@ -84,11 +85,11 @@ def _point(cfg: CurveConfig, a, delta, G, x_w, scale_w, pressure_w, use):
     converged = status == 1
 
     def edge(q):
-        problem = target.at(delta=q[0], G=q[1])
+        problem = eqx.tree_at(lambda p: p.prestretch, target.at(delta=q[0], G=q[1]), q[2])
         root = _core.root_at(mesh, problem, jax.lax.stop_gradient(x))
         return _core.edge_outputs(mesh, problem, root)[0], root
 
-    q = jnp.stack([delta, G])
+    q = jnp.stack([delta, G, lp])
     F, root = edge(q)
     dF, droot = jax.jacfwd(edge)(q)
     alpha0 = root[2] * target.scale[2]
@@ -113,10 +114,11 @@ def _point(cfg: CurveConfig, a, delta, G, x_w, scale_w, pressure_w, use):
     )
 
 
-def curve_batch(cfg: CurveConfig, verify: bool, sequential: bool, a, delta, G, warm=None, outer_axis=None):
+def curve_batch(cfg: CurveConfig, verify: bool, sequential: bool, a, delta, G, warm=None, outer_axis=None,
+                prestretch=None):
     """Points of force-depth curves with their derivatives (the fit's model).
 
-    Lanes `(a, delta, G)` (nondimensional, 1-D). `warm`: `(x, scales, factors, use)`,
+    Lanes `(a, delta, G, prestretch)` (nondimensional, 1-D; `prestretch` default 1). `warm`: `(x, scales, factors, use)`,
     batched, a root to start each lane from (where `use`); otherwise (and with
     `sequential`, kept for the fit's interface) every lane starts cold. With `verify`,
     the points get `solve`'s checks (`curve_check`). Calls with and without `warm`
@@ -125,26 +127,28 @@ def curve_batch(cfg: CurveConfig, verify: bool, sequential: bool, a, delta, G, w
     if warm is None:
         n, m = jnp.shape(a)[0], cfg.mesh.n_unknowns
         warm = (jnp.zeros((n, m)), (jnp.ones((n, 5)), jnp.ones(n)), jnp.zeros(n), jnp.zeros(n, bool))
-    return _curve_batch(cfg, bool(verify), a, delta, G, warm)
+    prestretch = jnp.ones_like(delta) if prestretch is None else jnp.broadcast_to(prestretch, jnp.shape(delta))
+    return _curve_batch(cfg, bool(verify), a, delta, G, prestretch, warm)
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
-def _curve_batch(cfg, verify, a, delta, G, warm):
+def _curve_batch(cfg, verify, a, delta, G, lp, warm):
     x_w, (scale_w, pressure_w), _, use = warm
-    out = jax.vmap(functools.partial(_point, cfg))(a, delta, G, x_w, scale_w, pressure_w, use)
+    out = jax.vmap(functools.partial(_point, cfg))(a, delta, G, lp, x_w, scale_w, pressure_w, use)
     if verify:
-        out = eqx.tree_at(lambda o: o.result, out, curve_check(cfg, a, delta, G, out))
+        out = eqx.tree_at(lambda o: o.result, out, curve_check(cfg, a, delta, G, out, lp))
     return out
 
 
-def curve_check(cfg: CurveConfig, a, delta, G, out: CurveOutput):
+def curve_check(cfg: CurveConfig, a, delta, G, out: CurveOutput, prestretch=None):
     """`solve`'s verification of the roots of a `curve_batch` evaluation: result codes."""
     mesh = cfg.mesh
+    lp = jnp.ones_like(delta) if prestretch is None else jnp.broadcast_to(prestretch, jnp.shape(delta))
 
-    def one(a, delta, G, x, scale, pressure_scale, result):
-        problem = _core.Problem(a, delta, G, jnp.asarray(cfg.contact), jnp.ones(()), scale, pressure_scale)
+    def one(a, delta, G, lp, x, scale, pressure_scale, result):
+        problem = _core.Problem(a, delta, G, jnp.asarray(cfg.contact), jnp.ones(()), scale, pressure_scale, lp)
         checks, _ = _core.verify(mesh, problem, jnp.where(jnp.isfinite(x), x, 0.0))
         verified = result_codes(checks, jnp.ones((), bool), cfg.rtol)
         return jnp.where(result == RESULTS.successful, verified, result)
 
-    return jax.vmap(one)(a, delta, G, out.x, out.scales[0], out.scales[1], out.result)
+    return jax.vmap(one)(a, delta, G, lp, out.x, out.scales[0], out.scales[1], out.result)

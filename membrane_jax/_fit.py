@@ -87,6 +87,7 @@ _BUCKETS = (24, 48, 96, 192, 384, 768)
 # still start from the anchor's tangent; the fit re-anchors when it moves further.
 _NEAR_LOG_G = 0.2
 _NEAR_DEPTH = 0.1
+_NEAR_PRESTRETCH = 0.2  # relative change of `prestretch - 1`
 # Levenberg-Marquardt steps per anchor: a fit that has not converged by then
 # re-anchors where it got to.
 _STEPS_PER_ANCHOR = 8
@@ -103,6 +104,18 @@ _VERBOSE = bool(os.environ.get("MEMBRANE_JAX_FIT_VERBOSE"))
 class IdentifiabilityError(ValueError):
     """A fit that the data cannot determine (e.g. `E` and `h0` together)."""
 
+
+# A joint fit of E and the pre-stretch is refused when the estimates correlate more
+# than this: along the valley the data then fix only one combination (at shallow depth
+# the force is linear in depth and fixes only the tension T0 = C (1 - prestretch^-6)).
+MAX_CORRELATION = 0.999
+PRESTRETCH_NOT_IDENTIFIED = (
+    "E and the pre-stretch cannot be separated by these data: their estimates are "
+    f"correlated beyond {MAX_CORRELATION} (at small depth the force is linear in depth and "
+    "fixes only the tension T0 = E h0 (1 - prestretch^-6) / 3; deeper points, where the "
+    "membrane stiffens, are needed). Give the pre-stretch (prestretch=) to fit E alone, or "
+    "add deeper data."
+)
 
 JOINT_E_H0_MESSAGE = (
     "E and h0 cannot be fitted together: the force depends on them only through the "
@@ -163,6 +176,12 @@ class FitResult:
     - `depth`, `force`, `fitted_force`, `residuals`: the data, the model at the
       optimum, and `force - fitted_force` (N).
     - `n_segments`: shooting segments used by the solver.
+    - `prestretch`, `prestretch_stderr`, `prestretch_ci95`: the membrane's equibiaxial
+      pre-stretch (-): the given value (stderr NaN), or the fitted one with its standard
+      error and 95 % interval (t quantile on `log(prestretch - 1)`).
+    - `correlation`: the correlation of the estimates of `log E` and the pre-stretch
+      (NaN unless fitted); `condition`: the condition number of `J^T W J` in the
+      dimensionless parameters `(log E, [delta / max depth], [log(prestretch - 1)])`.
     """
 
     E: float
@@ -195,6 +214,11 @@ class FitResult:
     fitted_force: np.ndarray
     residuals: np.ndarray
     n_segments: int
+    prestretch: float = 1.0
+    prestretch_stderr: float = math.nan
+    prestretch_ci95: tuple[float, float] = (math.nan, math.nan)
+    correlation: float = math.nan
+    condition: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: E, E_stderr, E_ci95, rms, n_points, success, message, ..."""
@@ -226,6 +250,11 @@ class FitResult:
             "Re": f(self.Re),
             "rho": f(self.rho),
             "g": f(self.g),
+            "prestretch": f(self.prestretch),
+            "prestretch_stderr": f(self.prestretch_stderr),
+            "prestretch_ci95": [f(v) for v in self.prestretch_ci95],
+            "correlation": f(self.correlation),
+            "condition": f(self.condition),
         }
 
     def summary(self) -> str:
@@ -244,6 +273,12 @@ class FitResult:
         )
         if math.isfinite(self.depth_offset_stderr):
             lines.append(f"  depth off. = {n(self.depth_offset, 'm')}  +- {n(self.depth_offset_stderr)}")
+        if math.isfinite(self.prestretch_stderr):
+            lo, hi = self.prestretch_ci95
+            lines.append(f"  prestretch = {n(self.prestretch)}  +- {n(self.prestretch_stderr)}  (95 %: {n(lo)} .. "
+                         f"{n(hi)}; correlation with E {self.correlation:+.3f})")
+        elif self.prestretch != 1.0:
+            lines.append(f"  prestretch = {n(self.prestretch)} (given)")
         lines.append(f"  rms        = {n(self.rms, 'N')}   (dof {self.dof}, {self.iterations} LM steps)")
         lines.append(f"  success: {'yes' if self.success else 'NO'}  {self.message}".rstrip())
         return "\n".join(lines)
@@ -440,19 +475,22 @@ def _all(flag, axis_name):
     return ~_any(~flag, axis_name)
 
 
-def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_offset, theta_a=None,
-           outer_axis=None):
-    """Forces (N) at `theta = (log(E/E_a), delta/dscale)` and their Jacobian (n, p),
-    every point's Newton solve warm-started from the anchor's root by its tangent.
-    At `theta == theta_a`, the anchor's own point, its values are returned as they are.
+def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, use_offset, use_lp=False,
+           theta_a=None, outer_axis=None):
+    """Forces (N) at `theta = (log(E/E_a), [delta/dscale], [log((lp - 1)/(lp0 - 1))])`
+    and their Jacobian (n, p), every point's Newton solve warm-started from the anchor's
+    root by its tangent. `lp0`: the pre-stretch (fixed, or the start of the fitted one
+    with `use_lp`). At `theta == theta_a`, the anchor's own point, its values are
+    returned as they are.
 
-    **Returns:** `(F, J, (CurveOutput, delta, G))`; the last is the anchor of a
-    later evaluation (unverified: `curve_check` verifies it).
+    **Returns:** `(F, J, (CurveOutput, delta, G, prestretch))`; the last is the anchor
+    of a later evaluation (unverified: `curve_check` verifies it).
 
     `outer_axis`: the name of a `vmap` over curves this runs under; the branches
     (anchor values, warm batch or sequence) are then taken for all curves together."""
-    out_a, delta_a, G_a = anchor
+    out_a, delta_a, G_a, lp_a = anchor
     E = jnp.exp(logE + theta[0])
+    lp = 1.0 + (lp0 - 1.0) * jnp.exp(theta[-1]) if use_lp else lp0 + 0.0 * theta[0]
     C = E * h0 / 3.0
     G = rho * g * Re**2 / C
     d = depth + theta[1] * dscale if use_offset else depth
@@ -465,12 +503,15 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_of
         # program either way: the start is data).
         log_G = jnp.log(jnp.maximum(G, 1e-300) / jnp.maximum(G_a, 1e-300))
         near_G = (jnp.abs(log_G) <= _NEAR_LOG_G) | ((G == 0.0) & (G_a == 0.0))
-        near = near_G & (jnp.abs(delta - delta_a) <= _NEAR_DEPTH * delta_a)
+        near_lp = jnp.abs(lp - lp_a) <= _NEAR_PRESTRETCH * (lp_a - 1.0)
+        near = near_G & near_lp & (jnp.abs(delta - delta_a) <= _NEAR_DEPTH * delta_a)
         use = near & (out_a.result == RESULTS.successful)
-        dp = jnp.stack([delta - delta_a, jnp.broadcast_to(G - G_a, delta.shape)], axis=-1)
+        dp = jnp.stack([delta - delta_a, jnp.broadcast_to(G - G_a, delta.shape),
+                        jnp.broadcast_to(lp - lp_a, delta.shape)], axis=-1)
         x_w = out_a.x + jnp.einsum("nmk,nk->nm", out_a.dx, dp)
         warm = (x_w, out_a.scales, out_a.factors, use)
-        return curve_batch(cfg, False, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis)
+        return curve_batch(cfg, False, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis,
+                           prestretch=lp * ones)
 
     if theta_a is None:
         out = evaluate(None)
@@ -483,7 +524,9 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, *, cfg, use_of
     cols = [F - scale * G * out.dF[:, 1]]
     if use_offset:
         cols.append(scale * out.dF[:, 0] * dscale / Re)
-    return F, jnp.stack(cols, axis=-1), (out, delta, G)
+    if use_lp:
+        cols.append(scale * out.dF[:, 2] * (lp - 1.0))
+    return F, jnp.stack(cols, axis=-1), (out, delta, G, lp)
 
 
 class _LevenbergMarquardt(optx.LevenbergMarquardt):
@@ -509,8 +552,8 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
         return done | ((state.num_steps > 0) & small), result
 
 
-def _lm_core(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, *,
-             cfg, use_offset, max_steps, tol, outer_axis=None):
+def _lm_core(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
+             cfg, use_offset, max_steps, tol, use_lp=False, outer_axis=None):
     """Levenberg-Marquardt on `theta = (log(E/E_a), delta/dscale)`; one XLA program.
     The anchor must be the solution at `theta0` (its first evaluation is free)."""
 
@@ -519,8 +562,9 @@ def _lm_core(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, 
         # Value F, derivative J (implicit differentiation inside `curve_batch`): the
         # linear map Levenberg-Marquardt builds is the plain matrix J, and the roots
         # come back as aux (the anchor of the next call, the point to verify).
-        F, J, aux = _model(logE, jax.lax.stop_gradient(theta), anchor, depth, h0, a, Re, rho, g, dscale,
-                           cfg=cfg, use_offset=use_offset, theta_a=theta0, outer_axis=outer_axis)
+        F, J, aux = _model(logE, jax.lax.stop_gradient(theta), anchor, depth, h0, a, Re, rho, g, dscale, lp0,
+                           cfg=cfg, use_offset=use_offset, use_lp=use_lp, theta_a=theta0,
+                           outer_axis=outer_axis)
         F_lin = F + J @ (theta - jax.lax.stop_gradient(theta))
         return sw * (F_lin - force), (F, J, aux, jax.lax.stop_gradient(theta))
 
@@ -529,27 +573,29 @@ def _lm_core(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, 
     # The aux of the returned point is the solver state's: optimistix's `out.aux` is
     # that of the accepted point before it (its `step` returns the previous aux), so
     # the forces, Jacobian and anchor would lag one accepted step behind `E`.
-    F, J, (curve, delta, G), _ = out.state.aux
-    codes = curve_check(cfg, a / Re * jnp.ones_like(delta), delta, G * jnp.ones_like(delta), curve)
+    F, J, (curve, delta, G, lp), _ = out.state.aux
+    codes = curve_check(cfg, a / Re * jnp.ones_like(delta), delta, G * jnp.ones_like(delta), curve,
+                        lp * jnp.ones_like(delta))
     curve = eqx.tree_at(lambda c: c.result, curve, codes)
-    return out.value["theta"], F, J, (curve, delta, G), out.result == optx.RESULTS.successful, out.stats["num_steps"]
+    return (out.value["theta"], F, J, (curve, delta, G, lp), out.result == optx.RESULTS.successful,
+            out.stats["num_steps"])
 
 
-_STATIC = ("use_offset", "max_steps", "tol")
+_STATIC = ("use_offset", "max_steps", "tol", "use_lp")
 _lm_program = jax.jit(_lm_core, static_argnames=_STATIC)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
-def _lm_program_batch(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, *,
-                      cfg, use_offset, max_steps, tol):
+def _lm_program_batch(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
+                      cfg, use_offset, max_steps, tol, use_lp=False):
     """`_lm_program` for many curves at once (leading axis of every argument but
     `a, Re, rho, g`): a `vmap` over curves whose solver branches are taken for all
     curves together; each curve converges (or not) on its own."""
     core = functools.partial(_lm_core, cfg=cfg, use_offset=use_offset, max_steps=max_steps, tol=tol,
-                             outer_axis=CURVES)
-    axes = (0, 0, 0, 0, 0, 0, 0, None, None, None, None, 0)
+                             use_lp=use_lp, outer_axis=CURVES)
+    axes = (0, 0, 0, 0, 0, 0, 0, None, None, None, None, 0, None)
     return jax.vmap(core, in_axes=axes, axis_name=CURVES)(theta0, logE, anchor, depth, force, sw, h0, a, Re,
-                                                          rho, g, dscale)
+                                                          rho, g, dscale, lp0)
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
@@ -567,15 +613,15 @@ def _curve_config(contact: str, n_segments: int, rtol: float):
     return make_config(contact, int(n_segments), rtol)
 
 
-def _sequential_curve(cfg, d, E, h0, a, Re, rho, g, *, verify):
-    """Cold-start sequence (`d` sorted ascending) at modulus `E`: the anchor
-    `(CurveOutput, delta, G)` of the warm-started evaluations."""
+def _sequential_curve(cfg, d, E, h0, a, Re, rho, g, *, verify, lp=1.0):
+    """Cold-start sequence (`d` sorted ascending) at modulus `E` and pre-stretch `lp`:
+    the anchor `(CurveOutput, delta, G, prestretch)` of the warm-started evaluations."""
     C = E * h0 / 3.0
     G = rho * g * Re**2 / C
     delta = d / Re
     ones = np.ones_like(delta)
-    out = curve_batch(cfg, verify, True, a / Re * ones, delta, G * ones)
-    return out, jnp.asarray(delta), jnp.asarray(G)
+    out = curve_batch(cfg, verify, True, a / Re * ones, delta, G * ones, prestretch=lp * ones)
+    return out, jnp.asarray(delta), jnp.asarray(G), jnp.asarray(float(lp))
 
 
 def _failure_text(codes: np.ndarray, depth: np.ndarray) -> str:
@@ -621,6 +667,7 @@ def _start_guess(out_ref, pick, used, w, F, d, h0, Re, rho, g, *, gravity, close
     if closed_form:
         # Exact: F(E) = F_ref E / E_ref, J = dF/dlog E = F.
         return dict(E=E_guess, F=Fr * scale)
+    model = Fr * scale
     if gravity:
         # First order in gravity: F = C Re (f + G df/dG) = E A + B, with
         # A = h0 Re f / 3 and B = rho g Re^3 df/dG independent of E.
@@ -629,19 +676,28 @@ def _start_guess(out_ref, pick, used, w, F, d, h0, Re, rho, g, *, gravity, close
         E_lin = float(np.sum(wk * (Fk - B) * A) / np.sum(wk * A**2))
         if math.isfinite(E_lin) and E_lin > 0.1 * E_guess:
             E_guess = E_lin
-    return dict(E=E_guess)
+            model = E_lin * A + B
+    return dict(E=E_guess, misfit=float(np.sum(wk * (Fk - model) ** 2)))
+
+
+# Start values of a fitted pre-stretch: the one whose gravity-free reference curve
+# (with its best modulus) fits the data best starts Levenberg-Marquardt.
+_PRESTRETCH_STARTS = (1.002, 1.01, 1.03, 1.1, 1.3)
 
 
 def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_sigma,
-             max_steps, solve_rtol, tol, ref=None):
-    """A weighted least-squares fit (no robust loss); returns a dict of raw results."""
+             max_steps, solve_rtol, tol, ref=None, prestretch=1.0, fit_prestretch=False):
+    """A weighted least-squares fit (no robust loss); returns a dict of raw results.
+
+    `prestretch`: the membrane's pre-stretch, or with `fit_prestretch` the start of the
+    fitted one (None: the best of `_PRESTRETCH_STARTS`)."""
     n = d.size
     # Sorted by depth: the cold-start sequence warm-starts each point from the last.
     order = np.argsort(d, kind="stable")
     inverse = np.argsort(order)
     d, F, w = d[order], F[order], w[order]
     nb = _bucket(n)
-    p = 2 if depth_offset else 1
+    p = 1 + bool(depth_offset) + bool(fit_prestretch)
     # Residuals sqrt(w) F / fscale ~ 1 (times 10: Levenberg-Marquardt's initial
     # damping, 1, is then small against J^T J ~ 100 n, and its first step nearly a
     # Gauss-Newton step).
@@ -662,6 +718,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     anchor = None
     anchor_seg = 0
     refresh = False
+    lp_cur = 1.0 if prestretch is None else float(prestretch)
     if E0 is None:
         seg_ref = _segments(a, Re, d_pad, h0, _E_REF, 0.0, 0.0, contact)
         if ref is None:
@@ -673,26 +730,38 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
                 pick = np.arange(n)
             # (Padded to _GUESS_POINTS lanes, not the bucket: padded lanes cost ~0.6 ms each.)
             d_ref = _pad(d[pick], _GUESS_POINTS if gravity else nb, float(np.max(d[pick])))
-            out_ref, _, _ = _sequential_curve(_curve_config(contact, seg_ref, solve_rtol), d_ref, _E_REF, h0,
-                                              a, Re, 0.0, 0.0, verify=not gravity)
-            ref = (pick, jax.device_get(out_ref))
+            starts = _PRESTRETCH_STARTS if (fit_prestretch and prestretch is None) else (lp_cur,)
+            refs = {}
+            for lp_try in starts:
+                out_ref, _, _, _ = _sequential_curve(_curve_config(contact, seg_ref, solve_rtol), d_ref, _E_REF,
+                                                     h0, a, Re, 0.0, 0.0, verify=not gravity, lp=lp_try)
+                refs[lp_try] = (pick, jax.device_get(out_ref))
+        else:
+            refs = {lp_cur: ref}
+        closed = not gravity and not depth_offset and not fit_prestretch
+        best = None
+        for lp_try, ref_try in refs.items():
+            st_try = _start_guess(ref_try[1], ref_try[0], used, w, F, d, h0, Re, rho, g, gravity=gravity,
+                                  closed_form=closed)
+            if best is None or ("fail" not in st_try and ("fail" in best[1] or st_try["misfit"] < best[1]["misfit"])):
+                best = (lp_try, st_try, ref_try)
+        lp_cur, st, ref = best
         pick, out_ref = ref
-        closed = not gravity and not depth_offset
-        st = _start_guess(out_ref, pick, used, w, F, d, h0, Re, rho, g, gravity=gravity, closed_form=closed)
         if "fail" in st:
             return st
         E_guess = st["E"]
         if closed:
             Ff = st["F"]
             return unsorted(dict(E=E_guess, delta=0.0, F=Ff, J=Ff[:, None], iterations=0, converged=True,
-                                 ref=ref, n_segments=seg_ref,
+                                 ref=ref, n_segments=seg_ref, lp=lp_cur,
                                  note="closed form: F is proportional to E*h0 without gravity"))
         if gravity:
             # The gravity-free reference is no anchor with gravity (its tangent in G
             # misses the small depths): a cold-start sequence at E_guess follows.
             refresh = True
         else:
-            anchor = (jax.tree_util.tree_map(jnp.asarray, out_ref), jnp.asarray(d_pad / Re), jnp.asarray(0.0))
+            anchor = (jax.tree_util.tree_map(jnp.asarray, out_ref), jnp.asarray(d_pad / Re), jnp.asarray(0.0),
+                      jnp.asarray(lp_cur))
             anchor_seg = seg_ref
     else:
         E_guess = float(E0)
@@ -710,32 +779,37 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
         if anchor is None or anchor_seg != seg or refresh:
             # A cold-start sequence at the start point (the LM program verifies
             # whatever point it ends on).
-            anchor = _sequential_curve(cfg, d_pad + delta, E_cur, h0, a, Re, rho, g, verify=False)
+            anchor = _sequential_curve(cfg, d_pad + delta, E_cur, h0, a, Re, rho, g, verify=False, lp=lp_cur)
             anchor_seg = seg
         refresh = False
         # As NumPy arrays: an anchor from the LM program (a later round) and one from a
         # sequence differ in weak types, which recompiled the LM program (~60 s, seen
         # once in 100 fits).
         anchor = jax.tree_util.tree_map(np.asarray, anchor)
-        theta0 = jnp.asarray([0.0, delta / dscale] if depth_offset else [0.0])
+        theta0 = jnp.asarray([0.0] + ([delta / dscale] if depth_offset else []) + ([0.0] if fit_prestretch else []))
         theta, Fm, J, new_anchor, conv, steps = _lm_program(
             theta0, logE, anchor, args[0], jnp.asarray(F_pad), jnp.asarray(sw_pad), *args[1:],
-            cfg=cfg, use_offset=bool(depth_offset), max_steps=min(_STEPS_PER_ANCHOR, max_steps), tol=tol)
+            jnp.asarray(lp_cur), cfg=cfg, use_offset=bool(depth_offset), use_lp=bool(fit_prestretch),
+            max_steps=min(_STEPS_PER_ANCHOR, max_steps), tol=tol)
         iterations += int(steps)
         budget -= int(steps)
         theta = np.asarray(theta)
         E_new = E_cur * math.exp(float(theta[0]))
         delta_new = float(theta[1]) * dscale if depth_offset else 0.0
+        lp_new = 1.0 + (lp_cur - 1.0) * math.exp(float(theta[-1])) if fit_prestretch else lp_cur
         codes = np.asarray(new_anchor[0].result)[:n]
         ok_lanes = bool(np.all(codes[used] == RESULTS.successful))
         finite = np.all(np.isfinite(theta))
+        if finite and not lp_new <= _validate.MAX_PRESTRETCH:
+            return dict(fail=f"the fitted pre-stretch left the model's range (prestretch = {lp_new:.4g} > "
+                        f"{_validate.MAX_PRESTRETCH:g})", iterations=iterations)
         need = _segments(a, Re, d + delta_new, h0, E_new, rho, g, contact) if finite and E_new > 0 else seg
         if ok_lanes and bool(conv) and need <= seg:
             J = np.asarray(J)[:n, :p]
             return unsorted(dict(E=E_new, delta=delta_new, F=np.asarray(Fm)[:n], J=J, iterations=iterations,
-                                 converged=True, n_segments=seg, note="", ref=ref))
+                                 converged=True, n_segments=seg, note="", ref=ref, lp=lp_new))
         if finite and ok_lanes:
-            E_cur, delta = E_new, delta_new
+            E_cur, delta, lp_cur = E_new, delta_new, lp_new
             anchor = new_anchor
         if need > seg or not ok_lanes:
             if seg >= _FIT_TOP_SEGMENTS and need <= seg:
@@ -746,19 +820,32 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
         # else: not converged within _STEPS_PER_ANCHOR steps; go on from the new anchor.
     if not ok_lanes:
         return dict(fail=_failure_text(np.where(used, codes, 0), d + delta_new), iterations=iterations)
-    return dict(fail=f"Levenberg-Marquardt did not converge in {max_steps} steps", iterations=iterations,
-                E=E_new, delta=delta_new)
+    return unsorted(dict(fail=f"Levenberg-Marquardt did not converge in {max_steps} steps",
+                         iterations=iterations, E=E_new, delta=delta_new, lp=lp_new, J=np.asarray(J)[:n, :p]))
 
 
 def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth_offset, loss,
-            absolute_sigma, iterations_extra=0, robust_note=""):
+            absolute_sigma, iterations_extra=0, robust_note="", prestretch=1.0, fit_prestretch=False):
     n = int(np.count_nonzero(w > 0))
-    p = 2 if depth_offset else 1
+    p = 1 + bool(depth_offset) + bool(fit_prestretch)
     dof = n - p
     nan = math.nan
+    lp_given = nan if fit_prestretch else (1.0 if prestretch is None else float(prestretch))
+    if "fail" in raw and fit_prestretch and "J" in raw:
+        # A joint fit that wandered along a valley: say so when that is why.
+        J = raw["J"]
+        with np.errstate(all="ignore"):
+            try:
+                cov = np.linalg.inv(J.T @ (w[:, None] * J))
+                corr = cov[0, -1] / math.sqrt(cov[0, 0] * cov[-1, -1])
+            except (np.linalg.LinAlgError, ValueError):
+                corr = nan
+        if not abs(corr) <= MAX_CORRELATION:
+            raw = dict(raw, fail=PRESTRETCH_NOT_IDENTIFIED, E=nan)
     if "fail" in raw:
         E = raw.get("E", nan)
         return FitResult(
+            prestretch=lp_given,
             E=E if h0_known else nan, E_stderr=nan, E_ci95=(nan, nan), stiffness=E * h0,
             stiffness_stderr=nan, stiffness_ci95=(nan, nan), depth_offset=raw.get("delta", nan),
             depth_offset_stderr=nan, rms=nan, weighted_rms=nan, n_points=n, n_params=p, dof=dof,
@@ -802,9 +889,28 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
     t = t_quantile_975(dof) if not absolute_sigma else _Z975
     ci_log = (math.exp(-t * se_log), math.exp(t * se_log)) if math.isfinite(se_log) else (nan, nan)
     S = E * h0
+    lp = float(raw.get("lp", lp_given))
+    condition = float(np.linalg.cond(J.T @ (w[:, None] * J))) if determined else math.inf
+    lp_fields = dict(prestretch=lp, condition=condition)
+    if fit_prestretch:
+        k = p - 1
+        se_u = math.sqrt(cov[k, k]) if cov[k, k] >= 0 else nan
+        corr = cov[0, k] / math.sqrt(cov[0, 0] * cov[k, k]) if determined and cov[0, 0] > 0 and cov[k, k] > 0 else nan
+        if not (abs(corr) <= MAX_CORRELATION) or not math.isfinite(se_u):
+            return FitResult(
+                E=nan, E_stderr=nan, E_ci95=(nan, nan), stiffness=nan, stiffness_stderr=nan,
+                stiffness_ci95=(nan, nan), depth_offset=nan, depth_offset_stderr=nan, rms=nan, weighted_rms=nan,
+                n_points=n, n_params=p, dof=dof, iterations=int(raw["iterations"]) + iterations_extra,
+                success=False, message=PRESTRETCH_NOT_IDENTIFIED, contact=contact, h0=h0 if h0_known else None,
+                a=a, Re=Re, rho=rho, g=g, loss=loss, weights=w, covariance=np.full((p, p), nan), depth=d,
+                force=F, fitted_force=np.full_like(F, nan), residuals=np.full_like(F, nan),
+                n_segments=int(raw["n_segments"]), prestretch=nan, condition=condition)
+        lp_fields.update(prestretch_stderr=(lp - 1.0) * se_u, correlation=corr,
+                         prestretch_ci95=(1.0 + (lp - 1.0) * math.exp(-t * se_u), 1.0 + (lp - 1.0) * math.exp(t * se_u)))
     if robust_note:
         message = (message + "; " if message else "") + robust_note
     return FitResult(
+        **lp_fields,
         E=E if h0_known else nan,
         E_stderr=E * se_log if h0_known else nan,
         E_ci95=(E * ci_log[0], E * ci_log[1]) if h0_known else (nan, nan),
@@ -819,21 +925,29 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
 
 
 def _fit_impl(depth, force, *, h0, h0_known, contact, a, Re, rho, g, sigma, weights, absolute_sigma,
-              depth_offset, loss, huber_delta, E0, max_steps, solve_rtol, tol, max_reweight):
+              depth_offset, loss, huber_delta, E0, max_steps, solve_rtol, tol, max_reweight,
+              prestretch=1.0, fit_prestretch=False):
     contact = _validate.check_contact(contact)
-    p = 2 if depth_offset else 1
+    p = 1 + bool(depth_offset) + bool(fit_prestretch)
     d, F, w = check_data(depth, force, sigma, weights, n_params=p, allow_zero_depth=depth_offset)
+    if fit_prestretch and prestretch is not None and not float(prestretch) > 1.0:
+        prestretch = None  # no start value given: the best of the start values
     checked = _validate.check_parameters(E=_E_REF, h0=h0, depth=float(np.max(d)), contact=contact,
-                                         a=a, Re=Re, rho=rho, g=g)
+                                         a=a, Re=Re, rho=rho, g=g,
+                                         prestretch=1.0 if prestretch is None else prestretch)
+    if prestretch is not None:
+        prestretch = float(checked["prestretch"])
     h0, a, Re, rho, g = (float(checked[k]) for k in ("h0", "a", "Re", "rho", "g"))
     if E0 is not None and not (np.isfinite(E0) and E0 > 0):
         raise ValueError(f"E0 must be finite and > 0 Pa; got {E0!r}")
     if loss not in ("linear", "huber"):
         raise ValueError(f"loss must be 'linear' or 'huber'; got {loss!r}")
     kw = dict(h0=h0, contact=contact, a=a, Re=Re, rho=rho, g=g, depth_offset=depth_offset,
-              absolute_sigma=absolute_sigma, max_steps=max_steps, solve_rtol=solve_rtol, tol=tol)
+              absolute_sigma=absolute_sigma, max_steps=max_steps, solve_rtol=solve_rtol, tol=tol,
+              prestretch=prestretch, fit_prestretch=bool(fit_prestretch))
     fin = dict(h0=h0, h0_known=h0_known, contact=contact, a=a, Re=Re, rho=rho, g=g,
-               depth_offset=depth_offset, loss=loss, absolute_sigma=absolute_sigma)
+               depth_offset=depth_offset, loss=loss, absolute_sigma=absolute_sigma,
+               prestretch=prestretch, fit_prestretch=bool(fit_prestretch))
     raw = _one_fit(d, F, w, E0=E0, **kw)
     if loss == "linear" or "fail" in raw:
         return _finish(raw, d, F, w, w, **fin)
@@ -853,7 +967,9 @@ def _fit_impl(depth, force, *, h0, h0_known, contact, a, Re, rho, g, sigma, weig
         w_new = w * u
         extra += int(raw["iterations"])
         E_prev = raw["E"]
-        cheap = not (rho * g > 0 or depth_offset)
+        cheap = not (rho * g > 0 or depth_offset or fit_prestretch)
+        if fit_prestretch:
+            kw["prestretch"] = raw["lp"]
         raw = _one_fit(d, F, w_new, E0=None if cheap else raw["E"], ref=raw.get("ref"), **kw)
         w_rob = w_new
         if "fail" in raw:
@@ -890,6 +1006,8 @@ def fit(
     solve_rtol: float = 1e-10,
     tol: float = 1e-8,
     max_reweight: int = 20,
+    prestretch: float | None = 1.0,
+    fit_prestretch: bool = False,
 ) -> FitResult:
     """Fit Young's modulus `E` to a force-depth curve (weighted least squares in `log E`).
 
@@ -911,6 +1029,14 @@ def fit(
     - `E0`: start Levenberg-Marquardt from this modulus; default (None) is the
       scaling-law cold start, which is the exact answer without gravity.
     - `fit_h0`: asking for `h0` too raises `IdentifiabilityError` (see its message).
+    - `prestretch`: the membrane's equibiaxial pre-stretch (-, 1 to 3; 1: none), held
+      fixed; with `fit_prestretch` the start value of the fitted one (None or 1: the
+      best of a few start values).
+    - `fit_prestretch`: fit the pre-stretch together with `E` (parameter
+      `log(prestretch - 1)`). The fit reports their correlation and the condition of
+      `J^T W J`, and fails with a clear message (no numbers) when the estimates are
+      correlated beyond `MAX_CORRELATION` (data that fix only the tension, e.g. only
+      shallow points).
     - `max_steps`, `tol`: Levenberg-Marquardt limits (tolerance on `log E`, i.e. the
       relative change of `E`; the default 1e-8 sits above the ~1e-9 noise of the
       forward forces, which no smaller step can resolve); `solve_rtol`: accuracy of
@@ -928,7 +1054,8 @@ def fit(
     return _fit_impl(depth, force, h0=h0, h0_known=True, contact=contact, a=a, Re=Re, rho=rho, g=g,
                      sigma=sigma, weights=weights, absolute_sigma=absolute_sigma,
                      depth_offset=depth_offset, loss=loss, huber_delta=huber_delta, E0=E0,
-                     max_steps=max_steps, solve_rtol=solve_rtol, tol=tol, max_reweight=max_reweight)
+                     max_steps=max_steps, solve_rtol=solve_rtol, tol=tol, max_reweight=max_reweight,
+                     prestretch=prestretch, fit_prestretch=fit_prestretch)
 
 
 # A thickness used only to carry the stiffness through the solver (the nondimensional
@@ -960,7 +1087,8 @@ def fit_stiffness(
 
 def _fit_defaults(kwargs: dict[str, Any]) -> dict[str, Any]:
     out = dict(sigma=None, weights=None, absolute_sigma=False, depth_offset=False, loss="linear",
-               huber_delta=HUBER_DELTA, max_steps=64, solve_rtol=1e-10, tol=1e-8, max_reweight=20)
+               huber_delta=HUBER_DELTA, max_steps=64, solve_rtol=1e-10, tol=1e-8, max_reweight=20,
+               prestretch=1.0, fit_prestretch=False)
     unknown = set(kwargs) - set(out)
     if unknown:
         raise TypeError(f"unexpected keyword argument(s): {', '.join(sorted(unknown))}")
@@ -1103,7 +1231,7 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
                                        n_segments=seg_ref,
                                        note="closed form: F is proportional to E*h0 without gravity"))
             continue
-        anchor = None if gravity else (out_ref, delta_ref, np.float64(0.0))
+        anchor = None if gravity else (out_ref, delta_ref, np.float64(0.0), np.float64(1.0))
         seg = _segments(a, Re, d, h0, E_guess, rho, g, contact)
         if anchor is not None and seg != seg_ref:
             anchor = None
@@ -1119,7 +1247,7 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
             if need_anchor:
                 G = rho * g * Re**2 / (E * h0 / 3.0)
                 out = _sequences_batch(cfg, False, a / Re, jnp.asarray(d_pad / Re), jnp.asarray(G))
-                anchor = (out, jnp.asarray(d_pad / Re), jnp.asarray(G))
+                anchor = (out, jnp.asarray(d_pad / Re), jnp.asarray(G), jnp.ones(len(padded)))
             else:
                 anchors = [start[i][2] for i in padded]
                 anchor = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *anchors)
@@ -1128,7 +1256,7 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
                 theta0, jnp.log(jnp.asarray(E)), anchor, jnp.asarray(d_pad),
                 jnp.asarray(np.stack([prep[i]["F_pad"] for i in padded])),
                 jnp.asarray(np.stack([prep[i]["sw"] for i in padded])), jnp.asarray(h0), a, Re, rho, g,
-                jnp.asarray([prep[i]["dscale"] for i in padded]),
+                jnp.asarray([prep[i]["dscale"] for i in padded]), jnp.asarray(1.0),
                 cfg=cfg, use_offset=bool(depth_offset), max_steps=min(_STEPS_PER_ANCHOR, max_steps), tol=tol)
             theta, Fm, J, conv, steps = (np.asarray(v) for v in (theta, Fm, J, conv, steps))
             codes_all = np.asarray(new_anchor[0].result)
@@ -1225,7 +1353,8 @@ def fit_batch(
         except ValueError as e:
             return _bad_input_result(e, contact, q["h0"] if known else None, opts["loss"])
 
-    vector = vectorize and opts["loss"] == "linear" and E0 is None and len(prepared) > 1
+    vector = (vectorize and opts["loss"] == "linear" and E0 is None and len(prepared) > 1
+              and opts["prestretch"] == 1.0 and not opts["fit_prestretch"])
     if vector:
         g_ = {k: float(_validate.check_parameters(E=_E_REF, h0=1e-3, depth=1e-3, contact=contact,
                                                    **geometry)[k]) for k in ("a", "Re", "rho", "g")}

@@ -52,6 +52,12 @@ def add_fit_command(subparsers: Any) -> argparse.ArgumentParser:
                       ("rho", "liquid density, kg/m^3 (0: no gravity)"), ("g", "gravity, m/s^2")):
         p.add_argument(f"--{key}", type=float, default=DEFAULTS[key],
                        help=f"{text} (default {DEFAULTS[key]:g})")
+    p.add_argument("--prestretch", type=float, default=None, metavar="LAM",
+                   help="the membrane's equibiaxial pre-stretch, dimensionless, 1-3 (default 1: "
+                   "none); with --fit-prestretch the start value")
+    p.add_argument("--fit-prestretch", action="store_true",
+                   help="fit the pre-stretch together with E (reports both, their correlation "
+                   "and the condition number; refuses data that cannot separate them)")
     p.add_argument("--offset", action="store_true",
                    help="also fit a depth offset (unknown contact point)")
     p.add_argument("--robust", action="store_true", help="Huber loss (outliers)")
@@ -195,7 +201,7 @@ def _check_curve(
     depth, force, sigma = curve
 
     try:
-        _fit.check_data(depth, force, sigma, n_params=2 if args.offset else 1,
+        _fit.check_data(depth, force, sigma, n_params=1 + bool(args.offset) + bool(args.fit_prestretch),
                         allow_zero_depth=args.offset)
     except ValueError as e:
         raise InputError(f"{name}: {e}") from None
@@ -212,7 +218,8 @@ def _fit_curve(args: argparse.Namespace, curve: tuple[Any, Any, Any]) -> dict[st
 
     depth, force, sigma = curve
     kw = dict(a=args.a, Re=args.Re, rho=args.rho, g=args.g, sigma=sigma, depth_offset=args.offset,
-              loss="huber" if args.robust else "linear")
+              loss="huber" if args.robust else "linear", fit_prestretch=bool(args.fit_prestretch),
+              prestretch=(None if args.fit_prestretch else 1.0) if args.prestretch is None else args.prestretch)
     results = {}
     try:
         for c in _contacts(args):

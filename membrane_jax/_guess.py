@@ -138,19 +138,22 @@ def _profile(R, R0, a, delta, k):
     return z, c[:, 1:2] * d1[:, 2:] + c[:, 2:3] * d2[:, 2:], c
 
 
-def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
+def profile_guess(R, a, delta, G, T0=0.0, n_fixed_point: int = 8):
     """Guess `(z, dz/dR, mean strain, tension, P0)` on the grid `R` (nondimensional).
 
     **Arguments:**
 
     - `R`: increasing grids on [a, 1], shape (B, M) (material radius / Re).
     - `a`, `delta`, `G`: punch radius, depth (both / Re) and gravity number, (B,).
+    - `T0`: the tension of the flat membrane (/ C; a pre-stretch's), (B,) or scalar;
+      the guess's tension is `T0` plus that of the mean strain.
 
     **Returns:** profile `z` and slope (B, M), the uniform strain `e`, the tension `T`
     (/ C) and the pressure constant `P0` (/ (C/Re)), each (B,).
     """
     a, delta, G = (np.asarray(v, dtype=np.float64).reshape(-1, 1) for v in (a, delta, G))
-    a, delta, G = jax.lax.stop_gradient((a, delta, G))
+    T0 = np.broadcast_to(np.asarray(T0, dtype=np.float64).reshape(-1, 1), a.shape)
+    a, delta, G, T0 = jax.lax.stop_gradient((a, delta, G, T0))
     R0 = a
 
     # The fixed point only needs the mean strain: a coarse grid (clustered at both
@@ -170,7 +173,7 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
     # Without gravity the tension does not enter the profile: no fixed point needed.
     def body(_, c):
         e, done = c
-        k = np.sqrt(G / (5.0 * e))
+        k = np.sqrt(G / (T0 + 5.0 * e))
         _, dz, _ = _profile(R_coarse, R0, a, delta, k)
         e_new = np.where(done, e, np.sqrt(e * mean_strain(dz, R_coarse)))
         return e_new, done | (np.abs(e_new - e) <= 1e-3 * np.abs(e))
@@ -178,7 +181,7 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
     # A fixed number of passes (a guess needs no more than three digits of the mean
     # strain); a fixed-count loop is cheaper to trace and batch than a while loop.
     e, _ = jax.lax.fori_loop(0, n_fixed_point, body, (e, ~(G > 0)))
-    T = 5.0 * e
+    T = T0 + 5.0 * e
     k = np.sqrt(G / T)
     z, dz, c = _profile(R, R0, a, delta, k)
     small = k * (1.0 - a) < 1e-2
@@ -187,30 +190,33 @@ def profile_guess(R, a, delta, G, n_fixed_point: int = 8):
     return z, dz, e[:, 0], T[:, 0], P0[:, 0]
 
 
-def traced_decay_number(a, delta, G):
+def traced_decay_number(a, delta, G, T0):
     """`k (1 - a)` of the guess (`decay_number`), traceable; 1-D inputs of one shape."""
     R = a[:, None] + (1.0 - a[:, None]) * np.linspace(0.0, 1.0, 2)[None, :]
-    _, _, _, T, _ = profile_guess(R, a, delta, G)
+    _, _, _, T, _ = profile_guess(R, a, delta, G, T0)
     return np.sqrt(G / T) * (1.0 - a)
 
 
 _decay_number = jax.jit(traced_decay_number)
 
 
-def decay_number(a, delta, G) -> onp.ndarray:
-    """`k (1 - a)` of the guess: how many boundary-layer widths fit in `Re - a`.
+def decay_number(a, delta, G, T0=0.0) -> onp.ndarray:
+    """`k (1 - a)` of the guess: how many boundary-layer widths fit in `Re - a`
+    (`T0`: the flat membrane's tension / C, a pre-stretch's).
 
     Concrete (NumPy) inputs of one shape, flattened; computed jitted, padded to a
     power-of-two length so that few shapes are compiled.
     """
-    a, delta, G = (onp.asarray(v, dtype=onp.float64).reshape(-1) for v in onp.broadcast_arrays(a, delta, G))
+    a, delta, G, T0 = (
+        onp.asarray(v, dtype=onp.float64).reshape(-1) for v in onp.broadcast_arrays(a, delta, G, T0)
+    )
     n = a.size
     size = 1 << max(0, (n - 1).bit_length())
 
     def pad(v):
         return onp.concatenate([v, onp.full(size - n, v[-1] if n else 0.5)])
 
-    return onp.asarray(_decay_number(pad(a), pad(delta), pad(G)))[:n]
+    return onp.asarray(_decay_number(pad(a), pad(delta), pad(G), pad(T0)))[:n]
 
 
 # ---------------------------------------------------------------------------------

@@ -43,8 +43,9 @@ class AbstractMaterial(eqx.Module):
 
         `T_s = h0 W_s / lam_phi`, `T_phi = h0 W_phi / lam_s` (force per deformed
         length), with `W_s`, `W_phi` the partial derivatives of the strain energy.
+        Elementwise on arrays (the solver integrates every segment at once).
         """
-        W_s, W_phi = jax.grad(self.strain_energy, argnums=(0, 1))(lam_s, lam_phi)
+        W_s, W_phi = jnp.vectorize(jax.grad(self.strain_energy, argnums=(0, 1)))(lam_s, lam_phi)
         return W_s / lam_phi, W_phi / lam_s
 
     def tension_s_derivatives(
@@ -56,7 +57,7 @@ class AbstractMaterial(eqx.Module):
             return self.tensions(ls, lp)[0]
 
         value = T_s(lam_s, lam_phi)
-        d_s, d_phi = jax.grad(T_s, argnums=(0, 1))(lam_s, lam_phi)
+        d_s, d_phi = jnp.vectorize(jax.grad(T_s, argnums=(0, 1)))(lam_s, lam_phi)
         return value, d_s, d_phi
 
     def tensions_from_strains(self, e_s: Scalar, e_phi: Scalar) -> tuple[Scalar, Scalar]:
@@ -156,3 +157,54 @@ class Gent(AbstractMaterial):
     def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
         I1 = lam_s**2 + lam_phi**2 + 1.0 / (lam_s**2 * lam_phi**2)
         return -0.5 * self.Jm * jnp.log1p(-(I1 - 3.0) / self.Jm)
+
+
+class Prestretched(AbstractMaterial):
+    """A material pre-stretched equibiaxially by `prestretch` before indentation
+    (docs/model.md, "Pre-stretch"): stretches are measured from the pre-stretched flat
+    state, and the strain energy sees the total stretches `prestretch * lam`.
+
+    The tensions (per deformed length, / C with `C = E h0 / 3` of the stress-free
+    membrane) are the base law's at the total stretches; their derivatives with respect
+    to `lam` carry the factor `prestretch`. The total strain is formed as
+    `(prestretch - 1) + prestretch * e`, so that `prestretch = 1` gives the base law's
+    values bit for bit.
+
+    **Arguments:**
+
+    - `base`: the stress-free material's law.
+    - `prestretch`: the equibiaxial pre-stretch (dimensionless, >= 1; may be traced).
+    """
+
+    base: AbstractMaterial
+    prestretch: Scalar
+
+    def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
+        # Per unit pre-stretched area (thickness h0 / prestretch^2), / (mu h0).
+        L = self.prestretch
+        return self.base.strain_energy(L * lam_s, L * lam_phi) / L**2
+
+    def tensions(self, lam_s: Scalar, lam_phi: Scalar) -> tuple[Scalar, Scalar]:
+        L = self.prestretch
+        return self.base.tensions(L * lam_s, L * lam_phi)
+
+    def tension_s_derivatives(self, lam_s: Scalar, lam_phi: Scalar) -> tuple[Scalar, Scalar, Scalar]:
+        L = self.prestretch
+        T, d_s, d_phi = self.base.tension_s_derivatives(L * lam_s, L * lam_phi)
+        return T, L * d_s, L * d_phi
+
+    def _total(self, e: Scalar) -> Scalar:
+        return (self.prestretch - 1.0) + self.prestretch * e
+
+    def tensions_from_strains(self, e_s: Scalar, e_phi: Scalar) -> tuple[Scalar, Scalar]:
+        return self.base.tensions_from_strains(self._total(e_s), self._total(e_phi))
+
+    def tension_s_derivatives_from_strains(self, e_s: Scalar, e_phi: Scalar) -> tuple[Scalar, Scalar, Scalar]:
+        L = self.prestretch
+        T, d_s, d_phi = self.base.tension_s_derivatives_from_strains(self._total(e_s), self._total(e_phi))
+        return T, L * d_s, L * d_phi
+
+
+def prestretched(material: AbstractMaterial, prestretch) -> AbstractMaterial:
+    """`material` pre-stretched by `prestretch` (see `Prestretched`)."""
+    return Prestretched(material, prestretch)

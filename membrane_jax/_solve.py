@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _batch, _core, _validate
-from ._material import AbstractMaterial, NeoHookean
+from ._material import AbstractMaterial, NeoHookean, Prestretched
 from ._solution import RESULTS, Profiles, Solution
 
 SEGMENT_LADDER = _batch.SEGMENT_LADDER
@@ -65,14 +65,14 @@ class _Config:
         return isinstance(other, _Config) and self._key() == other._key()
 
 
-def _forward(a, delta, G, config: _Config):
+def _forward(a, delta, G, lp, config: _Config):
     """Outputs (tuple: `_EDGE` then `_CHECKS`, each `(n,)`) and the roots as groups
     `(indices, mesh, LaneResult)` for derivatives and profiles."""
     n = a.shape[0]
-    if _is_concrete(a, delta, G):
+    if _is_concrete(a, delta, G, lp):
         res = _batch.solve_lanes(
             np.asarray(a), np.asarray(delta), np.asarray(G), config.code, config.rtol,
-            config.n_segments, config.material, keep_roots=True,
+            config.n_segments, config.material, keep_roots=True, prestretch=np.asarray(lp),
         )
         ok = res.result == RESULTS.successful
         out = [np.where(ok | (name == "first_integral_error"), res.fields[name], np.nan) for name in _EDGE + _CHECKS[:2]]
@@ -87,7 +87,7 @@ def _forward(a, delta, G, config: _Config):
     mesh = _core.Mesh(N, material=config.material)
     codes = jnp.full((n,), config.code)
     tol = jnp.asarray(0.1 * config.rtol)
-    lanes = _batch.cold_batch(mesh, _core.Budget(), tol, a, delta, G, codes)
+    lanes = _batch.cold_batch(mesh, _core.Budget(), tol, a, delta, G, lp, codes)
     o = lanes.outputs
     result = _batch.result_codes(o, lanes.status == 1, config.rtol)
     ok = result == RESULTS.successful
@@ -96,28 +96,28 @@ def _forward(a, delta, G, config: _Config):
     return tuple(out), [(np.arange(n), mesh, lanes)]
 
 
-def _polish_lane(mesh, a, delta, G, contact, scale, pressure_scale, x):
+def _polish_lane(mesh, a, delta, G, lp, contact, scale, pressure_scale, x):
     one = jnp.ones((), x.dtype)
-    problem = _core.Problem(a, delta, G, contact, one, scale, pressure_scale)
+    problem = _core.Problem(a, delta, G, contact, one, scale, pressure_scale, lp)
     root = _core.root_at(mesh, problem, jax.lax.stop_gradient(x))
     return _core.edge_outputs(mesh, problem, root)
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _edge_sensitivities(mesh, a, delta, G, contact, scale, pressure_scale, x):
-    """`d(edge outputs)/d(a, delta, G)` of each lane at its root `x` on `mesh`, `(n, 9, 3)`:
-    the implicit derivative at the root (`_core.root_at`, one factorisation of the
-    Jacobian, three solves). Computed from the primal values alone, so that under
+def _edge_sensitivities(mesh, a, delta, G, lp, contact, scale, pressure_scale, x):
+    """`d(edge outputs)/d(a, delta, G, prestretch)` of each lane at its root `x` on
+    `mesh`, `(n, 9, 4)`: the implicit derivative at the root (`_core.root_at`, one
+    factorisation of the Jacobian, four solves). Computed from the primal values alone, so that under
     `grad` the tangents meet only the small linear map of `_apply_sensitivities`."""
     x = jnp.where(jnp.isfinite(x), x, 0.0)
 
-    def lane(a, delta, G, contact, scale, pressure_scale, x):
+    def lane(a, delta, G, lp, contact, scale, pressure_scale, x):
         def edge(q):
-            return jnp.stack(_polish_lane(mesh, q[0], q[1], q[2], contact, scale, pressure_scale, x))
+            return jnp.stack(_polish_lane(mesh, q[0], q[1], q[2], q[3], contact, scale, pressure_scale, x))
 
-        return jax.jacfwd(edge)(jnp.stack([a, delta, G]))
+        return jax.jacfwd(edge)(jnp.stack([a, delta, G, lp]))
 
-    return jax.vmap(lane)(a, delta, G, contact, scale, pressure_scale, x)
+    return jax.vmap(lane)(a, delta, G, lp, contact, scale, pressure_scale, x)
 
 
 @jax.jit
@@ -133,9 +133,9 @@ def _apply_sensitivities(parts, order, ok, tangents):
     return tuple(t_edge.T) + tuple(jnp.zeros(n, t_edge.dtype) for _ in _CHECKS)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _outputs(a, delta, G, config: _Config):
-    return tuple(jnp.asarray(v) for v in _forward(a, delta, G, config)[0])
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _outputs(a, delta, G, lp, config: _Config):
+    return tuple(jnp.asarray(v) for v in _forward(a, delta, G, lp, config)[0])
 
 
 @_outputs.defjvp
@@ -144,9 +144,9 @@ def _outputs_jvp(config, primals, tangents):
     out = tuple(jnp.asarray(v) for v in out)
     ok = out[len(_EDGE) + 2] == RESULTS.successful
     groups = [(idx, mesh, lanes) for idx, mesh, lanes in groups if len(idx)]
-    a, delta, G = primals
+    a, delta, G, lp = primals
     parts = tuple(
-        _edge_sensitivities(mesh, a[idx], delta[idx], G[idx], jnp.full((len(idx),), config.code),
+        _edge_sensitivities(mesh, a[idx], delta[idx], G[idx], lp[idx], jnp.full((len(idx),), config.code),
                             lanes.scale, lanes.pressure_scale, lanes.x)
         for idx, mesh, lanes in groups
     )
@@ -159,7 +159,7 @@ def _outputs_jvp(config, primals, tangents):
     return out, _apply_sensitivities(parts, jnp.asarray(order), ok, tangents)
 
 
-def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, R0_nd, e_phi0, ok, Re, C, n_under=16):
+def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, lp, R0_nd, e_phi0, ok, Re, C, n_under=16):
     """Profiles in SI on `0 <= R <= Re`, the flat part under the punch prepended; rows
     of unsuccessful cases NaN. Meshes of different sizes are padded with NaN."""
     material = config.material
@@ -168,18 +168,19 @@ def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, R0_nd, e
         if len(idx) == 0:
             continue
         per_segment = max(1, math.ceil(n_profile / mesh.n_segments))
-        R, y = _dense_batch(mesh, per_segment, a_nd[idx], delta[idx], G[idx], jnp.full((len(idx),), config.code),
+        R, y = _dense_batch(mesh, per_segment, a_nd[idx], delta[idx], G[idx], lp[idx], jnp.full((len(idx),), config.code),
                             lanes.scale, lanes.pressure_scale, jnp.where(jnp.isfinite(lanes.x), lanes.x, 0.0))
-        parts.append((idx, R, y))
-    width = max((R.shape[1] for _, R, _ in parts), default=1) + n_under
+        parts.append((idx, R, y, lp[idx]))
+    width = max((R.shape[1] for _, R, _, _ in parts), default=1) + n_under
     fields = {name: jnp.full((n, width), jnp.nan) for name in Profiles.__dataclass_fields__}
     t = jnp.linspace(0.0, 1.0, n_under, endpoint=False)
-    for idx, R, y in parts:
+    for idx, R, y, lp_idx in parts:
         R0 = R[:, :1]
         e_under = jnp.broadcast_to(jnp.where(config.code == _core.STICK, 0.0, e_phi0[idx])[:, None], (len(idx), n_under))
         R_under = R0 * t[None, :]
-        T_under = jax.vmap(jax.vmap(lambda e: material.tensions_from_strains(e, e)[0]))(e_under)
-        T_s, T_phi = jax.vmap(jax.vmap(material.tensions_from_strains))(y[..., 0], y[..., 1])
+        laws = jax.vmap(lambda q: Prestretched(material, q))(lp_idx)
+        T_under = jax.vmap(lambda m, e: jax.vmap(lambda ee: m.tensions_from_strains(ee, ee)[0])(e))(laws, e_under)
+        T_s, T_phi = jax.vmap(lambda m, es, ep: jax.vmap(m.tensions_from_strains)(es, ep))(laws, y[..., 0], y[..., 1])
         lam_under = 1.0 + e_under
         z_under = y[:, :1, 3] * jnp.ones_like(R_under)
         Re_, C_ = Re[idx][:, None], C[idx][:, None]
@@ -205,21 +206,22 @@ def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, R0_nd, e
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def _dense_batch(mesh, per_segment, a, delta, G, contact, scale, pressure_scale, x):
-    def lane(a, delta, G, contact, scale, pressure_scale, x):
-        problem = _core.Problem(a, delta, G, contact, jnp.ones((), x.dtype), scale, pressure_scale)
+def _dense_batch(mesh, per_segment, a, delta, G, lp, contact, scale, pressure_scale, x):
+    def lane(a, delta, G, lp, contact, scale, pressure_scale, x):
+        problem = _core.Problem(a, delta, G, contact, jnp.ones((), x.dtype), scale, pressure_scale, lp)
         return _core.dense_states(mesh, problem, x, per_segment)
 
-    return jax.vmap(lane)(a, delta, G, contact, scale, pressure_scale, x)
+    return jax.vmap(lane)(a, delta, G, lp, contact, scale, pressure_scale, x)
 
 
-_SI_INPUTS = ("E", "h0", "depth", "a", "Re", "rho", "g")
+_SI_INPUTS = ("E", "h0", "depth", "a", "Re", "rho", "g", "prestretch")
 
 
-def _nondimensional(xp, E, h0, depth, a, Re, rho, g):
-    """`(C, Re, a/Re, d/Re, G)` per case (1-D), `C = E h0 / 3` (N/m), `G = rho g Re^2 / C`."""
+def _nondimensional(xp, E, h0, depth, a, Re, rho, g, prestretch):
+    """`(C, Re, a/Re, d/Re, G, prestretch)` per case (1-D), `C = E h0 / 3` (N/m),
+    `G = rho g Re^2 / C`."""
     C = E * h0 / 3.0
-    return C, Re, a / Re, depth / Re, rho * g * Re**2 / C
+    return C, Re, a / Re, depth / Re, rho * g * Re**2 / C, prestretch
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -267,6 +269,7 @@ def solve(
     Re: Any = 0.05,
     rho: Any = 1000.0,
     g: Any = 9.81,
+    prestretch: Any = 1.0,
     *,
     profiles: bool = False,
     n_profile_points: int = 256,
@@ -305,6 +308,11 @@ def solve(
     - `Re`: clamped outer radius of the membrane (m).
     - `rho`: liquid density (kg/m^3), >= 0; `rho = 0` switches gravity off.
     - `g`: gravitational acceleration (m/s^2), >= 0.
+    - `prestretch`: equibiaxial pre-stretch `lam_pre` of the membrane before it is
+      clamped (dimensionless, 1 <= prestretch <= 3; 1: none). `E` and `h0` are those
+      of the stress-free membrane; stretches (`lam_s0`, `lam_phi0`, profiles) are
+      measured from the pre-stretched flat state, and the tension of the flat state
+      (under a stuck punch) is `C (1 - prestretch^-6)` (neo-Hookean).
     - `profiles`: also return `Solution.profiles` (costs one dense pass more).
     - `n_profile_points`: approximate number of profile points on `R0 <= R <= Re`.
     - `throw`: raise `SolverError` if any case fails (use False for batches).
@@ -323,7 +331,7 @@ def solve(
     """
     _validate.check_options(rtol=rtol, solver=solver, n_segments=n_segments, n_profile_points=n_profile_points)
     del sequential
-    numeric = dict(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, g=g)
+    numeric = dict(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, g=g, prestretch=prestretch)
     concrete = _is_concrete(*numeric.values())
     config = _Config(_validate.check_contact(contact), rtol, None if n_segments is None else int(n_segments), material)
     if concrete:
@@ -333,26 +341,26 @@ def solve(
         del checked["contact"]
         shape = np.shape(checked["E"])
         values = [np.reshape(np.asarray(checked[k], dtype=np.float64), -1) for k in _SI_INPUTS]
-        C, Re_, a_nd, delta, G = _nondimensional(np, *values)
-        out, groups = _forward(a_nd, delta, G, config)
+        C, Re_, a_nd, delta, G, lp = _nondimensional(np, *values)
+        out, groups = _forward(a_nd, delta, G, lp, config)
         fields = {k: jnp.asarray(v) for k, v in _dimensional(np, shape, out, C, Re_).items()}
     else:
         # Traced inputs (`jit`, `vmap`, `grad`): the conversions are one compiled call
         # each, so that a transformation sees three operations, not a hundred.
         shape = jnp.broadcast_shapes(*(jnp.shape(v) for v in numeric.values()))
-        C, Re_, a_nd, delta, G = _nondimensional_jit(shape, *(numeric[k] for k in _SI_INPUTS))
-        out = _outputs(a_nd, delta, G, config)
+        C, Re_, a_nd, delta, G, lp = _nondimensional_jit(shape, *(numeric[k] for k in _SI_INPUTS))
+        out = _outputs(a_nd, delta, G, lp, config)
         groups = None
         fields = _dimensional_jit(shape, out, C, Re_)
     profs = None
     if profiles:
         if groups is None:
             _, groups = _forward(jax.lax.stop_gradient(a_nd), jax.lax.stop_gradient(delta),
-                                 jax.lax.stop_gradient(G), config)
+                                 jax.lax.stop_gradient(G), jax.lax.stop_gradient(lp), config)
         ok = jnp.reshape(fields["success"], -1)
         R0_nd, e_phi0 = jnp.asarray(out[4]), jnp.asarray(out[8])
         profs = _profiles_si(config, groups, a_nd.shape[0], int(n_profile_points), jnp.asarray(a_nd),
-                             jnp.asarray(delta), jnp.asarray(G), R0_nd, e_phi0, ok, jnp.asarray(Re_),
+                             jnp.asarray(delta), jnp.asarray(G), jnp.asarray(lp), R0_nd, e_phi0, ok, jnp.asarray(Re_),
                              jnp.asarray(C))
         profs = jax.tree_util.tree_map(lambda v: jnp.reshape(v, shape + v.shape[-1:]), profs)
     sol = Solution(**fields, contact=config.contact, profiles=profs)

@@ -1,7 +1,7 @@
 """Parameter sweeps: `solve` over an outer-product grid, in fixed-size batched chunks.
 
 Every parameter of `sweep` is a scalar or a 1-D array; each 1-D array is one axis of
-the grid, in the fixed order `E, h0, depth, a, Re, rho, g` (and a leading `contact`
+the grid, in the fixed order `E, h0, depth, a, Re, rho, g, prestretch` (and a leading `contact`
 axis when several contact laws are given). The grid is flattened and solved in
 chunks of `chunk_size` cases, each chunk one `vmap`-ed `solve` call. A chunk is
 padded to the full chunk size (by repeating its last case) so that every chunk of a
@@ -82,7 +82,7 @@ class SweepResult:
     - `axes`: the grid's axes in order, `{name: 1-D values}` (SI); `"contact"` (an
       array of law names) comes first when several laws were swept.
     - `parameters`: every input broadcast to the grid's shape (`E`, `h0`, `depth`,
-      `a`, `Re`, `rho`, `g` as floats, `contact` as strings).
+      `a`, `Re`, `rho`, `g`, `prestretch` as floats, `contact` as strings).
     - `force`, `force_membrane`, `force_pressure` (N), `pressure` (`P0`, Pa), `R0`
       (m), `edge_angle` (rad), `edge_tension` (`T_s(R0+)`, N/m), `lam_s0`,
       `lam_phi0` (-), `min_hoop_tension` (N/m), `first_integral_error` (-): as in
@@ -227,6 +227,7 @@ def sweep(
     Re: Any = 0.05,
     rho: Any = 1000.0,
     g: Any = 9.81,
+    prestretch: Any = 1.0,
     *,
     contact: str | Sequence[str] = "stick",
     chunk_size: int = 128,
@@ -238,7 +239,7 @@ def sweep(
 
     Each parameter given as a 1-D array (a list, a tuple or an array, even of length 1)
     is one axis of the grid; scalars are held fixed. Axes come in the order
-    `E, h0, depth, a, Re, rho, g`, preceded by a `contact` axis when `contact` is a
+    `E, h0, depth, a, Re, rho, g, prestretch`, preceded by a `contact` axis when `contact` is a
     sequence of laws. The cases are solved as `vmap`-ed batches of `chunk_size`
     cases; each case succeeds or fails on its own (failed values are NaN, see
     `success` and `message`).
@@ -250,9 +251,10 @@ def sweep(
 
     **Arguments:**
 
-    - `E`, `h0`, `depth`, `a`, `Re`, `rho`, `g`: as in `solve` (SI); scalar or 1-D.
-      Defaults: the paper's case (E = 1 MPa, h0 = 1 mm, d = 6 mm, a = 5.5 mm,
-      Re = 50 mm, water, g = 9.81 m/s^2).
+    - `E`, `h0`, `depth`, `a`, `Re`, `rho`, `g`, `prestretch`: as in `solve` (SI;
+      `prestretch` dimensionless); scalar or 1-D. Defaults: the paper's case (E = 1 MPa,
+      h0 = 1 mm, d = 6 mm, a = 5.5 mm, Re = 50 mm, water, g = 9.81 m/s^2, no
+      pre-stretch).
     - `contact`: a law ("stick", "slip", "rounded") or a sequence of laws (an axis).
     - `chunk_size`: cases per batched solve (>= 1); smaller chunks need less memory,
       larger ones amortise the per-call overhead. A chunk never exceeds the number of
@@ -278,7 +280,7 @@ def sweep(
     from ._solve import solve
 
     laws, contact_axis = _contacts(contact)
-    given = dict(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, g=g)
+    given = dict(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, g=g, prestretch=prestretch)
     axes: dict[str, np.ndarray] = {}
     if contact_axis:
         axes["contact"] = np.asarray(laws, dtype=str)

@@ -18,8 +18,8 @@ import numpy as np
 
 CONTACT_LAWS: tuple[str, ...] = ("stick", "slip", "rounded")
 
-NUMERIC_PARAMETERS: tuple[str, ...] = ("E", "h0", "depth", "a", "Re", "rho", "g")
-CSV_COLUMNS: tuple[str, ...] = ("E", "h0", "depth", "contact", "a", "Re", "rho", "g")
+NUMERIC_PARAMETERS: tuple[str, ...] = ("E", "h0", "depth", "a", "Re", "rho", "g", "prestretch")
+CSV_COLUMNS: tuple[str, ...] = ("E", "h0", "depth", "contact", "a", "Re", "rho", "g", "prestretch")
 
 # The paper's case (Fąs et al. 2018): E = 1 MPa, h0 = 1 mm, depth 6 mm, a = 5.5 mm,
 # Re = 50 mm, water under standard gravity.
@@ -32,6 +32,7 @@ DEFAULTS: dict[str, Any] = {
     "Re": 0.05,
     "rho": 1000.0,
     "g": 9.81,
+    "prestretch": 1.0,
 }
 
 UNITS: dict[str, str] = {
@@ -42,7 +43,11 @@ UNITS: dict[str, str] = {
     "Re": "m",
     "rho": "kg/m^3",
     "g": "m/s^2",
+    "prestretch": "-",
 }
+
+# The largest pre-stretch accepted (an equibiaxial stretch of 3 is far beyond skin's).
+MAX_PRESTRETCH = 3.0
 
 # (description of the allowed range, predicate that is True where a value is allowed)
 _RANGES: dict[str, tuple[str, Any]] = {
@@ -53,6 +58,7 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "Re": ("finite and > 0 m", lambda x: x > 0),
     "rho": ("finite and >= 0 kg/m^3", lambda x: x >= 0),
     "g": ("finite and >= 0 m/s^2", lambda x: x >= 0),
+    "prestretch": ("finite, >= 1 and <= 3 (dimensionless)", lambda x: (x >= 1) & (x <= MAX_PRESTRETCH)),
 }
 
 # Values this far out are legal but almost surely in the wrong unit.
@@ -206,6 +212,7 @@ def check_parameters(
     Re: Any,
     rho: Any,
     g: Any,
+    prestretch: Any = 1.0,
 ) -> dict[str, Any]:
     """Check and broadcast the physical parameters of one solve or a batch of solves.
 
@@ -222,12 +229,13 @@ def check_parameters(
     - `Re`: membrane radius, m; finite and > 0.
     - `rho`: liquid density, kg/m^3; finite and >= 0 (0 switches gravity off).
     - `g`: gravitational acceleration, m/s^2; finite and >= 0.
+    - `prestretch`: equibiaxial pre-stretch, dimensionless; finite, >= 1 and <= 3.
 
     Numeric arguments may be scalars or arrays that broadcast together.
 
     **Returns:**
 
-    A dict with keys `E, h0, depth, a, Re, rho, g` holding float64 NumPy arrays, all of
+    A dict with keys `E, h0, depth, a, Re, rho, g, prestretch` holding float64 NumPy arrays, all of
     the broadcast shape, and `contact` holding the normalised contact law name.
 
     **Raises:**
@@ -236,7 +244,7 @@ def check_parameters(
     parameter, the offending value (with its index when array-valued) and the allowed
     range.
     """
-    values = {"E": E, "h0": h0, "depth": depth, "a": a, "Re": Re, "rho": rho, "g": g}
+    values = {"E": E, "h0": h0, "depth": depth, "a": a, "Re": Re, "rho": rho, "g": g, "prestretch": prestretch}
     arrays = {name: _as_float_array(name, values[name]) for name in NUMERIC_PARAMETERS}
 
     for name in NUMERIC_PARAMETERS:

@@ -3,7 +3,8 @@
 Solves the boundary-value problem of ``docs/model.md`` (neo-Hookean
 membrane on an incompressible liquid, indented by a flat punch; contact laws
 ``"stick"``, ``"slip"`` (A4) and ``"rounded"``; pressure ``p = P0 - rho g z``;
-volume constraint in the ``dr`` form) with ``scipy.integrate.solve_bvp``
+volume constraint in the ``dr`` form; optional equibiaxial pre-stretch ``lam_pre >= 1``
+before clamping) with ``scipy.integrate.solve_bvp``
 (4th-order collocation), not by shooting, and without autodiff.
 
 Method
@@ -14,17 +15,27 @@ Method
   depth, where ``lam - 1 ~ (d/Re)^2``) and the swept volume ``V`` as an extra ODE state
   (``dV/dR = 2 pi r z lam_s cos(alpha)``, ``V(R0) = 0``). Internally the states are
   further divided by their expected magnitudes (``(d/Re)^2`` for strains, ``d/Re`` for
-  ``alpha``, ``z``, ``V``), so that solve_bvp's tolerance is a relative one.
+  ``alpha``, ``z``, ``V``) and ``P0`` by ``(d/Re)^3 + G d/Re (+ T0 d/Re)``, so that
+  solve_bvp's tolerance is a relative one.
 * ``R in [R0, 1]`` is mapped onto a fixed ``s in [0, 1]``, ``R = R0 + (1 - R0) s``,
   so that ``R0`` (slip, rounded) is a solve_bvp unknown parameter next to ``P0``.
 * Neo-Hookean tensions and their partial derivatives are written out by hand.
+* Pre-stretch ``k = lam_pre`` (``prestretch``; 1: none): ``R`` is the radius in the
+  pre-stretched flat state and ``lam``, ``e`` are measured from it, so the ODEs and
+  boundary conditions keep their form; the tensions are the neo-Hookean law's at the
+  total stretches ``L = k lam`` (total strains ``(k - 1) + k e``, and
+  ``L_s - L_phi = k (e_s - e_phi)`` without cancellation), their derivatives in ``lam``
+  carry the factor ``k``. ``E``, ``h0`` (hence ``C``) are the stress-free membrane's.
+  The flat state carries ``T0 = 1 - k^-6``, so the pressure scale gains a ``T0 d`` term.
 * Boundary conditions: at ``R0``: ``z = -d``, ``V = 0`` and the contact law (stick:
   ``R0 = a``, ``lam_phi = 1``; slip: ``lam_phi = a/R0`` and A4,
-  ``1 - lam_phi^-6 = T_s cos(alpha)``; rounded: ``lam_phi = lam_s = a/R0``); at
-  ``R = 1``: ``z = 0``, ``lam_phi = 1``, ``V(1) + pi a^2 z(R0) = 0``.
+  ``1 - L^-6 = T_s cos(alpha)`` with the flat part's total stretch ``L = k lam_phi``;
+  rounded: ``lam_phi = lam_s = a/R0``); at ``R = 1``: ``z = 0``, ``lam_phi = 1``,
+  ``V(1) + pi a^2 z(R0) = 0``.
 * Initial guess: parabola ``z = c1 R^2 + c2 R + c3`` through ``z(R0) = -d``, ``z(1) = 0``
-  with zero volume change; ``alpha`` from its slope, ``lam_s = 1 + z'^2/2``,
-  ``lam_phi = 1``; ``P0`` from a least-squares fit of normal equilibrium to that guess.
+  with zero volume change; ``alpha`` from its slope, ``lam_s = 1 + mean(z'^2)/2``,
+  ``lam_phi = 1``; ``P0`` from a least-squares fit of normal equilibrium to that guess
+  (with the tensions of the pre-stretched law).
   If the direct solve fails, continuation in ``G`` (from 0 to the target, adaptive
   steps), with depth continuation at ``G = 0`` as the fallback seed.
 * Mesh: a few hundred nodes clustered at both ends (cosine spacing); ``max_nodes`` 1e5.
@@ -47,35 +58,61 @@ _CONTACTS = ("stick", "slip", "rounded")
 
 
 # --------------------------------------------------------------------------- material
-def _tensions(es, ep):
-    """Nondimensional neo-Hookean tensions (T_s, T_phi) from strains e = lam - 1."""
-    ls = 1.0 + es
-    lp = 1.0 + ep
-    m = es + ep + es * ep  # lam_s lam_phi - 1
-    vol = m * (3.0 + 3.0 * m + m * m) / (1.0 + m) ** 3  # 1 - 1/(lam_s lam_phi)^3
-    T_s = (es - ep) / lp + vol
-    T_phi = (ep - es) / ls + vol
+def _total(es, ep, k):
+    """Total strains ``L - 1`` (from the stress-free state) from the strains ``e``
+    relative to the state pre-stretched by ``k``: ``L = k (1 + e)``."""
+    return (k - 1.0) + k * es, (k - 1.0) + k * ep
+
+
+def _tensions(es, ep, k=1.0):
+    """Nondimensional neo-Hookean tensions (T_s, T_phi) from strains e = lam - 1
+    relative to the state pre-stretched equibiaxially by ``k`` (the law is evaluated at
+    the total stretches ``L = k lam``)."""
+    Es, Ep = _total(es, ep, k)
+    Ls = 1.0 + Es
+    Lp = 1.0 + Ep
+    dsp = k * (es - ep)  # L_s - L_phi, without the cancellation of Es - Ep
+    m = Es + Ep + Es * Ep  # L_s L_phi - 1
+    vol = m * (3.0 + 3.0 * m + m * m) / (1.0 + m) ** 3  # 1 - 1/(L_s L_phi)^3
+    T_s = dsp / Lp + vol
+    T_phi = -dsp / Ls + vol
     return T_s, T_phi
 
 
-def _dTs(es, ep):
-    """Partial derivatives dT_s/dlam_s and dT_s/dlam_phi (nondimensional)."""
-    ls = 1.0 + es
-    lp = 1.0 + ep
-    dTs_dls = 1.0 / lp + 3.0 / (ls**4 * lp**3)
-    dTs_dlp = -ls / lp**2 + 3.0 / (ls**3 * lp**4)
+def _tension_diff(es, ep, k=1.0):
+    """T_phi - T_s = (L_phi - L_s) (1/L_s + 1/L_phi), with L_phi - L_s = k (e_phi - e_s)."""
+    Es, Ep = _total(es, ep, k)
+    return k * (ep - es) * (1.0 / (1.0 + Es) + 1.0 / (1.0 + Ep))
+
+
+def _dTs(es, ep, k=1.0):
+    """Partial derivatives dT_s/dlam_s and dT_s/dlam_phi (nondimensional) with respect to
+    the stretches relative to the pre-stretched state: ``k`` times those of the law at
+    the total stretches (chain rule)."""
+    Es, Ep = _total(es, ep, k)
+    Ls = 1.0 + Es
+    Lp = 1.0 + Ep
+    dTs_dls = k * (1.0 / Lp + 3.0 / (Ls**4 * Lp**3))
+    dTs_dlp = k * (-Ls / Lp**2 + 3.0 / (Ls**3 * Lp**4))
     return dTs_dls, dTs_dlp
+
+
+def _flat_tension(k):
+    """Tension ``1 - k^-6`` of the flat state stretched equibiaxially by ``k`` in total."""
+    return -np.expm1(-6.0 * np.log(k))
 
 
 # --------------------------------------------------------------------------- problem
 class _Problem:
     """Nondimensional BVP on s in [0, 1] with scaled states."""
 
-    def __init__(self, contact, a, d, G, scale=None, SP=None):
+    def __init__(self, contact, a, d, G, scale=None, SP=None, k=1.0):
         self.contact = contact
         self.a = a
         self.d = d
         self.G = G
+        self.k = k  # pre-stretch lam_pre
+        self.T0 = _flat_tension(k)  # tension of the flat pre-stretched state
         # magnitudes used to scale states and the pressure parameter: a priori from the
         # small-depth asymptotics, or measured from a previous solution
         if scale is None:
@@ -83,19 +120,27 @@ class _Problem:
         self.scale = np.asarray(scale, dtype=float)[:, None]
         self.S1 = d
         self.S2 = d * d
-        self.SP = d**3 + G * d if SP is None else SP
+        # P0 ~ d^3 + G d without pre-stretch; a pre-tension T0 adds ~ T0 d
+        self.SP = self._SP_apriori(G) if SP is None else SP
+
+    def _SP_apriori(self, G):
+        d = self.d
+        SP = d**3 + G * d
+        if self.T0 != 0.0:
+            SP = SP + self.T0 * d
+        return SP
 
     def rescaled(self, sol=None, G=None):
         """Same problem (optionally another G) with scales measured from ``sol``."""
         G = self.G if G is None else G
         if sol is None:
-            return _Problem(self.contact, self.a, self.d, G, self.scale[:, 0], self.SP)
+            return _Problem(self.contact, self.a, self.d, G, self.scale[:, 0], self.SP, self.k)
         y = sol.y * self.scale
         mag = np.max(np.abs(y), axis=1)
         floor = np.array([self.d**2, self.d**2, self.d, self.d, self.d]) * 1e-3
         P0 = abs(sol.p[0] * self.SP)
-        SP = max(P0, 1e-3 * (self.d**3 + G * self.d))
-        return _Problem(self.contact, self.a, self.d, G, np.maximum(mag, floor), SP)
+        SP = max(P0, 1e-3 * self._SP_apriori(G))
+        return _Problem(self.contact, self.a, self.d, G, np.maximum(mag, floor), SP, self.k)
 
     # parameters: p[0] = P0 / SP, (p[1] = R0 for slip / rounded)
     def R0(self, p):
@@ -107,8 +152,8 @@ class _Problem:
         ls = 1.0 + es
         lp = 1.0 + ep
         r = R * lp
-        T_s, T_phi = _tensions(es, ep)
-        dTs_dls, dTs_dlp = _dTs(es, ep)
+        T_s, T_phi = _tensions(es, ep, self.k)
+        dTs_dls, dTs_dlp = _dTs(es, ep, self.k)
         sa = np.sin(alpha)
         ca = np.cos(alpha)
         pres = P0 - self.G * z
@@ -116,7 +161,7 @@ class _Problem:
         dep = (es - ep - 2.0 * ls * np.sin(0.5 * alpha) ** 2) / R
         dz = ls * sa
         dalpha = -ls * (pres + T_phi * sa / r) / T_s
-        T_diff = (ep - es) * (1.0 / ls + 1.0 / lp)  # T_phi - T_s
+        T_diff = _tension_diff(es, ep, self.k)  # T_phi - T_s
         des = (ls * ca * T_diff / r - dTs_dlp * dep) / dTs_dls
         dV = 2.0 * np.pi * r * z * ls * ca
         return np.array([des, dep, dalpha, dz, dV])
@@ -148,8 +193,9 @@ class _Problem:
             lam = a / R0
             res.append((1.0 + ep0 - lam) / self.S2)
             if self.contact == "slip":
-                T_s, _ = _tensions(es0, ep0)
-                T_minus = -np.expm1(-6.0 * np.log1p(ep0))  # 1 - lam_phi^-6
+                T_s, _ = _tensions(es0, ep0, self.k)
+                # 1 - L^-6 of the flat part, total stretch L = k lam_phi
+                T_minus = -np.expm1(-6.0 * (np.log(self.k) + np.log1p(ep0)))
                 res.append((T_minus - T_s * np.cos(alpha0)) / self.S2)
             else:  # rounded
                 res.append((es0 - ep0) / self.S2)
@@ -212,7 +258,7 @@ def _initial_guess(prob, s):
     # V from the guess (trapezoid in R) so that V(R0) = 0
     integrand = 2 * np.pi * r * z * ls * np.cos(alpha)
     V = np.concatenate([[0.0], np.cumsum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(R))])
-    T_s, T_phi = _tensions(es, ep)
+    T_s, T_phi = _tensions(es, ep, prob.k)
     dalpha_dR = zpp / (1.0 + zp**2)
     # normal equilibrium: P0 - G z = -T_s alpha'/lam_s - T_phi sin(alpha)/r
     P0 = np.mean(-T_s * dalpha_dR / ls - T_phi * np.sin(alpha) / r + prob.G * z)
@@ -253,17 +299,17 @@ def _ok(sol):
     return sol is not None and sol.status == 0
 
 
-def _depth_continuation(contact, a, d, G, s, tol, max_nodes, log):
+def _depth_continuation(contact, a, d, G, s, tol, max_nodes, log, k=1.0):
     """Solve at d/8 from the parabolic guess, then step the depth up to d."""
     frac, step = 1.0 / 8.0, 1.0 / 8.0
-    prob = _Problem(contact, a, d * frac, G)
+    prob = _Problem(contact, a, d * frac, G, k=k)
     sol = _run(prob, s, *_initial_guess(prob, s), tol, max_nodes)
     log.append(("depth", G, d * frac, _ok(sol)))
     if not _ok(sol):
         return None, None
     while frac < 1.0:
         f_new = min(1.0, frac + step)
-        prob_new = _Problem(contact, a, d * f_new, G)
+        prob_new = _Problem(contact, a, d * f_new, G, k=k)
         sol_new = _run(prob_new, *_transfer(sol, prob, prob_new), tol, max_nodes)
         log.append(("depth", G, d * f_new, _ok(sol_new)))
         if _ok(sol_new):
@@ -301,19 +347,19 @@ def _gravity_continuation(prob, sol, G, tol, max_nodes, log):
             G_next = min(G, G_cur * factor)
 
 
-def _solve_nd(contact, a, d, G, tol, n_nodes, max_nodes, log):
+def _solve_nd(contact, a, d, G, tol, n_nodes, max_nodes, log, k=1.0):
     """Two stages: a loose solve (direct, else continuation), then tighten to ``tol``."""
     s = _mesh(n_nodes)
     tol_loose = max(tol, 1e-6)
-    prob = _Problem(contact, a, d, G)
+    prob = _Problem(contact, a, d, G, k=k)
     sol = _run(prob, s, *_initial_guess(prob, s), tol_loose, max_nodes)
     log.append(("direct", G, d, _ok(sol)))
     if not _ok(sol):
-        prob0 = _Problem(contact, a, d, 0.0)
+        prob0 = _Problem(contact, a, d, 0.0, k=k)
         sol0 = _run(prob0, s, *_initial_guess(prob0, s), tol_loose, max_nodes)
         log.append(("G=0", 0.0, d, _ok(sol0)))
         if not _ok(sol0):
-            prob0, sol0 = _depth_continuation(contact, a, d, 0.0, s, tol_loose, max_nodes, log)
+            prob0, sol0 = _depth_continuation(contact, a, d, 0.0, s, tol_loose, max_nodes, log, k)
         if sol0 is None:
             return prob, sol, False, None
         if G == 0.0:
@@ -359,6 +405,7 @@ def reference_solve(
     tol=1e-10,
     n_nodes=401,
     max_nodes=100000,
+    prestretch=1.0,
 ) -> dict:
     """Solve the indentation problem with scipy's solve_bvp (independent reference).
 
@@ -366,10 +413,13 @@ def reference_solve(
     depth ``d > 0`` (m), ``contact`` one of ``"stick"``, ``"slip"``, ``"rounded"``,
     ``a`` punch radius (m), ``Re`` membrane radius (m), ``rho`` liquid density (kg/m^3),
     ``g`` gravity (m/s^2), ``tol`` solve_bvp tolerance (on the scaled collocation
-    residual), ``n_nodes`` initial mesh size, ``max_nodes`` mesh cap.
+    residual), ``n_nodes`` initial mesh size, ``max_nodes`` mesh cap, ``prestretch``
+    equibiaxial pre-stretch ``lam_pre >= 1`` of the membrane before clamping (``E`` and
+    ``h0`` are those of the stress-free membrane; 1: none).
 
     **Returns:** dict with ``force``, ``force_membrane``, ``force_pressure`` (N),
-    ``pressure`` (P0, Pa), ``R0`` (m), ``lam_s0``, ``lam_phi0``, ``alpha0`` (at R0+),
+    ``pressure`` (P0, Pa), ``R0`` (m), ``lam_s0``, ``lam_phi0``, ``alpha0`` (at R0+;
+    the stretches relative to the pre-stretched state),
     ``success`` (solve_bvp status 0 at the requested ``tol`` and no fold), ``folded``
     (``|alpha| >= pi/2`` somewhere: outside the model), ``tol_met`` (tightest tolerance
     at which solve_bvp converged; when tightening to ``tol`` fails, the numbers are
@@ -380,16 +430,21 @@ def reference_solve(
         raise ValueError(f"contact must be one of {_CONTACTS}, got {contact!r}")
     if not depth > 0:
         raise ValueError(f"depth must be > 0, got {depth!r}")
+    if not (np.isfinite(prestretch) and prestretch >= 1.0):
+        raise ValueError(f"prestretch must be a finite number >= 1, got {prestretch!r}")
+    k = float(prestretch)
     C = E * h0 / 3.0
     a_nd = a / Re
     d_nd = depth / Re
     G = rho * g * Re**2 / C
     log: list = []
-    prob, sol, converged, tol_met = _solve_nd(contact, a_nd, d_nd, G, tol, n_nodes, max_nodes, log)
+    prob, sol, converged, tol_met = _solve_nd(
+        contact, a_nd, d_nd, G, tol, n_nodes, max_nodes, log, k
+    )
 
     out = dict(
         success=False, folded=False, bvp=sol, log=log, contact=contact, tol_met=tol_met,
-        C=C, Re=Re, a=a, depth=depth, G=G, rho=rho, g=g, _problem=prob,
+        C=C, Re=Re, a=a, depth=depth, G=G, rho=rho, g=g, prestretch=k, _problem=prob,
     )
     nan = float("nan")
     if sol is None:
@@ -400,7 +455,7 @@ def reference_solve(
     es0, ep0, alpha0 = y0[0], y0[1], y0[2]
     P0 = sol.p[0] * prob.SP
     R0 = prob.R0(sol.p)
-    T_s0, _ = _tensions(es0, ep0)
+    T_s0, _ = _tensions(es0, ep0, prob.k)
     Fm = 2.0 * np.pi * a_nd * T_s0 * np.sin(alpha0)
     Fp = np.pi * a_nd**2 * (P0 + G * d_nd)
     alpha_all = sol.y[2] * prob.scale[2, 0]
@@ -424,8 +479,11 @@ def reference_profile(result: dict, R):
     """Profiles at dimensional material radius ``R`` (m), from solve_bvp's interpolant.
 
     **Arguments:** ``result`` from :func:`reference_solve`; ``R`` array of material radii
-    in ``[0, Re]`` (m). Under the punch (``R < R0``) the flat, equibiaxial state is
-    returned (stick: ``lam = 1``; slip/rounded: ``lam = a/R0``), with ``alpha = 0``.
+    in ``[0, Re]`` (m), measured in the pre-stretched flat state. Under the punch
+    (``R < R0``) the flat, equibiaxial state is returned (stick: ``lam = 1``;
+    slip/rounded: ``lam = a/R0``), with ``alpha = 0``. The stretches are relative to the
+    pre-stretched state (total stretches: ``prestretch`` times these); the tensions are
+    those of the total stretches.
 
     **Returns:** dict with ``lam_s``, ``lam_phi``, ``alpha`` (rad), ``z`` (m), ``r`` (m),
     ``T_s``, ``T_phi`` (N/m).
@@ -446,7 +504,7 @@ def reference_profile(result: dict, R):
     ep = np.where(under, lam_under - 1.0, ep)
     alpha = np.where(under, 0.0, alpha)
     z = np.where(under, -prob.d, z)
-    T_s, T_phi = _tensions(es, ep)
+    T_s, T_phi = _tensions(es, ep, prob.k)
     return dict(
         lam_s=1.0 + es, lam_phi=1.0 + ep, alpha=alpha, z=z * Re,
         r=R_nd * (1.0 + ep) * Re, T_s=T_s * C, T_phi=T_phi * C,
@@ -466,6 +524,6 @@ def first_integral(result: dict, at_nodes: bool = True):
     es, ep, alpha, z = y[0], y[1], y[2], y[3]
     P0 = sol.p[0] * prob.SP
     r = R * (1.0 + ep)
-    T_s, _ = _tensions(es, ep)
+    T_s, _ = _tensions(es, ep, prob.k)
     Q = 2 * np.pi * r * T_s * np.sin(alpha) + np.pi * (P0 - prob.G * z) * r**2
     return R, Q

@@ -29,7 +29,7 @@ RESULT_KEYS = [
     "success",
     "message",
 ]
-INPUT_KEYS = ["E", "h0", "depth", "contact", "a", "Re", "rho", "g"]
+INPUT_KEYS = ["E", "h0", "depth", "contact", "a", "Re", "rho", "g", "prestretch"]
 PROFILE_KEYS = ["R", "r", "z", "lam_s", "lam_phi", "T_s", "T_phi"]
 
 
@@ -140,14 +140,17 @@ def test_options_are_passed_through(fake, capsys):
         "0",
         "--g",
         "0",
+        "--prestretch",
+        "1.05",
         "--json",
     )
     assert code == 0, err
     (call,) = fake.calls
     assert {k: call[k] for k in INPUT_KEYS} == dict(
-        E=2e5, h0=5e-4, depth=1e-3, contact="slip", a=4e-3, Re=0.04, rho=0.0, g=0.0
+        E=2e5, h0=5e-4, depth=1e-3, contact="slip", a=4e-3, Re=0.04, rho=0.0, g=0.0, prestretch=1.05
     )
     record = json.loads(out)
+    assert record["prestretch"] == 1.05
     assert record["contact"] == "slip" and record["R0"] == pytest.approx(0.9 * 4e-3)
     assert record["wrinkled"] is True
 

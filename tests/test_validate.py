@@ -43,6 +43,7 @@ def test_defaults_are_the_papers_case():
         "Re": 0.05,
         "rho": 1000.0,
         "g": 9.81,
+        "prestretch": 1.0,
     }
     assert CONTACT_LAWS == ("stick", "slip", "rounded")
 
@@ -194,7 +195,7 @@ def test_csv_subset_of_columns_and_defaults(tmp_path):
     assert len(rows) == 2
     assert rows[0] == dict(DEFAULTS, depth=2e-3, E=1e5, contact="slip")
     assert rows[1] == dict(DEFAULTS, depth=6e-3, E=1e6, contact="stick")
-    assert list(rows[0]) == ["E", "h0", "depth", "contact", "a", "Re", "rho", "g"]
+    assert list(rows[0]) == ["E", "h0", "depth", "contact", "a", "Re", "rho", "g", "prestretch"]
     assert all(isinstance(rows[0][k], float) for k in rows[0] if k != "contact")
 
 
@@ -341,3 +342,12 @@ def test_integral_float_segments_and_numpy_integers_are_accepted():
 
     for n in (16, 16.0, np.int64(16), None):
         check_options(rtol=1e-10, solver="dopri8", n_segments=n, n_profile_points=256)
+
+
+def test_csv_prestretch_column(tmp_path):
+    path = write(tmp_path, "depth,prestretch\n2e-3,1.05\n6e-3,1\n")
+    rows = read_cases_csv(path)
+    assert [r["prestretch"] for r in rows] == [1.05, 1.0]
+    bad = write(tmp_path, "depth,prestretch\n2e-3,0.9\n", name="bad.csv")
+    with pytest.raises(ValueError, match=r"row 1.*prestretch.*>= 1 and <= 3"):
+        read_cases_csv(bad)
