@@ -6,33 +6,48 @@ error, and the force of a random sample of successes against SciPy `solve_bvp`. 
 `--crosscheck` it instead re-solves the successes of an earlier map's CSV that sit on many
 shooting segments (the thin gravity boundary layers) and compares each with `solve_bvp`.
 
-How long: the whole grid (`--budget 0 --workers 2`) takes 70-85 min on the 2-core CPU
-machine with nothing else running; the default run stops after `--budget` (12 min);
+How long: the whole grid (`--budget 0 --workers 2`) takes 30-85 min on the 2-core CPU
+machine with nothing else running (34 min for the latest map's 1764 cases); the default
+run stops after `--budget` (12 min); a pre-stretch map (`--prestretch`) has the grid's
+cases times the number of values, and its time scales with its distinct cases (about half
+of them), but costs less per case: the flat tension of a pre-stretch thickens the gravity
+boundary layer, so at prestretch >= 1.01 every case of the box sits on <= 256 segments
+(the unstretched map spends most of its time on its few cases at 512-8192), while its
+shallowest depths (d/Re <= 1e-4) tend to end `no_convergence` after ~500-600 Newton steps
+(a few s a lane). Estimate, not measured: the whole box x 3 values (5292 cases, 2772 distinct) 15-30 min with
+`--workers 2`, `--points 5 --minor-points 2` x 3 values (1200 cases) 5-10 min;
 `--quick` takes a few minutes (mostly compilation); `--crosscheck` takes 1-10 min per
 case, `solve_bvp` at 4001 nodes being the slower side (the latest map has 72 successes
 at 2048 segments or more: `--limit N` takes the first N, `--resume` goes on).
 
 Where it writes: `benchmarks/results/stability_map.{csv,md,png}` (`--out DIR` elsewhere;
-`--quick` writes `stability_map_quick.*`), and `--crosscheck` writes
-`benchmarks/results/stability_map_crosscheck.md`.
+`--quick` writes `stability_map_quick.*`; any `--prestretch` other than the default 1 writes
+`stability_map_prestretch.*`, with `--quick` `stability_map_prestretch_quick.*`, so the
+unstretched map is not overwritten), and `--crosscheck` writes
+`benchmarks/results/stability_map_crosscheck.md` (`stability_map_prestretch_crosscheck.md`
+when the CSV has pre-stretched cases).
 
 Grid (log-spaced): E 1e3-1e9 Pa x depth 1 um-20 mm (`--points` each) x h0 0.1-3 mm x
 a/Re 0.02-0.5 (`--minor-points` each) x contact (stick, slip) x gravity (on: rho = 1000
-kg/m^3, g = 9.81 m/s^2; off: rho = 0). **Re is fixed at 50 mm and a varies**
+kg/m^3, g = 9.81 m/s^2; off: rho = 0) x pre-stretch (`--prestretch LAM [LAM ...]`, the
+equibiaxial pre-stretch passed to `solve` as `prestretch=`, 1 <= LAM <= 3; default 1 only:
+the unstretched map, its cases in the same order). **Re is fixed at 50 mm and a varies**
 (a = (a/Re) Re, 1-25 mm), so every depth up to 20 mm stays below Re, the geometric limit
 `solve` checks (with a fixed at 5.5 mm, a/Re = 0.5 would mean Re = 11 mm < 20 mm).
 
 Every case is solved cold (`solve` takes no user guess), in batches with `throw=False` so
-that a failing lane stops nothing. `solve` sees only a/Re, d/Re and G = rho g Re^2 / C (C
-= E h0 / 3), so cases with equal (contact, a/Re, d/Re, G) are one computation (without
-gravity, E and h0 drop out): each is solved once and copied with force and P0 rescaled
+that a failing lane stops nothing. `solve` sees only a/Re, d/Re, G = rho g Re^2 / C (C
+= E h0 / 3) and the pre-stretch, so cases with equal (contact, a/Re, d/Re, G, prestretch)
+are one computation (without gravity, E and h0 drop out): each is solved once and copied
+with force and P0 rescaled
 (`--no-dedupe` solves all; `--dedupe-verify K` solves K copies anyway and compares). Each
 (contact law, expected segment count) is one compiled configuration; its cases are solved
 in chunks of `--batch` lanes of one depth each (a batch runs in lockstep, so mixing a tiny
 depth, many ODE steps, with a soft deep case, many Newton iterations, costs their
 product), short chunks padded to the same shape, so each configuration compiles once. (The
 expected segment count comes from `membrane_jax._solve.segments_for`, read-only, for
-grouping only; without it the script still runs, with more compilations.) Chunks run in
+grouping only, given the flat tension T0 = 1 - prestretch^-6 as `solve` gives it; without
+it the script still runs, with more compilations.) Chunks run in
 one solver subprocess (`--workers N`: N side by side, each preferring chunks of a
 configuration it has compiled), cheapest first (by segment count, then deepest first); a chunk that
 runs past `--chunk-timeout` (times N/128 above 128 segments) is run again warm (its first
@@ -46,24 +61,31 @@ whose worker died once more, alone: in a fresh subprocess with no other worker r
 the same limits, keeping only that outcome (`--no-last-pass`: keep the first). After
 `--budget` minutes the remaining chunks are `not_run`.
 
-Per case (CSV): parameters, success, result code, name and message, class
+Per case (CSV): parameters (`prestretch` among them), success, result code, name and message, class
 (`success`, `model_limit` = code 3 `edge_folded`, the membrane folds over the punch,
 outside the model; `numerical` = every other failure), iterations,
 first_integral_error, force, P0, and for a random subsample of successes (`--check`)
 the relative disagreement of force and P0 with SciPy `solve_bvp`
-(`tests/reference_scipy.py`, tol `--ref-tol`, per-case time limit `--ref-timeout`).
+(`tests/reference_scipy.py`, tol `--ref-tol`, per-case time limit `--ref-timeout`; given
+`prestretch=` where its `reference_solve` takes it, else only unstretched successes are
+checked and the summary says so).
 
 Outputs (under `--out`, default benchmarks/results/): stability_map.csv,
-stability_map.md (counts by code and by contact/gravity, worst errors, failures grouped
-by reason with parameter ranges), stability_map.png (E against depth per contact and
-gravity, colour = most frequent failure reason over h0 x a/Re, text = successes/cases).
+stability_map.md (counts by code and by contact/gravity, and by pre-stretch when there is
+one, worst errors, failures grouped by reason with parameter ranges, the pre-stretch's
+among them), stability_map.png (E against depth per contact and gravity, colour = most
+frequent failure reason over h0 x a/Re, and over the pre-stretch values too when there
+are several, as the title says; text = successes/cases).
 
 Usage:
   python benchmarks/stability_map.py              # default grid; stops after --budget (12 min)
   python benchmarks/stability_map.py --budget 0 --workers 2   # the whole grid, every problem solved
   python benchmarks/stability_map.py --quick      # smoke run: 16 cases, 2 cross-checks
   python benchmarks/stability_map.py --crosscheck # thin layers of stability_map.csv vs solve_bvp
-  options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --batch B (4) --workers W (1)
+  python benchmarks/stability_map.py --budget 28 --workers 2 --prestretch 1.01 1.1 1.5
+                                                  # a pre-stretch map: stability_map_prestretch.*
+  options: --points N (E, depth; 7) --minor-points M (h0, a/Re; 3) --prestretch LAM ... (1)
+           --batch B (4) --workers W (1)
            --single-above N (1024)
            --chunk-timeout S (30) --budget MIN (12; 0 = run everything) --check K (30)
            --ref-tol T (1e-10) --ref-timeout S (30) --ref-budget S (180) --contacts ...
@@ -78,6 +100,7 @@ import argparse
 import collections
 import csv
 import datetime
+import inspect
 import itertools
 import math
 import multiprocessing
@@ -209,27 +232,36 @@ def axis(name: str, n: int) -> np.ndarray:
     return np.array([math.sqrt(lo * hi)]) if n == 1 else np.geomspace(lo, hi, n)
 
 
-def build_grid(points: int, minor: int, contacts) -> dict[str, np.ndarray]:
+def build_grid(points: int, minor: int, contacts, prestretch=(1.0,)) -> dict[str, np.ndarray]:
+    """The case grid; `prestretch` is its outermost axis (one value: the unstretched map's
+    cases, in the same order)."""
     axes = dict(
         E=axis("E", points), depth=axis("depth", points), h0=axis("h0", minor),
         ratio=axis("ratio", minor),
     )  # fmt: skip
     rows = list(
         itertools.product(
-            contacts, (True, False), axes["E"], axes["depth"], axes["h0"], axes["ratio"]
+            [float(x) for x in prestretch], contacts, (True, False), axes["E"], axes["depth"],
+            axes["h0"], axes["ratio"],
         )
-    )
+    )  # fmt: skip
     cols = list(zip(*rows, strict=True))
     g = dict(
-        contact=np.array(cols[0]), gravity=np.array(cols[1], dtype=bool),
-        E=np.array(cols[2]), depth=np.array(cols[3]), h0=np.array(cols[4]),
-        ratio=np.array(cols[5]),
+        prestretch=np.array(cols[0], dtype=float), contact=np.array(cols[1]),
+        gravity=np.array(cols[2], dtype=bool), E=np.array(cols[3]), depth=np.array(cols[4]),
+        h0=np.array(cols[5]), ratio=np.array(cols[6]),
     )  # fmt: skip
     g["Re"] = np.full(len(rows), RE)
     g["a"] = g["ratio"] * RE
     g["rho"] = np.where(g["gravity"], RHO, 0.0)
     g["g"] = np.full(len(rows), G_ACC)
     return g
+
+
+def flat_tension(prestretch) -> np.ndarray:
+    """The flat pre-stretched membrane's tension / C, neo-Hookean: 1 - prestretch^-6 (0
+    without pre-stretch), the `T0` that `solve` gives `segments_for`."""
+    return 1.0 - np.asarray(prestretch, dtype=float) ** -6
 
 
 def expected_segments(g) -> np.ndarray | None:
@@ -239,8 +271,9 @@ def expected_segments(g) -> np.ndarray | None:
 
         C = g["E"] * g["h0"] / 3.0
         G = g["rho"] * g["g"] * g["Re"] ** 2 / C
+        T0 = flat_tension(g["prestretch"])
         seg = np.concatenate([
-            segments_for(g["a"][m] / g["Re"][m], g["depth"][m] / g["Re"][m], G[m], law)
+            segments_for(g["a"][m] / g["Re"][m], g["depth"][m] / g["Re"][m], G[m], law, T0=T0[m])
             for law in np.unique(g["contact"]) for m in [g["contact"] == law]])
         order = np.concatenate([np.nonzero(g["contact"] == law)[0] for law in np.unique(g["contact"])])
         seg = seg[np.argsort(order)]
@@ -252,6 +285,7 @@ def expected_segments(g) -> np.ndarray | None:
 
 # --------------------------------------------------------------------------- solving
 FIELDS = ("result", "iterations", "first_integral_error", "force", "pressure", "edge_angle")
+SOLVE_INPUTS = ("E", "h0", "depth", "a", "Re", "rho", "g", "prestretch")  # solve's numbers
 
 
 def _worker_main(conn) -> None:
@@ -347,10 +381,10 @@ def nondimensional(g):
 
 
 def representatives(g, dedupe: bool) -> np.ndarray:
-    """Index of the case whose solve stands for each case. `solve` sees only a/Re, d/Re and
-    G = rho g Re^2 / C (C = E h0 / 3) and scales force by C Re and P0 by C / Re, so cases
-    with equal (contact, a/Re, d/Re, G) are one computation (without gravity, E and h0 drop
-    out entirely)."""
+    """Index of the case whose solve stands for each case. `solve` sees only a/Re, d/Re,
+    G = rho g Re^2 / C (C = E h0 / 3) and the pre-stretch, and scales force by C Re and P0
+    by C / Re, so cases with equal (contact, a/Re, d/Re, G, prestretch) are one computation
+    (without gravity, E and h0 drop out entirely)."""
     n = len(g["E"])
     if not dedupe:
         return np.arange(n)
@@ -358,7 +392,10 @@ def representatives(g, dedupe: bool) -> np.ndarray:
     first: dict = {}
     rep = np.empty(n, dtype=int)
     for i in range(n):
-        key = (g["contact"][i], f"{a_nd[i]:.12g}", f"{delta[i]:.12g}", f"{G[i]:.12g}")
+        key = (
+            g["contact"][i], f"{a_nd[i]:.12g}", f"{delta[i]:.12g}", f"{G[i]:.12g}",
+            f"{g['prestretch'][i]:.12g}",
+        )  # fmt: skip
         rep[i] = first.setdefault(key, i)
     return rep
 
@@ -404,7 +441,7 @@ def solve_all(g, args):
         for i in idx:
             runs[f"{delta[i]:.12g}"].append(i)
         for run in runs.values():
-            run = sorted(run, key=lambda i: (G[i], a_nd[i]))
+            run = sorted(run, key=lambda i: (G[i], a_nd[i], g["prestretch"][i]))
             for start in range(0, len(run), size):
                 chunks.append((key, size, np.array(run[start : start + size])))
     # cheap chunks first: by segment count (0 = not attempted, answered at once; the cost of
@@ -451,7 +488,7 @@ def solve_all(g, args):
                 done[0] += m
             return  # stays NOT_RUN
         lanes = np.concatenate([part, np.repeat(part[-1:], size - m)])  # pad: one shape
-        kw = {name: g[name][lanes] for name in ("E", "h0", "depth", "a", "Re", "rho", "g")}
+        kw = {name: g[name][lanes] for name in SOLVE_INPUTS}
         shape_key = (contact, N, size)
         fresh = shape_key not in worker.compiled
         allowance = args.compile_allowance
@@ -583,6 +620,16 @@ def _alarm(signum, frame):
     raise _Timeout
 
 
+def takes_prestretch(fn) -> bool:
+    """Whether the SciPy reference accepts `prestretch=` (it is being extended: without it,
+    only unstretched cases can be checked)."""
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == "prestretch" or p.kind is p.VAR_KEYWORD for p in params)
+
+
 def cross_check(g, out, k: int, tol: float, timeout: float, seed: int, budget: float):
     from tests.reference_scipy import reference_solve  # test-only dependency (scipy)
 
@@ -592,11 +639,21 @@ def cross_check(g, out, k: int, tol: float, timeout: float, seed: int, budget: f
         ref_force=np.full(n, np.nan), ref_pressure=np.full(n, np.nan),
         rel_force_err=np.full(n, np.nan), rel_P0_err=np.full(n, np.nan),
         ref_time_s=np.full(n, np.nan), ref_note=np.full(n, "", dtype=object),
+        ref_prestretch=takes_prestretch(reference_solve),
     )  # fmt: skip
     solved = g["solved_as"] == np.arange(n)  # copies would repeat their representative's check
-    ok = np.nonzero((out["result"] == mj.RESULTS.successful) & solved)[0]
+    checkable = solved if res["ref_prestretch"] else solved & (g["prestretch"] == 1.0)
+    if not res["ref_prestretch"] and (g["prestretch"] != 1.0).any():
+        log("  reference_solve takes no prestretch=: only unstretched successes are checked")
+    ok = np.nonzero((out["result"] == mj.RESULTS.successful) & checkable)[0]
     if not k or not ok.size:
         return res
+    # unstretched cases call it as before (a reference without the keyword works there)
+    stretch = (
+        (lambda i: {"prestretch": float(g["prestretch"][i])})
+        if res["ref_prestretch"]
+        else (lambda i: {})
+    )
     pick = np.random.default_rng(seed).choice(ok, size=min(k, ok.size), replace=False)
     use_alarm = hasattr(signal, "SIGALRM") and timeout > 0
     if use_alarm:
@@ -614,7 +671,7 @@ def cross_check(g, out, k: int, tol: float, timeout: float, seed: int, budget: f
                     signal.setitimer(signal.ITIMER_REAL, timeout)
                 r = reference_solve(
                     g["E"][i], g["h0"][i], g["depth"][i], g["contact"][i], g["a"][i], g["Re"][i],
-                    g["rho"][i], g["g"][i], tol=tol,
+                    g["rho"][i], g["g"][i], tol=tol, **stretch(i),
                 )  # fmt: skip
             except _Timeout:
                 r = None
@@ -638,7 +695,8 @@ def cross_check(g, out, k: int, tol: float, timeout: float, seed: int, budget: f
             log(
                 f"  check {j + 1}/{len(pick)}: {g['contact'][i]} E={g['E'][i]:.3g} "
                 f"d={g['depth'][i]:.3g} "
-                f"h0={g['h0'][i]:.3g} a/Re={g['ratio'][i]:.3g} rho={g['rho'][i]:g}: "
+                f"h0={g['h0'][i]:.3g} a/Re={g['ratio'][i]:.3g} rho={g['rho'][i]:g} "
+                f"prestretch={g['prestretch'][i]:g}: "
                 f"force err {res['rel_force_err'][i]:.1e} ({res['ref_time_s'][i]:.1f} s) "
                 f"{res['ref_note'][i]}"
             )
@@ -670,6 +728,7 @@ def write_csv(path, g, out, chk):
                 "a": repr(float(g["a"][i])),
                 "Re": repr(float(g["Re"][i])),
                 "a_over_Re": repr(float(g["ratio"][i])),
+                "prestretch": repr(float(g["prestretch"][i])),
                 "rho": num(g["rho"][i], "g"),
                 "g": num(g["g"][i], "g"),
                 "segments_expected": int(g["segments_expected"][i]),
@@ -701,16 +760,23 @@ def write_csv(path, g, out, chk):
             w.writerow(row)
 
 
-def rng_str(v) -> str:
+def rng_str(v, spec: str = ".3g") -> str:
     v = np.asarray(v, dtype=float)
     lo, hi = v.min(), v.max()
-    return f"{lo:.3g}" if lo == hi else f"{lo:.3g} - {hi:.3g}"
+    return f"{lo:{spec}}" if lo == hi else f"{lo:{spec}} - {hi:{spec}}"
+
+
+def stretched(g) -> bool:
+    """Whether the grid has a pre-stretch other than none (the unstretched map's text
+    leaves it out)."""
+    return bool((np.asarray(g["prestretch"]) != 1.0).any())
 
 
 def case_str(g, i) -> str:
     return (
         f"{g['contact'][i]}, gravity {'on' if g['gravity'][i] else 'off'}, E = {g['E'][i]:.3g} Pa, "
         f"depth = {g['depth'][i]:.3g} m, h0 = {g['h0'][i]:.3g} m, a/Re = {g['ratio'][i]:.3g}"
+        + (f", prestretch = {g['prestretch'][i]:.4g}" if stretched(g) else "")
     )
 
 
@@ -762,16 +828,22 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
         + ", ".join(f"{x:.3g}" for x in np.unique(g["depth"])) + " m; h0 "
         + ", ".join(f"{x:.3g}" for x in np.unique(g["h0"])) + " m; a/Re "
         + ", ".join(f"{x:.3g}" for x in np.unique(g["ratio"]))
+        + (
+            "; prestretch " + ", ".join(f"{x:.4g}" for x in dict.fromkeys(g["prestretch"]))
+            + " (equibiaxial, before clamping; flat tension C (1 - prestretch^-6))"
+            if stretched(g)
+            else ""
+        )
         + f" with **Re fixed at {RE * 1e3:g} mm and a = (a/Re) Re varied** (every depth <= 20 mm "
         f"stays below Re); contact {', '.join(dict.fromkeys(g['contact']))}; gravity on (rho = "
         f"{RHO:g} kg/m^3, g = {G_ACC} m/s^2) and off (rho = 0). {n} cases, every one a cold start "
         "with the default settings of `solve` (solver, rtol, segment count chosen per case), "
         f"solved in batches of <= {args.batch} with `throw=False`.",
         "",
-        f"**Distinct solves: {stats['distinct']}.** `solve` sees only a/Re, d/Re and the gravity "
-        "number G = rho g Re^2 / C (C = E h0 / 3) and scales the force by C Re and P0 by C / Re, "
-        "so cases with equal (contact, a/Re, d/Re, G) are one computation (without gravity E and "
-        "h0 drop out); "
+        f"**Distinct solves: {stats['distinct']}.** `solve` sees only a/Re, d/Re, the gravity "
+        "number G = rho g Re^2 / C (C = E h0 / 3) and the pre-stretch, and scales the force by "
+        "C Re and P0 by C / Re, so cases with equal (contact, a/Re, d/Re, G, prestretch) are one "
+        "computation (without gravity E and h0 drop out); "
         + (
             "each is solved once and its result copied, force and P0 rescaled (column "
             "`solved_as`). "
@@ -816,31 +888,43 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
             f"{cnt / n:.1%} | {message_of(code)} |"
         )
     present = sorted(set(codes.tolist()) - {mj.RESULTS.successful})
-    L += [
-        "",
-        "## By contact law and gravity",
-        "",
-        "| contact | gravity | cases | success | folded (model) | numerical | "
-        + " | ".join(f"`{name_of(c)}`" for c in present if c != mj.RESULTS.edge_folded)
-        + " | worst first-integral error | solve time incl. compile (s) |",
-        "|---" * (8 + len([c for c in present if c != mj.RESULTS.edge_folded])) + "|",
-    ]
+    shown = [c for c in present if c != mj.RESULTS.edge_folded]
+
+    def head(*labels) -> list[str]:
+        return [
+            "| " + " | ".join(labels) + " | cases | success | folded (model) | numerical | "
+            + " | ".join(f"`{name_of(c)}`" for c in shown)
+            + " | worst first-integral error | solve time incl. compile (s) |",
+            "|---" * (len(labels) + 6 + len(shown)) + "|",
+        ]  # fmt: skip
+
+    def row(sel, *labels) -> str:
+        fi = out["first_integral_error"][sel & ok]
+        t = np.nansum(out["time_per_case_s"][sel])
+        return (
+            "| " + " | ".join(labels) + f" | {sel.sum()} | {(sel & ok).sum()} "
+            f"({(sel & ok).sum() / sel.sum():.0%}) | {(sel & folded).sum()} | "
+            f"{(sel & numerical).sum()} | "
+            + " | ".join(str((sel & (codes == c)).sum()) for c in shown)
+            + f" | {np.max(fi) if fi.size else float('nan'):.1e} | {t:.0f} |"
+        )
+
+    L += ["", "## By contact law and gravity", "", *head("contact", "gravity")]
     for contact in dict.fromkeys(g["contact"]):
         for grav in (True, False):
             sel = (g["contact"] == contact) & (g["gravity"] == grav)
-            if not sel.any():
-                continue
-            fi = out["first_integral_error"][sel & ok]
-            t = np.nansum(out["time_per_case_s"][sel])
-            L.append(
-                f"| {contact} | {'on' if grav else 'off'} | {sel.sum()} | {(sel & ok).sum()} "
-                f"({(sel & ok).sum() / sel.sum():.0%}) | {(sel & folded).sum()} | "
-                f"{(sel & numerical).sum()} | "
-                + " | ".join(
-                    str((sel & (codes == c)).sum()) for c in present if c != mj.RESULTS.edge_folded
-                )
-                + f" | {np.max(fi) if fi.size else float('nan'):.1e} | {t:.0f} |"
-            )
+            if sel.any():
+                L.append(row(sel, contact, "on" if grav else "off"))
+    if stretched(g):
+        L += ["", "## By pre-stretch", "", *head("prestretch", "contact", "gravity")]
+        for lam in dict.fromkeys(g["prestretch"]):
+            sel = g["prestretch"] == lam
+            L.append(row(sel, f"**{lam:.4g}**", "all", "all"))
+            for contact in dict.fromkeys(g["contact"]):
+                for grav in (True, False):
+                    part = sel & (g["contact"] == contact) & (g["gravity"] == grav)
+                    if part.any():
+                        L.append(row(part, f"{lam:.4g}", contact, "on" if grav else "off"))
     L += ["", "Time per group (first chunk includes compilation):", ""]
     L += [f"- {c}, {N} segments: {m} cases, {t:.1f} s" for c, N, m, t in group_times]
     # accuracy among successes
@@ -858,6 +942,11 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
         )
     checked = chk["checked"]
     good = checked & chk["ref_success"]
+    if stretched(g) and not chk.get("ref_prestretch", True):
+        L.append(
+            "- against SciPy: **not available for prestretch != 1** (`tests/reference_scipy.py` "
+            "`reference_solve` takes no `prestretch=` yet): only unstretched successes were checked"
+        )
     if checked.any():
         L.append(
             f"- against SciPy solve_bvp (tol {args.ref_tol:g}) on {checked.sum()} random successes "
@@ -891,8 +980,15 @@ def summary(g, out, chk, args, stats, wall, png) -> list[str]:
             f"- contact/gravity: {', '.join(f'{k} {v}' for k, v in sorted(per.items()))}",
             f"- E {rng_str(g['E'][sel])} Pa; depth {rng_str(g['depth'][sel])} m; h0 "
             f"{rng_str(g['h0'][sel])} m; a/Re {rng_str(g['ratio'][sel])}; depth/Re "
-            f"{rng_str(g['depth'][sel] / g['Re'][sel])}",
+            f"{rng_str(g['depth'][sel] / g['Re'][sel])}"
+            + (f"; prestretch {rng_str(g['prestretch'][sel], '.4g')}" if stretched(g) else ""),
         ]
+        if stretched(g):
+            per_lam = collections.Counter(g["prestretch"][sel].tolist())
+            L.append(
+                "- by prestretch [cases]: "
+                + "; ".join(f"{lam:.4g} [{per_lam.get(lam, 0)}]" for lam in dict.fromkeys(g["prestretch"]))
+            )
         cells = collections.Counter(zip(g["E"][sel], g["depth"][sel], strict=True))
         L.append(
             "- (E, depth) cells [cases]: "
@@ -960,10 +1056,19 @@ def plot_map(g, out, path):
     handles = [Patch(color=COLOURS.get(k, "#000000"), label=k) for k in cats if k in used]
     handles += [Patch(color="#000000", label=k) for k in sorted(used - set(cats))]
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8)
+    lams = list(dict.fromkeys(g["prestretch"].tolist()))
+    over = "prestretch x h0 x a/Re" if len(lams) > 1 else "h0 x a/Re"
+    which = (
+        f" (prestretch {', '.join(f'{x:.4g}' for x in lams)}"
+        + (", aggregated" if len(lams) > 1 else "")
+        + ")"
+        if stretched(g)
+        else ""
+    )
     fig.suptitle(
-        "Cold-start outcome over h0 x a/Re per (E, depth) cell: colour = most frequent failure "
-        "(green: all succeeded), text = successes/cases;\nedge_folded = model limit, every other "
-        "failure numerical",
+        f"Cold-start outcome over {over} per (E, depth) cell{which}: colour = most frequent "
+        "failure (green: all succeeded), text = successes/cases;\nedge_folded = model limit, "
+        "every other failure numerical",
         fontsize=9,
     )
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
@@ -973,9 +1078,11 @@ def plot_map(g, out, path):
 
 # --------------------------------------------------------------------------- cross-check
 CROSSCHECK_HEADER = (
-    "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | segments | outcome | force error "
-    "| P0 error | Fm/F | Fm error | edge angle error | membrane_jax (s) | solve_bvp (s) | ref. tol met |"
+    "| contact | gravity | E (Pa) | depth (m) | h0 (m) | a/Re | prestretch | segments | outcome "
+    "| force error | P0 error | Fm/F | Fm error | edge angle error | membrane_jax (s) | solve_bvp (s) "
+    "| ref. tol met |"
 )
+CROSSCHECK_COLUMNS = 17  # rows written before the prestretch column have 16 (prestretch 1)
 
 
 def crosscheck_cases(path: str, min_segments: int) -> list[dict]:
@@ -992,14 +1099,14 @@ def crosscheck_cases(path: str, min_segments: int) -> list[dict]:
                 contact=row["contact"], gravity=row["gravity"], segments=int(row["segments_expected"]),
                 E=float(row["E"]), depth=float(row["depth"]), h0=float(row["h0"]), a=float(row["a"]),
                 Re=float(row["Re"]), rho=float(row["rho"]), g=float(row["g"]),
-                ratio=float(row["a_over_Re"]),
+                ratio=float(row["a_over_Re"]), prestretch=float(row.get("prestretch") or 1.0),
             ))  # fmt: skip
     return cases
 
 
 def _crosscheck_key(c: dict) -> tuple[str, ...]:
     return (c["contact"], c["gravity"], f"{c['E']:.6g}", f"{c['depth']:.6g}", f"{c['h0']:.6g}",
-            f"{c['ratio']:.6g}")  # fmt: skip
+            f"{c['ratio']:.6g}", f"{c['prestretch']:.6g}")  # fmt: skip
 
 
 def _relative_errors(sol, ref) -> tuple[float, float, float, float]:
@@ -1025,8 +1132,14 @@ def crosscheck(args) -> int:
     from tests.reference_scipy import reference_solve  # test-only dependency (scipy)
 
     source = args.crosscheck or os.path.join(args.out, "stability_map.csv")
-    out_path = os.path.join(args.out, "stability_map_crosscheck.md")
-    cases = crosscheck_cases(source, args.crosscheck_segments)[: args.limit]
+    cases = crosscheck_cases(source, args.crosscheck_segments)
+    # a pre-stretched map's cross-check has its own file, like the map
+    stem = "stability_map_prestretch" if any(c["prestretch"] != 1.0 for c in cases) else "stability_map"
+    out_path = os.path.join(args.out, f"{stem}_crosscheck.md")
+    cases = cases[: args.limit]
+    ref_prestretch = takes_prestretch(reference_solve)
+    if not ref_prestretch and any(c["prestretch"] != 1.0 for c in cases):
+        log("reference_solve takes no prestretch=: the pre-stretched cases get no reference")
     log(f"{len(cases)} cases from {source} (successes at >= {args.crosscheck_segments} segments)")
     head = [
         "# Stability map cross-check: membrane_jax against SciPy `solve_bvp`",
@@ -1043,7 +1156,7 @@ def crosscheck(args) -> int:
         "membrane force `Fm` and the edge angle are compared on their own.",
         "",
         CROSSCHECK_HEADER,
-        "|---" * 16 + "|",
+        "|---" * CROSSCHECK_COLUMNS + "|",
     ]
     rows: list[str] = []
     compared: list[tuple[float, ...]] = []
@@ -1053,14 +1166,17 @@ def crosscheck(args) -> int:
         with open(out_path) as fh:
             for line in fh:
                 cells = [c.strip() for c in line.strip().strip("|").split("|")]
-                if len(cells) != 16 or cells[0] not in CONTACTS:
+                if len(cells) not in (CROSSCHECK_COLUMNS - 1, CROSSCHECK_COLUMNS) or cells[0] not in CONTACTS:
                     continue
+                if len(cells) == CROSSCHECK_COLUMNS - 1:  # written before the prestretch column
+                    cells.insert(6, "1")
+                    line = "| " + " | ".join(cells) + " |"
                 rows.append(line.rstrip("\n"))
-                done.add((cells[0], cells[1], *(f"{float(x):.6g}" for x in cells[2:6])))
-                errs = tuple(float(cells[i]) for i in (8, 9, 11, 12)) if cells[8] not in ("-", "failed") else ()
-                if cells[7] == "successful":
+                done.add((cells[0], cells[1], *(f"{float(x):.6g}" for x in cells[2:7])))
+                errs = tuple(float(cells[i]) for i in (9, 10, 12, 13)) if cells[9] not in ("-", "failed") else ()
+                if cells[8] == "successful":
                     compared.append(errs)
-                elif cells[7].startswith("successful (reference at tol"):
+                elif cells[8].startswith("successful (reference at tol"):
                     loose.append(errs)
         log(f"{len(rows)} rows kept from {out_path}")
 
@@ -1091,14 +1207,24 @@ def crosscheck(args) -> int:
             continue
         kw = {k: c[k] for k in ("E", "h0", "depth", "a", "Re", "rho", "g")}
         t0 = time.perf_counter()
-        sol = mj.solve(contact=c["contact"], throw=False, **kw)
+        sol = mj.solve(contact=c["contact"], throw=False, prestretch=c["prestretch"], **kw)
         jax.block_until_ready(sol.force)
         t1 = time.perf_counter()
         old = signal.signal(signal.SIGALRM, _alarm) if use_alarm else None
         try:
             if use_alarm:
                 signal.setitimer(signal.ITIMER_REAL, args.crosscheck_timeout)
-            ref = reference_solve(contact=c["contact"], tol=args.crosscheck_tol, n_nodes=4001, **kw)
+            if ref_prestretch:
+                kw_ref = dict(kw, prestretch=c["prestretch"])
+            elif c["prestretch"] == 1.0:
+                kw_ref = kw  # a reference without the keyword: unstretched cases only
+            else:
+                kw_ref = None
+            ref = (
+                reference_solve(contact=c["contact"], tol=args.crosscheck_tol, n_nodes=4001, **kw_ref)
+                if kw_ref is not None
+                else dict(success=False, tol_met=None)
+            )
         except _Timeout:
             ref = dict(success=False, tol_met=None, timed_out=True)
         finally:
@@ -1129,7 +1255,7 @@ def crosscheck(args) -> int:
         met = "none" if tol_met is None else f"{tol_met:.0e}"
         rows.append(
             f"| {c['contact']} | {c['gravity']} | {c['E']:.6g} | {c['depth']:.6g} | {c['h0']:.6g} | "
-            f"{c['ratio']:.6g} | {c['segments']} | {outcome} | {cells} | {t1 - t0:.1f} | {t2 - t1:.1f} | {met} |"
+            f"{c['ratio']:.6g} | {c['prestretch']:.6g} | {c['segments']} | {outcome} | {cells} | {t1 - t0:.1f} | {t2 - t1:.1f} | {met} |"
         )
         log(rows[-1])
         write()
@@ -1148,6 +1274,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--points", type=int, default=7, help="grid points for E and for depth")
     parser.add_argument("--minor-points", type=int, default=3, help="grid points for h0 and a/Re")
     parser.add_argument("--contacts", nargs="+", default=list(CONTACTS))
+    parser.add_argument(
+        "--prestretch", nargs="+", type=float, default=[1.0], metavar="LAM",
+        help="equibiaxial pre-stretch values, 1 <= LAM <= 3: a grid axis (default 1: none); "
+        "anything else writes stability_map_prestretch.*",
+    )  # fmt: skip
     parser.add_argument("--batch", type=int, default=4, help="lanes per batched solve")
     parser.add_argument(
         "--workers", type=int, default=1,
@@ -1208,13 +1339,22 @@ def main(argv=None) -> int:
             f"--workers {args.workers}: must be >= 1, and 1 when --chunk-timeout <= 0 "
             "(in-process solving)"
         )
+    bad = [x for x in args.prestretch if not (math.isfinite(x) and 1.0 <= x <= 3.0)]
+    if bad:
+        parser.error(
+            f"--prestretch {' '.join(f'{x:g}' for x in bad)}: each value must be finite and "
+            "1 <= LAM <= 3 (1: no pre-stretch)"
+        )
+    args.prestretch = list(dict.fromkeys(args.prestretch))  # a value given twice: one axis value
     if args.crosscheck is not None:
         args.machine = machine_lines()
         return crosscheck(args)
     if args.quick:
         args.points, args.minor_points, args.check, args.dedupe_verify = 2, 1, 2, 1
         args.budget = min(args.budget, 6.0)
-    stem = "stability_map_quick" if args.quick else "stability_map"
+    # a pre-stretched map has its own files: the unstretched map's are not overwritten
+    stem = "stability_map" + ("_prestretch" if args.prestretch != [1.0] else "")
+    stem += "_quick" if args.quick else ""
     os.makedirs(args.out, exist_ok=True)
     paths = {ext: os.path.join(args.out, f"{stem}.{ext}") for ext in ("csv", "md", "png")}
     # The machine, versions, commit and date as the run starts: a commit made during a
@@ -1223,7 +1363,7 @@ def main(argv=None) -> int:
     for line in args.machine:
         print(line)
     t_start = time.perf_counter()
-    g = build_grid(args.points, args.minor_points, args.contacts)
+    g = build_grid(args.points, args.minor_points, args.contacts, args.prestretch)
     out, stats = solve_all(g, args)
     log(f"solves done; cross-checking {args.check} random successes against SciPy solve_bvp")
     chk = cross_check(

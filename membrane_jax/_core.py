@@ -202,7 +202,10 @@ def edge_rows(mesh: Mesh, y0: Array, p: Array, problem: Problem) -> Array:
     theta = problem.theta
     material = material_of(mesh, problem)
     T_s, _ = material.tensions_from_strains(e_s, e_phi)
-    corner = tension_under_punch(material, rho) - T_s * jnp.cos(alpha)  # A4
+    # A4, T(rho, rho) - T_s cos(alpha), as a change of T_s plus 2 T_s sin^2(alpha/2):
+    # no cancellation where both tensions are ~T0 (a pre-stretch).
+    sin_h = jnp.sin(0.5 * alpha)
+    corner = material.tension_s_change(e_s, e_phi, rho - e_s, rho - e_phi) + 2.0 * T_s * sin_h**2
     rounded = e_s - rho
     law = jnp.select(
         [problem.contact == STICK, problem.contact == SLIP],
@@ -820,7 +823,7 @@ def continue_to_target(
     return out.x, status, out.evaluations, out.max_alpha
 
 
-def target_problem(mesh: Mesh, a, delta, G, contact, prestretch):
+def target_problem(mesh: Mesh, a, delta, G, contact, prestretch=1.0):
     """The target problem with its scales, and the two cold starts (direct, easy)."""
     one = jnp.ones((), jnp.result_type(float))
     nodes, P0, rho, _ = cold_start(mesh, a, delta, G, contact, one, refined=True, prestretch=prestretch)

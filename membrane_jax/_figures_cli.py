@@ -29,7 +29,8 @@ def add_figures_command(subparsers: Any) -> argparse.ArgumentParser:
         description=(
             "Reproduce the paper's Figs. 3-9 on its parameters (a = 5.5 mm, h0 = 1 mm, "
             "Re = 50 mm, E = 1 MPa, depths 2, 6, 10 mm, stick vs slip), plus a gravity "
-            "on/off figure and a force-depth curve. Writes "
+            "on/off figure, a force-depth curve and force-depth curves of pre-stretched "
+            "membranes (pre-stretch 1-1.1). Writes "
             + ", ".join(FIGURE_FILES.values())
             + " and measured_claims.json into --out. Every case is solved in one batch "
             "per contact law (two compilations); takes a few minutes."

@@ -808,6 +808,10 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
             J = np.asarray(J)[:n, :p]
             return unsorted(dict(E=E_new, delta=delta_new, F=np.asarray(Fm)[:n], J=J, iterations=iterations,
                                  converged=True, n_segments=seg, note="", ref=ref, lp=lp_new))
+        if fit_prestretch and ok_lanes and not bool(conv) and not _separable(np.asarray(J)[:n, :p], w):
+            # Wandering along a valley that the data do not close: stop here.
+            return unsorted(dict(fail=PRESTRETCH_NOT_IDENTIFIED, iterations=iterations, E=math.nan,
+                                 J=np.asarray(J)[:n, :p]))
         if finite and ok_lanes:
             E_cur, delta, lp_cur = E_new, delta_new, lp_new
             anchor = new_anchor
@@ -824,6 +828,18 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
                          iterations=iterations, E=E_new, delta=delta_new, lp=lp_new, J=np.asarray(J)[:n, :p]))
 
 
+def _separable(J: np.ndarray, w: np.ndarray) -> bool:
+    """Whether the estimates of `log E` (first column of `J`) and the pre-stretch (last)
+    correlate at most `MAX_CORRELATION` under the weights `w`."""
+    with np.errstate(all="ignore"):
+        try:
+            cov = np.linalg.inv(J.T @ (w[:, None] * J))
+            corr = cov[0, -1] / math.sqrt(cov[0, 0] * cov[-1, -1])
+        except (np.linalg.LinAlgError, ValueError, ZeroDivisionError):
+            return False
+    return bool(abs(corr) <= MAX_CORRELATION)
+
+
 def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth_offset, loss,
             absolute_sigma, iterations_extra=0, robust_note="", prestretch=1.0, fit_prestretch=False):
     n = int(np.count_nonzero(w > 0))
@@ -831,17 +847,9 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
     dof = n - p
     nan = math.nan
     lp_given = nan if fit_prestretch else (1.0 if prestretch is None else float(prestretch))
-    if "fail" in raw and fit_prestretch and "J" in raw:
+    if "fail" in raw and fit_prestretch and "J" in raw and not _separable(raw["J"], w):
         # A joint fit that wandered along a valley: say so when that is why.
-        J = raw["J"]
-        with np.errstate(all="ignore"):
-            try:
-                cov = np.linalg.inv(J.T @ (w[:, None] * J))
-                corr = cov[0, -1] / math.sqrt(cov[0, 0] * cov[-1, -1])
-            except (np.linalg.LinAlgError, ValueError):
-                corr = nan
-        if not abs(corr) <= MAX_CORRELATION:
-            raw = dict(raw, fail=PRESTRETCH_NOT_IDENTIFIED, E=nan)
+        raw = dict(raw, fail=PRESTRETCH_NOT_IDENTIFIED, E=nan)
     if "fail" in raw:
         E = raw.get("E", nan)
         return FitResult(

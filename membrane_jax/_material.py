@@ -76,6 +76,22 @@ class AbstractMaterial(eqx.Module):
         with respect to the stretches)."""
         return self.tension_s_derivatives(1.0 + e_s, 1.0 + e_phi)
 
+    def tension_s_change(self, e_s: Scalar, e_phi: Scalar, de_s: Scalar, de_phi: Scalar) -> Scalar:
+        """`T_s(e_s + de_s, e_phi + de_phi) - T_s(e_s, e_phi)` (/ C), the strain changes
+        given on their own so that none of their digits is lost where both tensions are
+        large and close (a pre-stretched membrane at small depth). Generic version: the
+        difference of the two tensions, accurate to `~1e-16 T_s` absolute; `NeoHookean`
+        has a form without cancellation."""
+        T1, _ = self.tensions_from_strains(e_s + de_s, e_phi + de_phi)
+        T2, _ = self.tensions_from_strains(e_s, e_phi)
+        return T1 - T2
+
+    def hoop_minus_meridional(self, e_s: Scalar, e_phi: Scalar) -> Scalar:
+        """`T_phi - T_s` (/ C) at the strains (`T_phi(s, p) = T_s(p, s)` for an isotropic
+        law): `tension_s_change` from `(e_s, e_phi)` to `(e_phi, e_s)`."""
+        d = e_phi - e_s
+        return self.tension_s_change(e_s, e_phi, d, -d)
+
 
 class NeoHookean(AbstractMaterial):
     """Incompressible neo-Hookean material (the paper's eq. 3; the default).
@@ -120,6 +136,17 @@ class NeoHookean(AbstractMaterial):
         T_s, _ = self.tensions_from_strains(e_s, e_phi)
         _, d_s, d_phi = self.tension_s_derivatives(1.0 + e_s, 1.0 + e_phi)
         return T_s, d_s, d_phi
+
+    # `T_s = s/p - 1/m^3`, `m = s p`: from (s, p) to (s + ds, p + dp) the first term
+    # changes by `(ds p - s dp) / (p (p + dp))` and the second by
+    # `-dm (m1^2 + m1 m + m^2) / (m1 m)^3`, `dm = ds p + s dp + ds dp`: no cancellation.
+    def tension_s_change(self, e_s: Scalar, e_phi: Scalar, de_s: Scalar, de_phi: Scalar) -> Scalar:
+        s, p = 1.0 + e_s, 1.0 + e_phi
+        p1 = p + de_phi
+        m = s * p
+        dm = de_s * p + s * de_phi + de_s * de_phi
+        m1 = m + dm
+        return (de_s * p - s * de_phi) / (p * p1) + dm * (m1 * m1 + m1 * m + m * m) / (m1 * m) ** 3
 
 
 class MooneyRivlin(AbstractMaterial):
@@ -203,6 +230,12 @@ class Prestretched(AbstractMaterial):
         L = self.prestretch
         T, d_s, d_phi = self.base.tension_s_derivatives_from_strains(self._total(e_s), self._total(e_phi))
         return T, L * d_s, L * d_phi
+
+    # The total strains' changes are `prestretch` times the strains' (exactly), so the
+    # base law's cancellation-free difference sees every digit of them.
+    def tension_s_change(self, e_s: Scalar, e_phi: Scalar, de_s: Scalar, de_phi: Scalar) -> Scalar:
+        L = self.prestretch
+        return self.base.tension_s_change(self._total(e_s), self._total(e_phi), L * de_s, L * de_phi)
 
 
 def prestretched(material: AbstractMaterial, prestretch) -> AbstractMaterial:

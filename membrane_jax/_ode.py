@@ -96,7 +96,10 @@ def rhs_R(
     lam_phi = 1.0 + e_phi
     r = R * lam_phi
     T_s, dTs_dlam_s, dTs_dlam_phi = material.tension_s_derivatives_from_strains(e_s, e_phi)
-    _, T_phi = material.tensions_from_strains(e_s, e_phi)
+    # T_phi - T_s without cancellation: with a pre-stretch both are ~T0 while their
+    # difference is of the order of the strains.
+    T_diff = material.hoop_minus_meridional(e_s, e_phi)
+    T_phi = T_s + T_diff
     sin_h, cos_h = sincos(0.5 * alpha)
     sin_a = 2.0 * sin_h * cos_h
     cos_a = 1.0 - 2.0 * sin_h**2
@@ -105,7 +108,7 @@ def rhs_R(
     d_z = lam_s * sin_a
     pressure = P0 - G * z
     d_alpha = -lam_s * (pressure + T_phi * sin_a / r) / T_s
-    d_lam_s = (lam_s * cos_a * (T_phi - T_s) / r - dTs_dlam_phi * d_lam_phi) / dTs_dlam_s
+    d_lam_s = (lam_s * cos_a * T_diff / r - dTs_dlam_phi * d_lam_phi) / dTs_dlam_s
     d_V = 2.0 * jnp.pi * r * z * lam_s * cos_a
     return jnp.stack([d_lam_s, d_lam_phi, d_alpha, d_z, d_V])
 

@@ -1,4 +1,5 @@
-"""The paper's figures (Figs. 3–9), a gravity on/off figure and a force–depth curve.
+"""The paper's figures (Figs. 3–9), a gravity on/off figure, a force–depth curve and
+force–depth curves of pre-stretched membranes.
 
 Data first, pictures second: `paper_data` solves every case the figures need in ONE
 batched `solve` call per contact law (profiles on, so one compiled program per law);
@@ -23,6 +24,8 @@ PAPER_DEPTHS: tuple[float, ...] = (2e-3, 6e-3, 10e-3)
 CONTACTS: tuple[str, ...] = ("stick", "slip")
 DEFAULT_E_VALUES = np.logspace(4, 7, 19)  # 0.01 .. 10 MPa, 6 per decade
 DEFAULT_FORCE_DEPTHS = np.linspace(0.5e-3, 12e-3, 24)
+# Pre-stretches of the pre-stretched force-depth curves (1: none).
+PRESTRETCHES: tuple[float, ...] = (1.0, 1.001, 1.01, 1.02, 1.05, 1.1)
 
 FIGURE_FILES: dict[str, str] = {
     "fig3": "fig3_stretches_vs_R.png",
@@ -34,6 +37,7 @@ FIGURE_FILES: dict[str, str] = {
     "fig9": "fig9_pressure_share_of_force_vs_E.png",
     "gravity": "gravity_on_vs_off_profiles_and_stretches.png",
     "force_depth": "force_vs_depth.png",
+    "prestretch": "force_vs_depth_prestretched.png",
 }
 
 
@@ -50,6 +54,8 @@ class ContactData:
       1-D arrays `R, r, z, lam_s, lam_phi, T_s, T_phi` (0 <= R <= Re) plus scalars
       `R0`, `force`, `edge_tension`, `edge_hoop_tension`, `success`.
     - `depth_curve` / `depth_curve_nog`: `force`, `success` over `force_depths`.
+    - `prestretch_curves`: `prestretch` (k,), `force`, `success` (k, n) over
+      `force_depths` at E_ref with gravity, one row per pre-stretch.
     """
 
     contact: str
@@ -58,6 +64,7 @@ class ContactData:
     profiles_nog: list[dict[str, Any]]
     depth_curve: dict[str, np.ndarray]
     depth_curve_nog: dict[str, np.ndarray]
+    prestretch_curves: dict[str, np.ndarray] | None = None
 
 
 @dataclasses.dataclass
@@ -78,6 +85,7 @@ def paper_data(
     force_depths: Sequence[float] | np.ndarray = DEFAULT_FORCE_DEPTHS,
     contacts: Sequence[str] = CONTACTS,
     n_profile_points: int = 256,
+    prestretches: Sequence[float] = PRESTRETCHES,
     **params: float,
 ) -> PaperData:
     """Solve every case of the figures: one batched `solve` per contact law.
@@ -93,6 +101,8 @@ def paper_data(
     - `force_depths`: depths of the force–depth curve (m).
     - `contacts`: contact laws to solve.
     - `n_profile_points`: profile resolution on `R0 <= R <= Re`.
+    - `prestretches`: pre-stretches of the pre-stretched force-depth curves (gravity
+      on, E_ref); empty for none.
     - `params`: overrides of `PAPER` (`a`, `h0`, `Re`, `E` (= E_ref), `rho`, `g`).
 
     **Returns:** a `PaperData`.
@@ -110,16 +120,20 @@ def paper_data(
     depths_ = np.asarray(depths, dtype=np.float64)
     force_depths = np.asarray(force_depths, dtype=np.float64)
     nE, nd, nD = E_values.size, depths_.size, force_depths.size
+    lps = np.asarray(prestretches, dtype=np.float64).reshape(-1)
+    nP = lps.size
 
-    # Flat batch: [E grid | profiles g | profiles no g | depth curve g | depth curve no g]
+    # Flat batch: [E grid | profiles g | profiles no g | depth curve g | depth curve no g |
+    # pre-stretched depth curves]
     E_list = [np.repeat(E_values, nd), np.full(nd, p["E"]), np.full(nd, p["E"]),
-              np.full(nD, p["E"]), np.full(nD, p["E"])]  # fmt: skip
-    d_list = [np.tile(depths_, nE), depths_, depths_, force_depths, force_depths]
+              np.full(nD, p["E"]), np.full(nD, p["E"]), np.full(nP * nD, p["E"])]  # fmt: skip
+    d_list = [np.tile(depths_, nE), depths_, depths_, force_depths, force_depths, np.tile(force_depths, nP)]
     rho_list = [np.full(nE * nd, p["rho"]), np.full(nd, p["rho"]), np.zeros(nd),
-                np.full(nD, p["rho"]), np.zeros(nD)]  # fmt: skip
-    sizes = [nE * nd, nd, nd, nD, nD]
+                np.full(nD, p["rho"]), np.zeros(nD), np.full(nP * nD, p["rho"])]  # fmt: skip
+    sizes = [nE * nd, nd, nd, nD, nD, nP * nD]
     bounds = np.cumsum([0, *sizes])
     E_all, d_all, rho_all = (np.concatenate(v) for v in (E_list, d_list, rho_list))
+    lp_all = np.concatenate([np.ones(bounds[5]), np.repeat(lps, nD)])
 
     out: dict[str, ContactData] = {}
     seconds: dict[str, float] = {}
@@ -127,11 +141,17 @@ def paper_data(
         t0 = time.perf_counter()
         sol = solve(
             E_all, p["h0"], d_all, contact=contact, a=p["a"], Re=p["Re"], rho=rho_all,
-            g=p["g"], profiles=True, n_profile_points=n_profile_points, throw=False,
+            g=p["g"], prestretch=lp_all, profiles=True, n_profile_points=n_profile_points, throw=False,
         )  # fmt: skip
         sol.force.block_until_ready()
         seconds[contact] = time.perf_counter() - t0
         out[contact] = _collect(contact, sol, E_all, d_all, p["h0"], bounds, nE, nd)
+        s = slice(bounds[5], bounds[6])
+        out[contact].prestretch_curves = {
+            "prestretch": lps,
+            "force": np.asarray(sol.force)[s].reshape(nP, nD),
+            "success": np.asarray(sol.success)[s].reshape(nP, nD),
+        }
     return PaperData(E_values, depths_, force_depths, p, out, seconds)
 
 
@@ -530,6 +550,30 @@ def fig_force_depth(data: PaperData):
     return fig
 
 
+def fig_prestretch(data: PaperData):
+    """Force against depth at E_ref for several pre-stretches, each law (log-log: the
+    pre-stretched curves start linear, the unstretched one steeper)."""
+    plt = _pyplot()
+    laws = [(c, cd) for c, cd in data.contacts.items() if cd.prestretch_curves is not None]
+    fig, axes = plt.subplots(1, max(1, len(laws)), figsize=(5.5 * max(1, len(laws)), 4.6),
+                             layout="constrained", squeeze=False)  # fmt: skip
+    D = data.force_depths * 1e3
+    for ax, (c, cd) in zip(axes[0], laws, strict=False):
+        pc = cd.prestretch_curves
+        for k, lp in enumerate(pc["prestretch"]):
+            ok = pc["success"][k]
+            ax.loglog(D[ok], pc["force"][k][ok], "-", marker="o", ms=3,
+                      color=plt.cm.viridis(k / max(1, len(pc["prestretch"]) - 1)),
+                      label="no pre-stretch" if lp == 1.0 else f"pre-stretch {lp:g}")  # fmt: skip
+        ax.set_title(f"{c} contact")
+        ax.set_xlabel("indentation depth d [mm]")
+        ax.set_ylabel("total punch force F [N]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.suptitle("Force against depth, pre-stretched membranes" + _subtitle(data))
+    return fig
+
+
 _DRAW = {
     "fig3": fig_stretches,
     "fig4": fig_tensions,
@@ -540,6 +584,7 @@ _DRAW = {
     "fig9": fig_pressure_ratio,
     "gravity": fig_gravity,
     "force_depth": fig_force_depth,
+    "prestretch": fig_prestretch,
 }
 
 

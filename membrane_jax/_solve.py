@@ -9,8 +9,8 @@ One derivative: the outputs at the punch edge (force, pressure, `R0`, edge angle
 tension and stretches) are a `jax.custom_jvp` function of the nondimensional inputs
 whose tangent is the implicit derivative at the root that the forward solve returned
 (`_core.root_at`: one linear solve with the Jacobian at that root, factored by the
-core's block sweep), whatever path found it. Derivatives with respect to E, h0, depth, a, Re, rho
-and g follow by the chain rule of the nondimensionalisation.
+core's block sweep), whatever path found it. Derivatives with respect to E, h0, depth, a, Re, rho,
+g and the pre-stretch follow by the chain rule of the nondimensionalisation.
 """
 
 from __future__ import annotations

@@ -40,9 +40,9 @@ def anchor():
 )
 def test_forces_and_jacobian_match_solve(anchor, theta):
     cfg, anc = anchor
-    F, J, (out, _, _) = _fit._model(
+    F, J, (out, _, _, _) = _fit._model(
         jnp.asarray(math.log(E)), jnp.asarray([theta]), anc, jnp.asarray(DEPTH), H0, A, RE, RHO, G,
-        float(DEPTH.max()), cfg=cfg, use_offset=False,
+        float(DEPTH.max()), jnp.asarray(1.0), cfg=cfg, use_offset=False,
     )
     assert np.all(np.asarray(out.result) == RESULTS.successful)
     E_t = E * math.exp(theta)
@@ -65,7 +65,7 @@ def test_offset_column_matches_solve():
     t1 = 0.01
     F, J, _ = _fit._model(
         jnp.asarray(math.log(E)), jnp.asarray([0.0, t1]), anc, jnp.asarray(DEPTH), H0, A, RE, 0.0, G, dscale,
-        cfg=cfg, use_offset=True,
+        jnp.asarray(1.0), cfg=cfg, use_offset=True,
     )
 
     def forces(shift):

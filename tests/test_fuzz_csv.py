@@ -164,6 +164,7 @@ RANGE_BAD = {
     "Re": ["-1", "0", "-0.05"],
     "rho": ["-1", "-1e-300", "-1000"],
     "g": ["-1", "-9.81"],
+    "prestretch": ["0", "0.999", "-1", "3.0000001", "1e9"],
 }
 # Numbers in their own range that break a < Re or depth <= Re (Re is at most 0.5 here).
 CROSS_BAD = {"a": ["1", "0.5", "0.75"], "depth": ["1", "0.6", "6"]}
@@ -288,6 +289,7 @@ def good_case(draw, columns: list[str]) -> dict[str, Cell]:
         "Re": Re,
         "rho": draw(st.one_of(st.floats(0.0, 1e4), st.just(0.0))),
         "g": draw(st.one_of(st.floats(0.0, 20.0), st.just(0.0))),
+        "prestretch": draw(st.one_of(st.floats(1.0, 3.0), st.just(1.0))),
     }
     cells = {}
     for c in columns:

@@ -30,13 +30,18 @@ SPEC = [  # docs/model.md, "Pre-stretch": SciPy solve_bvp at tol 1e-9, quoted to
     (1.1, 10e-3, 10.427698), (1.0, 6e-3, 1.159684796),
 ]
 SHALLOW = [(rho, lam, d) for rho in (0.0, 1000.0) for lam in (1.01, 1.2) for d in (20e-6, 40e-6)]
+# 1 um deep (d/Re = 2e-5): the strains the indentation adds are ~1e-8 against tensions
+# ~T0, whose differences must be formed without cancellation.
+MICRO = [(1000.0, 1.05, 1e-6), (0.0, 1.5, 1e-6)]
 FLAT = (1.05, 2e-3)
 TABLE = (
     [dict(E=1e6, h0=H0, depth=d, a=A, Re=RE, rho=1000.0, g=9.81, prestretch=lam) for lam, d, _ in SPEC]
     + [dict(E=1e6, h0=H0, depth=d, a=A, Re=RE, rho=rho, g=9.81, prestretch=lam) for rho, lam, d in SHALLOW]
     + [dict(E=1e6, h0=H0, depth=FLAT[1], a=A, Re=RE, rho=1000.0, g=9.81, prestretch=FLAT[0])]
+    + [dict(E=1e6, h0=H0, depth=d, a=A, Re=RE, rho=rho, g=9.81, prestretch=lam) for rho, lam, d in MICRO]
 )
 I_SPEC, I_SHALLOW, I_FLAT = 0, len(SPEC), len(SPEC) + len(SHALLOW)
+I_MICRO = I_FLAT + 1
 assert len(TABLE) <= BATCH
 
 
@@ -104,6 +109,11 @@ def test_small_depth_limit_is_the_tensioned_membrane(table):
     for i in range(0, len(SHALLOW), 2):  # pairs at 20 and 40 um
         assert abs(err[i]) < 1e-4, err
         assert 3.5 < err[i + 1] / err[i] < 4.5, err  # quadratic in depth
+    # At 1 um the linear theory holds to ~(1/20)^2 of its error at 20 um.
+    for k, (rho, lam, d) in enumerate(MICRO):
+        assert table.success[I_MICRO + k]
+        k_lin = _linear_stiffness(lam, A / RE, rho * 9.81 * RE**2 / C) * C
+        assert abs(table.force[I_MICRO + k] / d / k_lin - 1.0) < 1e-6
 
 
 def test_tension_of_the_flat_state_under_a_stuck_punch(table):
@@ -176,3 +186,127 @@ def test_sweep_has_a_prestretch_axis_with_solves_outcomes(table):
     np.testing.assert_allclose(res.force, table.force[[I_SPEC + 4, I_SPEC + 1]], rtol=1e-12)
     header = res.csv_text().splitlines()[0].split(",")
     assert "prestretch" in header
+
+
+# --------------------------------------------------------------------------- fits
+
+FIT_DEPTH = np.linspace(0.5e-3, 10e-3, 20)
+
+
+@pytest.fixture(scope="module")
+def stretched_curve():
+    """A noise-free curve of a pre-stretched membrane (E = 1 MPa, 1.05, water, stick)."""
+    sol = mj.solve(E=1e6, h0=H0, depth=FIT_DEPTH, prestretch=1.05)
+    return np.asarray(sol.force)
+
+
+@pytest.mark.slow
+def test_fit_with_a_known_prestretch_recovers_E_and_ignoring_it_does_not(stretched_curve):
+    r = mj.fit(FIT_DEPTH, stretched_curve, H0, prestretch=1.05)
+    assert r.success and abs(r.E / 1e6 - 1) < 1e-7
+    assert r.prestretch == 1.05 and r.to_dict()["prestretch"] == 1.05
+    wrong = mj.fit(FIT_DEPTH, stretched_curve, H0)  # pre-stretch ignored: E far off
+    assert abs(wrong.E / 1e6 - 1) > 0.5
+
+
+def test_joint_fit_recovers_E_and_prestretch_and_reports_their_correlation(stretched_curve, tmp_path, capsys):
+    import json
+
+    from membrane_jax._cli import main
+
+    r = mj.fit(FIT_DEPTH, stretched_curve, H0, fit_prestretch=True)
+    assert r.success, r.message
+    assert abs(r.E / 1e6 - 1) < 1e-6 and abs(r.prestretch - 1.05) < 1e-7
+    assert r.n_params == 2 and -1 < r.correlation < -0.5 and r.condition > 1
+    # The CLI: the same fit, JSON keys beside E's.
+    path = tmp_path / "curve.csv"
+    path.write_text("depth,force\n" + "".join(f"{float(d)!r},{float(f)!r}\n" for d, f in zip(FIT_DEPTH, stretched_curve)))
+    assert main(["fit", str(path), "--h0", "1e-3", "--fit-prestretch", "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert abs(record["prestretch"] - 1.05) < 1e-7 and abs(record["E"] / 1e6 - 1) < 1e-6
+    for key in ("prestretch_stderr", "prestretch_ci95", "correlation", "condition"):
+        assert key in record
+
+
+def test_joint_fit_refuses_data_that_fix_only_the_tension():
+    depth = np.linspace(0.05e-3, 0.3e-3, 10)  # shallow: the force is linear in depth
+    F = np.asarray(mj.solve(E=1e6, h0=H0, depth=depth, prestretch=1.05).force)
+    r = mj.fit(depth, F, H0, fit_prestretch=True)
+    assert not r.success
+    assert "cannot be separated" in r.message and "prestretch=" in r.message
+    assert math.isnan(r.E) and math.isnan(r.prestretch)
+
+
+# --------------------------------------------------------------------------- solve_bvp
+
+# (contact, prestretch, depth, E, rho): every law, pre-stretches 1.001-1.5, depths
+# 0.1-15 mm, soft and stiff, gravity on and off; the default run checks the first three.
+REFERENCE_TABLE = [
+    ("stick", 1.5, 6e-3, 1e4, 1000.0),
+    ("slip", 1.05, 0.1e-3, 1e6, 0.0),
+    ("rounded", 1.001, 6e-3, 1e4, 1000.0),
+    ("stick", 1.001, 0.1e-3, 1e6, 0.0),
+    ("stick", 1.001, 15e-3, 1e6, 1000.0),
+    ("stick", 1.05, 0.1e-3, 1e4, 1000.0),
+    ("stick", 1.05, 15e-3, 1e4, 0.0),
+    ("stick", 1.5, 15e-3, 1e6, 1000.0),
+    ("slip", 1.001, 6e-3, 1e6, 0.0),
+    ("slip", 1.001, 15e-3, 1e4, 0.0),
+    ("slip", 1.05, 15e-3, 1e6, 1000.0),
+    ("slip", 1.5, 0.1e-3, 1e4, 1000.0),
+    ("slip", 1.5, 15e-3, 1e4, 0.0),
+    ("rounded", 1.001, 15e-3, 1e6, 1000.0),
+    ("rounded", 1.05, 0.1e-3, 1e4, 1000.0),
+    ("rounded", 1.05, 6e-3, 1e6, 0.0),
+    ("rounded", 1.5, 0.1e-3, 1e6, 0.0),
+    ("rounded", 1.5, 6e-3, 1e4, 1000.0),
+]
+
+
+def _reference_check(rows):
+    from helpers import BATCH_PROFILES
+    from reference_scipy import reference_solve
+
+    for contact in ("stick", "slip", "rounded"):
+        mine = [r for r in rows if r[0] == contact]
+        if not mine:
+            continue
+        cases = mine + [mine[-1]] * (BATCH - len(mine))
+        sol = mj.solve(E=np.array([r[3] for r in cases]), h0=H0, depth=np.array([r[2] for r in cases]),
+                       contact=contact, rho=np.array([r[4] for r in cases]),
+                       prestretch=np.array([r[1] for r in cases]), profiles=BATCH_PROFILES[contact],
+                       throw=False)
+        for k, (_, lam, d, E, rho) in enumerate(mine):
+            ref = reference_solve(E, H0, d, contact, A, RE, rho, 9.81, tol=1e-10, prestretch=lam)
+            assert ref["success"], (contact, lam, d, E, rho)
+            assert bool(np.asarray(sol.success)[k]), (contact, lam, d, E, rho)
+            for name in ("force", "pressure"):
+                got, want = float(np.asarray(getattr(sol, name))[k]), ref[name]
+                assert abs(got / want - 1) < 1e-8, (contact, lam, d, E, rho, name, got, want)
+
+
+def test_matches_solve_bvp_on_every_law():
+    _reference_check(REFERENCE_TABLE[:3])
+
+
+@pytest.mark.slow
+def test_matches_solve_bvp_over_the_table():
+    _reference_check(REFERENCE_TABLE)
+
+
+def test_neohookean_tension_change_has_no_cancellation():
+    from fractions import Fraction
+
+    from membrane_jax import NeoHookean
+    from membrane_jax._material import Prestretched
+
+    def exact_T_s(s, p):
+        return s / p - 1 / (s * p) ** 3
+
+    lam = Fraction(21, 20)
+    law = Prestretched(NeoHookean(), float(lam))
+    for e_s, e_phi, de_s, de_phi in ((1e-9, -2e-9, 3e-9, 1e-9), (0.0, 0.0, 1e-12, -1e-12), (0.1, -0.05, 0.02, 0.01)):
+        s, p = lam * (1 + Fraction(e_s)), lam * (1 + Fraction(e_phi))
+        want = exact_T_s(s + lam * Fraction(de_s), p + lam * Fraction(de_phi)) - exact_T_s(s, p)
+        got = float(law.tension_s_change(e_s, e_phi, de_s, de_phi))
+        assert abs(got - float(want)) <= 1e-13 * abs(float(want)), (got, float(want))
