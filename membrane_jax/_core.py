@@ -682,8 +682,13 @@ _DIRECT, _THIN, _START, _PATH = 0, 1, 2, 3
 
 
 # The easy problem's depth / Re: deeper targets are reached along their loading path
-# (a fold on the way is found there, where the edge angle reaches pi/2).
+# (a fold on the way is found there, where the edge angle reaches pi/2). At most
+# `EASY_DEPTH_PER_RADIUS` punch radii: under a small punch the rounded edge's membrane
+# slides off and steepens much faster than the stuck one (measured, a/Re = 0.02,
+# pre-stretch 1.3-1.5: edge angle 0.84-0.88 rad at d = 2.5 a, folded at d = 4 a, where
+# the stuck membrane's is 0.93).
 EASY_DEPTH = 0.08
+EASY_DEPTH_PER_RADIUS = 1.0
 
 
 def path_problem(target: Problem, s, delta_start):
@@ -833,7 +838,7 @@ def target_problem(mesh: Mesh, a, delta, G, contact, prestretch=1.0):
         prestretch=prestretch,
     )
     x_direct = pack(nodes, P0, rho, target)
-    delta_start = jnp.minimum(delta, EASY_DEPTH)
+    delta_start = jnp.minimum(jnp.minimum(delta, EASY_DEPTH), EASY_DEPTH_PER_RADIUS * a)
     nodes0, P00, rho0, _ = cold_start(
         mesh, a, delta_start, 0.0 * G, contact, 0.0 * one, refined=False, prestretch=prestretch
     )

@@ -83,8 +83,10 @@ del _code, _name
 class Profiles(eqx.Module):
     """Distributions along the material radius, `0 <= R <= Re` (one row per case).
 
-    Under the punch (`R < R0`): stick, `lam = 1`, `T = 0`; slip and rounded, the
-    equibiaxial state `lam_s = lam_phi = a/R0`.
+    Under the punch (`R < R0`): stick, `lam = 1`, `T = 0` (with a pre-stretch
+    `T = C (1 - prestretch^-6)`, the flat state's tension); slip and rounded, the
+    equibiaxial state `lam_s = lam_phi = a/R0`. Stretches are measured from the
+    (pre-stretched) flat state; `R` is the radius there.
 
     **Fields:** `R` (m, material radius), `r` (m, deformed radius), `z` (m),
     `lam_s`, `lam_phi` (-), `T_s`, `T_phi` (N/m), `alpha` (rad).
@@ -112,7 +114,8 @@ class Solution(eqx.Module):
     - `R0`: material radius that ends at the punch edge (m); `a` for stick.
     - `edge_angle`: meridian angle `alpha(R0+)` (rad).
     - `edge_tension`: meridional tension `T_s(R0+)` (N/m).
-    - `lam_s0`, `lam_phi0`: stretches at `R0+` (-).
+    - `lam_s0`, `lam_phi0`: stretches at `R0+` (-), measured from the flat state (the
+      pre-stretched one when `prestretch > 1`; the total stretch is `prestretch` times).
     - `min_hoop_tension`: minimum of `T_phi` over `R0 <= R <= Re` (N/m), sampled
       densely; `wrinkled` is true where it is negative (the real membrane wrinkles).
     - `first_integral_error`: largest relative violation of the global vertical

@@ -145,6 +145,18 @@ def test_derivatives_dF_dE_is_F_over_E_and_dF_dprestretch_matches_differences():
     assert abs(float(dlam) / fd - 1.0) < 1e-6
 
 
+def test_scaling_law_with_gravity():
+    # F = C Re f(a/Re, d/Re, G, prestretch): the same C (E h0) and G give the same force,
+    # and scaling every length by s (rho by 1/s^2, to keep G) scales F by s.
+    def force(E, h0, depth, a, Re, rho):
+        return float(mj.solve(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, prestretch=1.1).force)
+
+    F = force(2e5, H0, 4e-3, A, RE, 1000.0)
+    assert abs(force(4e5, H0 / 2, 4e-3, A, RE, 1000.0) / F - 1) < 1e-11
+    s = 2.0
+    assert abs(force(2e5, H0, s * 4e-3, s * A, s * RE, 1000.0 / s**2) / (s * F) - 1) < 1e-9
+
+
 @pytest.mark.parametrize("bad", [0.99, 3.5, float("nan")])
 def test_prestretch_out_of_range_is_rejected_by_name(bad):
     with pytest.raises(ValueError, match="prestretch must be finite, >= 1 and <= 3"):
@@ -239,12 +251,16 @@ def test_joint_fit_refuses_data_that_fix_only_the_tension():
 
 # --------------------------------------------------------------------------- solve_bvp
 
-# (contact, prestretch, depth, E, rho): every law, pre-stretches 1.001-1.5, depths
-# 0.1-15 mm, soft and stiff, gravity on and off; the default run checks the first three.
+# (contact, prestretch, depth, E, rho[, a]): every law, pre-stretches 1.001-1.5, depths
+# 0.1-15 mm, soft and stiff, gravity on and off; the default run checks the first four.
+# The fourth, a small punch (a/Re = 0.02) 15 mm deep under a strong pre-stretch, has an
+# edge stretch of ~5 and an edge angle of 1.4 rad; its path must not start from a
+# rounded-edge problem that has folded (it was once reported `edge_folded`).
 REFERENCE_TABLE = [
     ("stick", 1.5, 6e-3, 1e4, 1000.0),
     ("slip", 1.05, 0.1e-3, 1e6, 0.0),
     ("rounded", 1.001, 6e-3, 1e4, 1000.0),
+    ("stick", 1.5, 15e-3, 1e6, 0.0, 1e-3),
     ("stick", 1.001, 0.1e-3, 1e6, 0.0),
     ("stick", 1.001, 15e-3, 1e6, 1000.0),
     ("stick", 1.05, 0.1e-3, 1e4, 1000.0),
@@ -272,12 +288,13 @@ def _reference_check(rows):
         if not mine:
             continue
         cases = mine + [mine[-1]] * (BATCH - len(mine))
+        radius = [r[5] if len(r) > 5 else A for r in cases]
         sol = mj.solve(E=np.array([r[3] for r in cases]), h0=H0, depth=np.array([r[2] for r in cases]),
-                       contact=contact, rho=np.array([r[4] for r in cases]),
+                       contact=contact, rho=np.array([r[4] for r in cases]), a=np.array(radius),
                        prestretch=np.array([r[1] for r in cases]), profiles=BATCH_PROFILES[contact],
                        throw=False)
-        for k, (_, lam, d, E, rho) in enumerate(mine):
-            ref = reference_solve(E, H0, d, contact, A, RE, rho, 9.81, tol=1e-10, prestretch=lam)
+        for k, (_, lam, d, E, rho, *_) in enumerate(mine):
+            ref = reference_solve(E, H0, d, contact, radius[k], RE, rho, 9.81, tol=1e-10, prestretch=lam)
             assert ref["success"], (contact, lam, d, E, rho)
             assert bool(np.asarray(sol.success)[k]), (contact, lam, d, E, rho)
             for name in ("force", "pressure"):
@@ -286,7 +303,7 @@ def _reference_check(rows):
 
 
 def test_matches_solve_bvp_on_every_law():
-    _reference_check(REFERENCE_TABLE[:3])
+    _reference_check(REFERENCE_TABLE[:4])
 
 
 @pytest.mark.slow
@@ -310,3 +327,15 @@ def test_neohookean_tension_change_has_no_cancellation():
         want = exact_T_s(s + lam * Fraction(de_s), p + lam * Fraction(de_phi)) - exact_T_s(s, p)
         got = float(law.tension_s_change(e_s, e_phi, de_s, de_phi))
         assert abs(got - float(want)) <= 1e-13 * abs(float(want)), (got, float(want))
+
+
+@pytest.mark.slow
+def test_joint_fit_with_a_depth_offset_and_a_robust_loss(stretched_curve):
+    # The contact point 0.2 mm off, one outlier: E, the pre-stretch and the offset recovered.
+    shift = 0.2e-3
+    F = stretched_curve.copy()
+    F[7] *= 1.3
+    r = mj.fit(FIT_DEPTH - shift, F, H0, fit_prestretch=True, depth_offset=True, loss="huber")
+    assert r.success, r.message
+    assert abs(r.E / 1e6 - 1) < 1e-3 and abs(r.prestretch - 1.05) < 1e-3
+    assert abs(r.depth_offset - shift) < 1e-6 and r.n_params == 3
