@@ -215,12 +215,15 @@ def _dense_batch(mesh, per_segment, a, delta, G, lp, contact, scale, pressure_sc
 
 
 _SI_INPUTS = ("E", "h0", "depth", "a", "Re", "rho", "g", "prestretch")
+_THIRD = 1.0 / 3.0
 
 
 def _nondimensional(xp, E, h0, depth, a, Re, rho, g, prestretch):
     """`(C, Re, a/Re, d/Re, G, prestretch)` per case (1-D), `C = E h0 / 3` (N/m),
     `G = rho g Re^2 / C`."""
-    C = E * h0 / 3.0
+    # Times the constant 1/3, not divided by 3: XLA turns a division by a constant into a
+    # product with its reciprocal, and the traced path must give the concrete one's bits.
+    C = E * h0 * _THIRD
     return C, Re, a / Re, depth / Re, rho * g * Re**2 / C, prestretch
 
 

@@ -115,3 +115,21 @@ def test_gravity_changes_shape_and_stretches_slightly(metrics, contact):
     m = _m(metrics, contact, 2)
     assert 0.02 < m["gravity_max_dz_over_d"] < 0.06
     assert 0.15 < m["gravity_force_change"] < 0.35
+
+
+@pytest.mark.parametrize("contact", _plot.CONTACTS)
+def test_prestretch_raises_the_force(data, contact):
+    """Beyond the paper: a pre-stretched membrane is stiffer at every pre-stretch drawn,
+    and the unstretched row is the unstretched curve."""
+    pc = data.contacts[contact].prestretch_curves
+    assert np.all(pc["success"])
+    assert list(pc["prestretch"]) == sorted(pc["prestretch"]) and pc["prestretch"][0] == 1.0
+    assert np.all(np.diff(pc["force"][:, 0]) > 0)
+    np.testing.assert_allclose(pc["force"][0], data.contacts[contact].depth_curve["force"], rtol=1e-12)
+
+
+def test_prestretch_figure_is_drawn(data, tmp_path):
+    (path,) = _plot.make_figures(data, str(tmp_path), ["prestretch"])
+    assert path.endswith(_plot.FIGURE_FILES["prestretch"])
+    with open(path, "rb") as fh:
+        assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
