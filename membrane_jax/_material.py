@@ -25,6 +25,14 @@ import jax.numpy as jnp
 from ._custom_types import Scalar
 
 
+# Nodes and weights of the 3-point Gauss-Legendre rule on [0, 1].
+_GAUSS_LEGENDRE_3 = (
+    (0.5 - 0.5 * 0.6**0.5, 5.0 / 18.0),
+    (0.5, 8.0 / 18.0),
+    (0.5 + 0.5 * 0.6**0.5, 5.0 / 18.0),
+)
+
+
 class AbstractMaterial(eqx.Module):
     """An incompressible hyperelastic membrane material.
 
@@ -79,12 +87,19 @@ class AbstractMaterial(eqx.Module):
     def tension_s_change(self, e_s: Scalar, e_phi: Scalar, de_s: Scalar, de_phi: Scalar) -> Scalar:
         """`T_s(e_s + de_s, e_phi + de_phi) - T_s(e_s, e_phi)` (/ C), the strain changes
         given on their own so that none of their digits is lost where both tensions are
-        large and close (a pre-stretched membrane at small depth). Generic version: the
-        difference of the two tensions, accurate to `~1e-16 T_s` absolute; `NeoHookean`
-        has a form without cancellation."""
+        large and close (a pre-stretched membrane at small depth). Generic version: for
+        changes below `1e-3` the gradient integrated along the change (3-point
+        Gauss-Legendre: error `~|de|^6`), otherwise the difference of the two tensions
+        (whose cancellation, `~1e-16 T_s / |T1 - T2|`, is then harmless); `NeoHookean`
+        has a closed form."""
         T1, _ = self.tensions_from_strains(e_s + de_s, e_phi + de_phi)
         T2, _ = self.tensions_from_strains(e_s, e_phi)
-        return T1 - T2
+        integral = 0.0
+        for t, weight in _GAUSS_LEGENDRE_3:
+            _, d_s, d_phi = self.tension_s_derivatives_from_strains(e_s + t * de_s, e_phi + t * de_phi)
+            integral = integral + weight * (d_s * de_s + d_phi * de_phi)
+        small = jnp.abs(de_s) + jnp.abs(de_phi) < 1e-3
+        return jnp.where(small, integral, T1 - T2)
 
     def hoop_minus_meridional(self, e_s: Scalar, e_phi: Scalar) -> Scalar:
         """`T_phi - T_s` (/ C) at the strains (`T_phi(s, p) = T_s(p, s)` for an isotropic

@@ -187,9 +187,10 @@ def test_a_prestretched_generic_material_solves():
     # the autodiff tensions (one more program: slow).
     from membrane_jax import MooneyRivlin
 
-    a = mj.solve(E=1e6, h0=H0, depth=6e-3, prestretch=1.1, material=MooneyRivlin(beta=0.0))
-    b = mj.solve(E=1e6, h0=H0, depth=6e-3, prestretch=1.1)
-    assert abs(float(a.force) / float(b.force) - 1) < 1e-9
+    depth = np.array([1e-6, 6e-3])  # 1 um: the tension changes must not cancel
+    a = mj.solve(E=1e6, h0=H0, depth=depth, prestretch=1.1, material=MooneyRivlin(beta=0.0))
+    b = mj.solve(E=1e6, h0=H0, depth=depth, prestretch=1.1)
+    np.testing.assert_allclose(np.asarray(a.force), np.asarray(b.force), rtol=1e-9)
 
 
 def test_sweep_has_a_prestretch_axis_with_solves_outcomes(table):
@@ -314,7 +315,7 @@ def test_matches_solve_bvp_over_the_table():
 def test_neohookean_tension_change_has_no_cancellation():
     from fractions import Fraction
 
-    from membrane_jax import NeoHookean
+    from membrane_jax import MooneyRivlin, NeoHookean
     from membrane_jax._material import Prestretched
 
     def exact_T_s(s, p):
@@ -327,6 +328,10 @@ def test_neohookean_tension_change_has_no_cancellation():
         want = exact_T_s(s + lam * Fraction(de_s), p + lam * Fraction(de_phi)) - exact_T_s(s, p)
         got = float(law.tension_s_change(e_s, e_phi, de_s, de_phi))
         assert abs(got - float(want)) <= 1e-13 * abs(float(want)), (got, float(want))
+        # The generic (autodiff) route of any material: Mooney-Rivlin with beta = 0.
+        generic = Prestretched(MooneyRivlin(beta=0.0), float(lam))
+        got = float(generic.tension_s_change(e_s, e_phi, de_s, de_phi))
+        assert abs(got - float(want)) <= 1e-11 * abs(float(want)), (got, float(want))
 
 
 @pytest.mark.slow
