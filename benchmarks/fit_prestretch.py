@@ -9,8 +9,8 @@ error of E and of `prestretch - 1`, the share of 95 % intervals that cover the t
 (E and pre-stretch), the median correlation of the two estimates, and the time per fit.
 A noise-free curve per pre-stretch checks exact recovery first.
 
-How long, on the 2-core CPU machine: ~2 min of compilation, then ~2-3 s per fit; the
-default (40 seeds x 4 pre-stretches) ~8 min, `--seeds 10` ~3 min.
+How long, on the 2-core CPU machine: ~2 min of compilation, then ~1 s per fit; the
+default (40 seeds x 4 pre-stretches) ~4 min, `--seeds 100` ~9 min.
 
 Where it writes: one line per pre-stretch as it goes, to stdout and to
 `benchmarks/results/fit_prestretch.txt` (`--out FILE` elsewhere, `--out -` for stdout
