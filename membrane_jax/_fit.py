@@ -640,11 +640,12 @@ def _failure_text(codes: np.ndarray, depth: np.ndarray) -> str:
 _FIT_TOP_SEGMENTS = 2048
 
 
-def _segments(a, Re, depth, h0, E, rho, g, contact) -> int:
+def _segments(a, Re, depth, h0, E, rho, g, contact, lp=1.0) -> int:
     C = E * h0 / 3.0
     G = rho * g * Re**2 / C
     n = depth.size
-    seg = segments_for(np.full(n, a / Re), depth / Re, np.full(n, G), contact)
+    T0 = 1.0 - float(lp) ** -6  # the flat neo-Hookean membrane's tension / C
+    seg = segments_for(np.full(n, a / Re), depth / Re, np.full(n, G), contact, T0)
     return int(np.max(seg))
 
 
@@ -770,7 +771,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     dscale = float(np.max(d))
     iterations = 0
     E_cur = E_guess
-    seg = _segments(a, Re, d, h0, E_cur, rho, g, contact)
+    seg = _segments(a, Re, d, h0, E_cur, rho, g, contact, lp_cur)
     args = (jnp.asarray(d_pad), h0, a, Re, rho, g, dscale)
     budget = max_steps
     for _ in range(math.ceil(max_steps / _STEPS_PER_ANCHOR) + 3):
@@ -803,7 +804,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
         if finite and not lp_new <= _validate.MAX_PRESTRETCH:
             return dict(fail=f"the fitted pre-stretch left the model's range (prestretch = {lp_new:.4g} > "
                         f"{_validate.MAX_PRESTRETCH:g})", iterations=iterations)
-        need = _segments(a, Re, d + delta_new, h0, E_new, rho, g, contact) if finite and E_new > 0 else seg
+        need = _segments(a, Re, d + delta_new, h0, E_new, rho, g, contact, lp_new) if finite and E_new > 0 else seg
         if ok_lanes and bool(conv) and need <= seg:
             J = np.asarray(J)[:n, :p]
             return unsorted(dict(E=E_new, delta=delta_new, F=np.asarray(Fm)[:n], J=J, iterations=iterations,
