@@ -28,6 +28,7 @@ import time
 
 import membrane_jax as mj
 import numpy as np
+from _report import Report
 from membrane_jax._fit import fit
 from membrane_jax._process import release_if_crowded
 
@@ -41,18 +42,12 @@ def forward(E, contact="stick", rho=0.0, n_segments=None):
     return np.asarray(mj.solve(E, H0, DEPTH, contact, rho=rho, **kw).force)
 
 
-_REPORT: list[str] = []
-_OUT = ["-"]
+_REPORT = Report()
 
 
 def say(line: str) -> None:
     """Print a line and rewrite the report file with every line so far."""
-    print(line, flush=True)
-    _REPORT.append(line)
-    if _OUT[0] != "-":
-        os.makedirs(os.path.dirname(os.path.abspath(_OUT[0])), exist_ok=True)
-        with open(_OUT[0], "w") as fh:
-            fh.write("\n".join(_REPORT) + "\n")
+    _REPORT.say(line)
 
 
 def coverage(curve, seeds, E, **kw):
@@ -80,7 +75,7 @@ def main() -> None:
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "fit_accuracy.txt"),
                    help="also write the report here ('-': stdout only)")
     args = p.parse_args()
-    _OUT[0] = args.out
+    _REPORT.path = args.out
     say(f"# python benchmarks/fit_accuracy.py {' '.join(sys.argv[1:])}".rstrip()
         + f", {datetime.datetime.now().isoformat(timespec='minutes')}")
     say(f"machine: {platform.machine()}, {os.cpu_count()} cores, membrane_jax {mj.__version__}, "

@@ -30,6 +30,7 @@ import time
 import jax
 import membrane_jax as mj
 import numpy as np
+from _report import Report
 from membrane_jax._process import release_if_crowded
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -37,18 +38,12 @@ E_TRUE, H0 = 1e6, 1e-3
 DEPTH = np.linspace(0.5e-3, 10e-3, 20)
 PRESTRETCHES = (1.01, 1.03, 1.1, 1.3)
 
-_REPORT: list[str] = []
-_OUT = ["-"]
+_REPORT = Report()
 
 
 def say(line: str) -> None:
     """Print a line and rewrite the report file with every line so far."""
-    print(line, flush=True)
-    _REPORT.append(line)
-    if _OUT[0] != "-":
-        os.makedirs(os.path.dirname(os.path.abspath(_OUT[0])), exist_ok=True)
-        with open(_OUT[0], "w") as fh:
-            fh.write("\n".join(_REPORT) + "\n")
+    _REPORT.say(line)
 
 
 def main() -> None:
@@ -56,7 +51,7 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=40)
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "fit_prestretch.txt"))
     args = p.parse_args()
-    _OUT[0] = args.out
+    _REPORT.path = args.out
     say(f"# fit_prestretch ({datetime.date.today()}, {platform.machine()}, {os.cpu_count()} cores, "
         f"JAX {jax.__version__})")
     say(f"E = {E_TRUE:g} Pa, h0 = {H0:g} m, stick, water; {DEPTH.size} depths "

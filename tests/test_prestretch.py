@@ -301,6 +301,11 @@ def _reference_check(rows):
             for name in ("force", "pressure"):
                 got, want = float(np.asarray(getattr(sol, name))[k]), ref[name]
                 assert abs(got / want - 1) < 1e-8, (contact, lam, d, E, rho, name, got, want)
+            # The edge state too (R0 moves for slip and rounded; stretches from the
+            # pre-stretched state).
+            for name, key in (("R0", "R0"), ("edge_angle", "alpha0"), ("lam_s0", "lam_s0"), ("lam_phi0", "lam_phi0")):
+                got, want = float(np.asarray(getattr(sol, name))[k]), ref[key]
+                assert abs(got - want) <= 1e-8 * max(abs(want), 1e-3), (contact, lam, d, E, rho, name, got, want)
 
 
 def test_matches_solve_bvp_on_every_law():
