@@ -34,6 +34,7 @@ _LAZY = {
     "solve": "_solve", "SolverError": "_solve",
     "sweep": "_sweep", "SweepResult": "_sweep",
     "fit": "_fit", "fit_batch": "_fit", "fit_contacts": "_fit", "fit_stiffness": "_fit",
+    "compare_contacts": "_fit",
     "plot_fit": "_fit", "FitResult": "_fit", "FitBatch": "_fit", "IdentifiabilityError": "_fit",
 }  # fmt: skip
 __all__ = sorted(

@@ -60,6 +60,7 @@ __all__ = [
     "fit",
     "fit_stiffness",
     "fit_contacts",
+    "compare_contacts",
     "fit_batch",
     "plot_fit",
     "check_data",
@@ -81,7 +82,7 @@ _Z975 = 1.959963984540054
 _E_REF = 1e6
 # Padded lengths of the depth vector: one compiled program serves every curve of up to
 # that many points (padded lanes get weight 0).
-_BUCKETS = (24, 48, 96, 192, 384, 768)
+_BUCKETS = (24, 32, 48, 64, 96, 192, 384, 768)
 
 # How far (|log G / G_a|, relative depth) an evaluation may be from its anchor and
 # still start from the anchor's tangent; the fit re-anchors when it moves further.
@@ -96,6 +97,25 @@ _STEPS_PER_ANCHOR = 8
 _GUESS_POINTS = 4
 
 HUBER_DELTA = 1.345  # 95 % efficiency at the normal distribution
+
+# Noise models of the force (`fit(noise=...)`): sigma_i = s (absolute), s F_i
+# (relative) or sqrt(s_abs^2 + (s_rel F_i)^2) (mixed), F_i the *model's* force at the
+# current estimate (weights from the data's noisy forces would bias the fit), the
+# scales estimated from the residuals.
+NOISE_MODELS = ("absolute", "relative", "mixed")
+DEFAULT_NOISE = "mixed"
+# A relative or mixed noise's model force is floored at this fraction of the largest
+# (a point the model puts at zero force would get an infinite weight).
+_RELATIVE_FLOOR = 1e-6
+# The reweighting (noise weights from the model, robust weights) has converged when no
+# parameter moved by more than this many standard errors in the last refit (or by
+# more than 10 `tol` where the standard errors are tiny: data without noise).
+_REWEIGHT_TOL = 1e-2
+# A robust fit lists as outliers the points it gave less than this fraction of their
+# weight (Huber: standardized residuals beyond 2 huber_delta robust standard deviations).
+OUTLIER_WEIGHT = 0.5
+# Methods of the 95 % interval of E (`fit(interval=...)`).
+INTERVALS = ("wald", "profile", "bootstrap")
 # Diagnostics: with MEMBRANE_JAX_FIT_VERBOSE set (at import), every Levenberg-Marquardt
 # step and every model evaluation (warm batch or sequence, Newton evaluations) is printed.
 _VERBOSE = bool(os.environ.get("MEMBRANE_JAX_FIT_VERBOSE"))
@@ -219,6 +239,18 @@ class FitResult:
     prestretch_ci95: tuple[float, float] = (math.nan, math.nan)
     correlation: float = math.nan
     condition: float = math.nan
+    noise: str = "absolute"
+    noise_abs: float = math.nan
+    noise_rel: float = math.nan
+    outliers: tuple[int, ...] = ()
+    offset_correlation: float = math.nan
+    interval: str = "wald"
+    intervals: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
+    log_likelihood: float = math.nan
+    aic: float = math.nan
+    bic: float = math.nan
+    n_bootstrap: int = 0
+    robust_weights: np.ndarray | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: E, E_stderr, E_ci95, rms, n_points, success, message, ..."""
@@ -255,6 +287,17 @@ class FitResult:
             "prestretch_ci95": [f(v) for v in self.prestretch_ci95],
             "correlation": f(self.correlation),
             "condition": f(self.condition),
+            "noise": self.noise,
+            "noise_abs": f(self.noise_abs),
+            "noise_rel": f(self.noise_rel),
+            "outliers": [int(i) for i in self.outliers],
+            "offset_correlation": f(self.offset_correlation),
+            "interval": self.interval,
+            "intervals": {k: [f(v) for v in ci] for k, ci in self.intervals.items()},
+            "log_likelihood": f(self.log_likelihood),
+            "aic": f(self.aic),
+            "bic": f(self.bic),
+            "n_bootstrap": int(self.n_bootstrap),
         }
 
     def summary(self) -> str:
@@ -263,16 +306,25 @@ class FitResult:
         def n(x, unit=""):
             return f"{x:.6g} {unit}".rstrip() if math.isfinite(x) else "n/a"
 
-        lines = [f"fit: contact = {self.contact}, loss = {self.loss}, n = {self.n_points}"]
+        lines = [f"fit: contact = {self.contact}, loss = {self.loss}, noise = {self.noise}, n = {self.n_points}"]
+        how = f"95 % {self.interval}"
         if self.h0 is not None:
             lo, hi = self.E_ci95
-            lines.append(f"  E          = {n(self.E, 'Pa')}  +- {n(self.E_stderr)}  (95 %: {n(lo)} .. {n(hi)})")
+            lines.append(f"  E          = {n(self.E, 'Pa')}  +- {n(self.E_stderr)}  ({how}: {n(lo)} .. {n(hi)})")
         lo, hi = self.stiffness_ci95
         lines.append(
-            f"  E*h0       = {n(self.stiffness, 'N/m')}  +- {n(self.stiffness_stderr)}  (95 %: {n(lo)} .. {n(hi)})"
+            f"  E*h0       = {n(self.stiffness, 'N/m')}  +- {n(self.stiffness_stderr)}  ({how}: {n(lo)} .. {n(hi)})"
         )
         if math.isfinite(self.depth_offset_stderr):
-            lines.append(f"  depth off. = {n(self.depth_offset, 'm')}  +- {n(self.depth_offset_stderr)}")
+            lines.append(f"  depth off. = {n(self.depth_offset, 'm')}  +- {n(self.depth_offset_stderr)}"
+                         f"  (correlation with E {self.offset_correlation:+.3f})")
+        scales = [f"absolute {n(self.noise_abs, 'N')}" if math.isfinite(self.noise_abs) else "",
+                  f"relative {100 * self.noise_rel:.3g} %" if math.isfinite(self.noise_rel) else ""]
+        if any(scales):
+            lines.append("  noise      = " + ", ".join(x for x in scales if x))
+        if self.outliers:
+            lines.append(f"  outliers   = points {', '.join(str(i) for i in self.outliers)} (0-based; "
+                         f"given less than {OUTLIER_WEIGHT:g} of their weight)")
         if math.isfinite(self.prestretch_stderr):
             lo, hi = self.prestretch_ci95
             lines.append(f"  prestretch = {n(self.prestretch)}  +- {n(self.prestretch_stderr)}  (95 %: {n(lo)} .. "
@@ -552,20 +604,24 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
         return done | ((state.num_steps > 0) & small), result
 
 
-def _lm_core(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
+def _lm_core(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
              cfg, use_offset, max_steps, tol, use_lp=False, outer_axis=None):
-    """Levenberg-Marquardt on `theta = (log(E/E_a), delta/dscale)`; one XLA program.
-    The anchor must be the solution at `theta0` (its first evaluation is free)."""
+    """Levenberg-Marquardt on `theta = (log(E/E_a), [delta/dscale], [lp])` from `theta0`;
+    one XLA program. `theta_a` is the anchor's point (where its first evaluation is
+    free; elsewhere every point starts from the anchor's tangent). `free` (p,) is 1 for
+    a fitted component and 0 for one held at its start (a profile of the others): as
+    data, so every such fit is the same program."""
 
     def fn(y, _):
         theta = y["theta"]
         # Value F, derivative J (implicit differentiation inside `curve_batch`): the
-        # linear map Levenberg-Marquardt builds is the plain matrix J, and the roots
-        # come back as aux (the anchor of the next call, the point to verify).
+        # linear map Levenberg-Marquardt builds is the plain matrix J (zero in the held
+        # components), and the roots come back as aux (the anchor of the next call,
+        # the point to verify).
         F, J, aux = _model(logE, jax.lax.stop_gradient(theta), anchor, depth, h0, a, Re, rho, g, dscale, lp0,
-                           cfg=cfg, use_offset=use_offset, use_lp=use_lp, theta_a=theta0,
+                           cfg=cfg, use_offset=use_offset, use_lp=use_lp, theta_a=theta_a,
                            outer_axis=outer_axis)
-        F_lin = F + J @ (theta - jax.lax.stop_gradient(theta))
+        F_lin = F + (J * free) @ (theta - jax.lax.stop_gradient(theta))
         return sw * (F_lin - force), (F, J, aux, jax.lax.stop_gradient(theta))
 
     solver = _LevenbergMarquardt(rtol=tol, atol=tol, verbose=_VERBOSE)
@@ -586,16 +642,16 @@ _lm_program = jax.jit(_lm_core, static_argnames=_STATIC)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
-def _lm_program_batch(theta0, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
+def _lm_program_batch(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
                       cfg, use_offset, max_steps, tol, use_lp=False):
     """`_lm_program` for many curves at once (leading axis of every argument but
     `a, Re, rho, g`): a `vmap` over curves whose solver branches are taken for all
     curves together; each curve converges (or not) on its own."""
     core = functools.partial(_lm_core, cfg=cfg, use_offset=use_offset, max_steps=max_steps, tol=tol,
                              use_lp=use_lp, outer_axis=CURVES)
-    axes = (0, 0, 0, 0, 0, 0, 0, None, None, None, None, 0, None)
-    return jax.vmap(core, in_axes=axes, axis_name=CURVES)(theta0, logE, anchor, depth, force, sw, h0, a, Re,
-                                                          rho, g, dscale, lp0)
+    axes = (0, 0, None, 0, 0, 0, 0, 0, 0, None, None, None, None, 0, None)
+    return jax.vmap(core, in_axes=axes, axis_name=CURVES)(theta0, theta_a, free, logE, anchor, depth, force, sw,
+                                                          h0, a, Re, rho, g, dscale, lp0)
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
@@ -687,11 +743,13 @@ _PRESTRETCH_STARTS = (1.002, 1.01, 1.03, 1.1, 1.3)
 
 
 def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_sigma,
-             max_steps, solve_rtol, tol, ref=None, prestretch=1.0, fit_prestretch=False):
+             max_steps, solve_rtol, tol, ref=None, prestretch=1.0, fit_prestretch=False, warm=None):
     """A weighted least-squares fit (no robust loss); returns a dict of raw results.
 
     `prestretch`: the membrane's pre-stretch, or with `fit_prestretch` the start of the
-    fitted one (None: the best of `_PRESTRETCH_STARTS`)."""
+    fitted one (None: the best of `_PRESTRETCH_STARTS`). `warm`: the `"warm"` entry of
+    an earlier fit of the same depths (its point and roots), where this fit starts
+    (a reweighted refit: no cold-start sequence)."""
     n = d.size
     # Sorted by depth: the cold-start sequence warm-starts each point from the last.
     order = np.argsort(d, kind="stable")
@@ -720,7 +778,11 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     anchor_seg = 0
     refresh = False
     lp_cur = 1.0 if prestretch is None else float(prestretch)
-    if E0 is None:
+    delta = 0.0
+    if warm is not None:
+        E_guess, delta, lp_cur = warm["E"], warm["delta"], warm["lp"]
+        anchor, anchor_seg = warm["anchor"], warm["seg"]
+    elif E0 is None:
         seg_ref = _segments(a, Re, d_pad, h0, _E_REF, 0.0, 0.0, contact)
         if ref is None:
             if gravity:
@@ -767,7 +829,6 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     else:
         E_guess = float(E0)
 
-    delta = 0.0
     dscale = float(np.max(d))
     iterations = 0
     E_cur = E_guess
@@ -789,7 +850,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
         anchor = jax.tree_util.tree_map(np.asarray, anchor)
         theta0 = jnp.asarray([0.0] + ([delta / dscale] if depth_offset else []) + ([0.0] if fit_prestretch else []))
         theta, Fm, J, new_anchor, conv, steps = _lm_program(
-            theta0, logE, anchor, args[0], jnp.asarray(F_pad), jnp.asarray(sw_pad), *args[1:],
+            theta0, theta0, jnp.ones(p), logE, anchor, args[0], jnp.asarray(F_pad), jnp.asarray(sw_pad), *args[1:],
             jnp.asarray(lp_cur), cfg=cfg, use_offset=bool(depth_offset), use_lp=bool(fit_prestretch),
             max_steps=min(_STEPS_PER_ANCHOR, max_steps), tol=tol)
         iterations += int(steps)
@@ -808,7 +869,8 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
         if ok_lanes and bool(conv) and need <= seg:
             J = np.asarray(J)[:n, :p]
             return unsorted(dict(E=E_new, delta=delta_new, F=np.asarray(Fm)[:n], J=J, iterations=iterations,
-                                 converged=True, n_segments=seg, note="", ref=ref, lp=lp_new))
+                                 converged=True, n_segments=seg, note="", ref=ref, lp=lp_new,
+                                 warm=dict(anchor=new_anchor, seg=seg, E=E_new, delta=delta_new, lp=lp_new)))
         if fit_prestretch and ok_lanes and not bool(conv) and not _separable(np.asarray(J)[:n, :p], w):
             # Wandering along a valley that the data do not close: stop here.
             return unsorted(dict(fail=PRESTRETCH_NOT_IDENTIFIED, iterations=iterations, E=math.nan,
@@ -842,7 +904,14 @@ def _separable(J: np.ndarray, w: np.ndarray) -> bool:
 
 
 def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth_offset, loss,
-            absolute_sigma, iterations_extra=0, robust_note="", prestretch=1.0, fit_prestretch=False):
+            absolute_sigma, iterations_extra=0, robust_note="", prestretch=1.0, fit_prestretch=False,
+            noise="absolute", info=None):
+    """The `FitResult` of a raw fit. `w`: the final weights (noise times robust times
+    the user's); `info`: the reweighting's `w_noise` (weights without the robust
+    factors), `q` (a mixed noise's `s_abs^2 / s_rel^2`, N^2) and, for a robust fit,
+    `z` (standardized residuals), `s` (their robust scale) and `k` (Huber's threshold)."""
+    info = info or {}
+    w_noise = info.get("w_noise", w)
     n = int(np.count_nonzero(w > 0))
     p = 1 + bool(depth_offset) + bool(fit_prestretch)
     dof = n - p
@@ -861,7 +930,7 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
             iterations=raw.get("iterations", 0) + iterations_extra, success=False, message=raw["fail"],
             contact=contact, h0=h0 if h0_known else None, a=a, Re=Re, rho=rho, g=g, loss=loss,
             weights=w, covariance=np.full((p, p), nan), depth=d, force=F,
-            fitted_force=np.full_like(F, nan), residuals=np.full_like(F, nan), n_segments=0)
+            fitted_force=np.full_like(F, nan), residuals=np.full_like(F, nan), n_segments=0, noise=noise)
     E, delta, Ff, J = raw["E"], raw["delta"], raw["F"], raw["J"]
     r = F - Ff
     used = w > 0
@@ -886,8 +955,22 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
         message = (message + "; " if message else "") + (
             f"warning: the force decreases with depth at {drops} of {max(n - 1, 1)} steps "
             "(non-monotone data; the model's force always increases with depth)")
+    robust = "z" in info
     if absolute_sigma:
         s2 = 1.0
+    elif robust and dof > 0 and determined:
+        # Huber's covariance of an M-estimate (his correction K for p/n):
+        # K^2 s^2 [sum psi^2 / (n - p)] / [mean psi']^2 (J^T W_noise J)^-1.
+        u = info["z"][used] / info["s"]
+        k_h = info["k"]
+        psi, dpsi = np.clip(u, -k_h, k_h), (np.abs(u) <= k_h).astype(float)
+        m = max(float(np.mean(dpsi)), 1.0 / n)
+        K = 1.0 + p / n * float(np.var(dpsi)) / m**2
+        s2 = K**2 * info["s"] ** 2 * float(np.sum(psi**2)) / dof / m**2
+        try:
+            cov = np.linalg.inv(Jp.T @ (w_noise[:, None] * Jp))
+        except np.linalg.LinAlgError:
+            cov, determined = np.full((p, p), nan), False
     else:
         s2 = wrss / dof if dof > 0 else nan
     cov = cov * s2
@@ -918,8 +1001,40 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
                          prestretch_ci95=(1.0 + (lp - 1.0) * math.exp(-t * se_u), 1.0 + (lp - 1.0) * math.exp(t * se_u)))
     if robust_note:
         message = (message + "; " if message else "") + robust_note
+    # The noise scales: sigma_i^2 = scale^2 v_i with v_i = 1 (absolute), F_i^2
+    # (relative) or q + F_i^2 (mixed); the robust scale for a robust fit.
+    scale = info["s"] if robust else math.sqrt(s2) if (math.isfinite(s2) and not absolute_sigma) else nan
+    noise_fields = dict(noise=noise, noise_abs=nan, noise_rel=nan)
+    if noise == "absolute":
+        noise_fields["noise_abs"] = scale
+    elif noise == "relative":
+        noise_fields["noise_rel"] = scale
+    elif noise == "mixed":
+        noise_fields.update(noise_rel=scale, noise_abs=scale * math.sqrt(info.get("q", 0.0)))
+    if robust:
+        weight_share = np.ones_like(F)
+        np.divide(w, w_noise, out=weight_share, where=w_noise > 0)
+        noise_fields["outliers"] = tuple(int(i) for i in np.flatnonzero(used & (weight_share < OUTLIER_WEIGHT)))
+        noise_fields["robust_weights"] = weight_share
+    if depth_offset and determined and cov[0, 0] > 0 and cov[1, 1] > 0:
+        noise_fields["offset_correlation"] = float(cov[0, 1] / math.sqrt(cov[0, 0] * cov[1, 1]))
+    # Gaussian log-likelihood with sigma_i^2 = scale^2 / w_noise_i (the scale at its
+    # maximum-likelihood value unless absolute), and the information criteria; the
+    # noise scale(s) count as parameters.
+    un = w_noise > 0
+    wr2 = float(np.sum(w_noise[un] * r[un] ** 2))
+    log_w = float(np.sum(np.log(w_noise[un])))
+    if absolute_sigma:
+        loglik = -0.5 * (n * math.log(2 * math.pi) - log_w + wr2)
+        k_par = p
+    else:
+        loglik = -0.5 * (n * math.log(2 * math.pi * max(wr2 / n, 1e-300)) - log_w + n)
+        k_par = p + (2 if noise == "mixed" else 1)
+    noise_fields.update(log_likelihood=loglik, aic=2 * k_par - 2 * loglik, bic=k_par * math.log(n) - 2 * loglik,
+                        intervals={"wald": (E * ci_log[0], E * ci_log[1]) if h0_known else
+                                   (S * ci_log[0], S * ci_log[1])})
     return FitResult(
-        **lp_fields,
+        **lp_fields, **noise_fields,
         E=E if h0_known else nan,
         E_stderr=E * se_log if h0_known else nan,
         E_ci95=(E * ci_log[0], E * ci_log[1]) if h0_known else (nan, nan),
@@ -933,9 +1048,305 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
         covariance=cov, depth=d, force=F, fitted_force=Ff, residuals=r, n_segments=int(raw["n_segments"]))
 
 
+def _mad(z: np.ndarray) -> float:
+    """The normal-consistent median absolute deviation of `z` (about its median)."""
+    return 1.4826 * float(np.median(np.abs(z - np.median(z))))
+
+
+def _noise_shape(noise: str, Fm: np.ndarray, q: float) -> np.ndarray:
+    """The variance shape `v_i` (`sigma_i^2 = scale^2 v_i`) at the model forces `Fm` (N)."""
+    if noise in ("absolute", "sigma"):
+        return np.ones_like(Fm)
+    F2 = np.maximum(Fm**2, (_RELATIVE_FLOOR * float(np.max(np.abs(Fm)))) ** 2)
+    return F2 if noise == "relative" else q + F2
+
+
+def _mixed_ratio(r: np.ndarray, Fm: np.ndarray, c: np.ndarray) -> float:
+    """Maximum-likelihood `q = s_abs^2 / s_rel^2` (N^2) of the mixed noise
+    `sigma_i^2 = b (q + F_i^2)` from residuals `r`, model forces `Fm` and case weights
+    `c` (the user's times the robust ones), with `b` profiled out: a grid over `log q`
+    from far below the smallest `F^2` (relative noise) to far above the largest
+    (absolute), refined by golden section."""
+    use = c > 0
+    r, c = r[use], c[use]
+    F2 = np.maximum(Fm[use] ** 2, (_RELATIVE_FLOOR * float(np.max(np.abs(Fm)))) ** 2)
+
+    def nll(lq):
+        v = math.exp(lq) + F2
+        b = max(float(np.sum(c * r**2 / v) / np.sum(c)), 1e-300)
+        return float(np.sum(c * np.log(b * v)))
+
+    lo, hi = math.log(float(np.min(F2)) * 1e-6), math.log(float(np.max(F2)) * 1e4)
+    grid = np.linspace(lo, hi, 41)
+    k = int(np.argmin([nll(x) for x in grid]))
+    x0, x1 = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    phi = (math.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(30):
+        a_, b_ = x1 - phi * (x1 - x0), x0 + phi * (x1 - x0)
+        if nll(a_) < nll(b_):
+            x1 = b_
+        else:
+            x0 = a_
+    return math.exp(0.5 * (x0 + x1))
+
+
+def _theta_of(raw: dict, dscale: float, depth_offset: bool, fit_prestretch: bool) -> np.ndarray:
+    """A raw fit's point in the coordinates of its Jacobian: `(log E, [delta/dscale],
+    [log(prestretch - 1)])`."""
+    th = [math.log(raw["E"])]
+    if depth_offset:
+        th.append(raw["delta"] / dscale)
+    if fit_prestretch:
+        th.append(math.log(raw["lp"] - 1.0))
+    return np.asarray(th)
+
+
+def _settled(old: dict, new: dict, F: np.ndarray, w: np.ndarray, dscale: float, *, depth_offset, fit_prestretch,
+             tol) -> bool:
+    """Whether a refit moved every parameter by at most `_REWEIGHT_TOL` of its standard
+    error (or 10 `tol`, for data without noise)."""
+    step = np.abs(_theta_of(new, dscale, depth_offset, fit_prestretch)
+                  - _theta_of(old, dscale, depth_offset, fit_prestretch))
+    J = new["J"]
+    dof = int(np.count_nonzero(w > 0)) - J.shape[1]
+    with np.errstate(all="ignore"):
+        try:
+            var = np.diag(np.linalg.inv(J.T @ (w[:, None] * J))) * float(np.sum(w * (F - new["F"]) ** 2)) / max(dof, 1)
+        except np.linalg.LinAlgError:
+            var = np.zeros(J.shape[1])
+    se = np.sqrt(np.where(np.isfinite(var) & (var > 0), var, 0.0))
+    return bool(np.all(step <= np.maximum(_REWEIGHT_TOL * se, 10.0 * tol)))
+
+
+def _reweighted(d, F, w_base, *, noise, loss, huber_delta, max_reweight, E0, kw):
+    """The fit under a noise model and a loss: a weighted least-squares fit, then
+    refits with the weights `w_base / v(F_model)` (noise) times Huber's `min(1, k s/|z|)`
+    (robust, `z` the standardized residuals, `s` their MAD scale) until no parameter
+    moves (`_settled`); each refit starts from the last one's point and roots.
+
+    **Returns:** `(raw, w, info, note)`: the raw fit, its final weights, the `info` of
+    `_finish`, and a note on the reweighting (`raw` has `fail` when it did not converge)."""
+    info = dict(w_noise=w_base)
+    if noise in ("relative", "mixed"):
+        # The first fit weighs by the data's forces (floored at 1 % of the largest):
+        # near the answer, so that the refits (weights from the model) are short.
+        F_start = np.maximum(np.abs(F), 0.01 * float(np.max(np.abs(F))))
+        raw = _one_fit(d, F, w_base / F_start**2, E0=E0, **kw)
+    else:
+        raw = _one_fit(d, F, w_base, E0=E0, **kw)
+    if "fail" in raw or (noise in ("absolute", "sigma") and loss == "linear"):
+        return raw, w_base, info, ""
+    dscale = float(np.max(d))
+    flags = dict(depth_offset=kw["depth_offset"], fit_prestretch=kw["fit_prestretch"])
+    used = w_base > 0
+    u = np.ones_like(F)
+    q = 0.0
+    steps = int(raw["iterations"])
+
+    def weights(raw, u):
+        Fm = raw["F"]
+        r = F - Fm
+        q_ = _mixed_ratio(r, Fm, w_base * u) if noise == "mixed" else 0.0
+        w_noise = w_base / _noise_shape(noise, Fm, q_)
+        info = dict(w_noise=w_noise, q=q_)
+        if loss == "huber":
+            z = np.sqrt(w_noise) * r
+            s = _mad(z[used])
+            if s > 0:
+                u = np.minimum(1.0, huber_delta * s / np.maximum(np.abs(z), 1e-300))
+                info.update(z=z, s=s, k=huber_delta)
+        return w_noise * u, u, info
+
+    what = " and ".join(x for x in (f"{noise} noise" if noise not in ("absolute", "sigma") else "",
+                                    "Huber loss" if loss == "huber" else "") if x)
+    for it in range(max_reweight):
+        w, u, info = weights(raw, u)
+        kw_it = dict(kw, prestretch=raw.get("lp", kw["prestretch"]))
+        if "warm" in raw:
+            new = _one_fit(d, F, w, E0=None, warm=raw["warm"], **kw_it)
+        else:
+            new = _one_fit(d, F, w, E0=None, ref=raw.get("ref"), **kw_it)
+        steps += int(new.get("iterations", 0))
+        if "fail" in new:
+            new["iterations"] = steps
+            return new, w, info, ""
+        done = _settled(raw, new, F, w, dscale, tol=kw["tol"], **flags)
+        raw = new
+        if done:
+            break
+    else:
+        return (dict(fail=f"the reweighting ({what}) did not converge in {max_reweight} refits: the weights "
+                     "still move the estimate (a curve the noise model or the model does not describe)",
+                     iterations=steps, E=raw["E"], delta=raw["delta"], lp=raw.get("lp")), w, info, "")
+    raw["iterations"] = steps
+    w, _, info = weights(raw, u)
+    return raw, w, info, f"{what}: reweighting converged in {it + 1} refit(s)"
+
+
+def _sorted_setup(d, F, w):
+    """The sorted, padded arrays of `_one_fit`: `(order, d_pad, F_pad, sw_pad)`."""
+    n = d.size
+    order = np.argsort(d, kind="stable")
+    nb = _bucket(n)
+    ds, Fs, ws = d[order], F[order], w[order]
+    fscale = float(np.sqrt(np.mean(ws * Fs**2)))
+    return (order, _pad(ds, nb, float(np.max(ds))), _pad(Fs, nb, 0.0),
+            _pad(10.0 * np.sqrt(ws) / fscale, nb, 0.0))
+
+
+def _held_fit(d, F, w, warm, E_held, *, h0, contact, a, Re, rho, g, depth_offset, fit_prestretch, solve_rtol,
+              tol, max_steps):
+    """The fit with `E` held at `E_held` (the other parameters free), started from the
+    point and roots `warm`: `(ok, F_model, warm)`, one run of the LM program."""
+    order, d_pad, F_pad, sw_pad = _sorted_setup(d, F, w)
+    n = d.size
+    p = 1 + bool(depth_offset) + bool(fit_prestretch)
+    dscale = float(np.max(d))
+    nuis = ([warm["delta"] / dscale] if depth_offset else []) + ([0.0] if fit_prestretch else [])
+    theta0 = jnp.asarray([0.0] + nuis)
+    theta_a = jnp.asarray([math.log(warm["E"] / E_held)] + nuis)
+    free = jnp.asarray([0.0] + [1.0] * (p - 1))
+    lp_a = float(warm["lp"])
+    theta, Fm, _, new_anchor, conv, _ = _lm_program(
+        theta0, theta_a, free, jnp.asarray(math.log(E_held)), jax.tree_util.tree_map(np.asarray, warm["anchor"]),
+        jnp.asarray(d_pad), jnp.asarray(F_pad), jnp.asarray(sw_pad), h0, a, Re, rho, g, dscale, jnp.asarray(lp_a),
+        cfg=_curve_config(contact, warm["seg"], solve_rtol), use_offset=bool(depth_offset),
+        use_lp=bool(fit_prestretch), max_steps=max_steps, tol=tol)
+    theta = np.asarray(theta)
+    codes = np.asarray(new_anchor[0].result)[:n]
+    ok = bool(conv) and bool(np.all(codes[w[order] > 0] == RESULTS.successful)) and bool(np.all(np.isfinite(theta)))
+    delta = float(theta[1]) * dscale if depth_offset else 0.0
+    lp = 1.0 + (lp_a - 1.0) * math.exp(float(theta[-1])) if fit_prestretch else lp_a
+    Fu = np.empty(n)
+    Fu[order] = np.asarray(Fm)[:n]
+    return ok, Fu, dict(anchor=new_anchor, seg=warm["seg"], E=E_held, delta=delta, lp=lp)
+
+
+def _profile_interval(res: FitResult, raw: dict, w: np.ndarray, kw: dict) -> tuple[tuple[float, float], str]:
+    """The 95 % profile-likelihood interval of `log E`: where the weighted residual sum of
+    squares, minimised over the other parameters at fixed `E`, has risen by `t^2 c`
+    (`t` the quantile of the Wald interval, `c` the Wald covariance's scale, so that for
+    a linear model both intervals agree). Each bound by the secant method on the signed
+    root `sqrt(Delta RSS / c)`, which is linear in `log E` for a linear model.
+
+    **Returns:** `((lo, hi)` as factors on `E`, a note (empty, or why a bound is NaN))."""
+    d, F = res.depth, res.force
+    rss_min = float(np.sum(w * res.residuals**2))
+    J = raw["J"].copy()
+    try:
+        inv00 = float(np.linalg.inv(J.T @ (w[:, None] * J))[0, 0])
+    except np.linalg.LinAlgError:
+        return (math.nan, math.nan), "profile: singular Jacobian"
+    var00 = float(res.covariance[0, 0])
+    c = var00 / inv00
+    t = _Z975 if kw["absolute_sigma"] else t_quantile_975(res.dof)
+    se = math.sqrt(var00)
+    if not (math.isfinite(c) and c > 0 and math.isfinite(t)):
+        return (math.nan, math.nan), "profile: no residual degrees of freedom"
+    held = {k: kw[k] for k in ("h0", "contact", "a", "Re", "rho", "g", "depth_offset", "fit_prestretch",
+                               "solve_rtol", "tol")}
+    psi_hat = math.log(raw["E"])
+    bounds = []
+    for sgn in (-1.0, 1.0):
+        tau0, r0, tau1 = 0.0, 0.0, t * se
+        warm = raw["warm"]
+        ok_side = False
+        for _ in range(10):
+            ok, Fm, warm_new = _held_fit(d, F, w, warm, math.exp(psi_hat + sgn * tau1), max_steps=_STEPS_PER_ANCHOR,
+                                         **held)
+            if not ok:
+                break
+            warm = warm_new
+            r1 = math.sqrt(max(float(np.sum(w * (F - Fm) ** 2)) - rss_min, 0.0) / c)
+            if abs(r1 - t) <= 2e-4 * t:
+                ok_side = True
+                break
+            slope = (r1 - r0) / (tau1 - tau0)
+            tau_next = tau1 + (t - r1) / slope if slope > 0 else 2.0 * tau1
+            tau0, r0, tau1 = tau1, r1, min(max(tau_next, 0.25 * tau1), 4.0 * tau1)
+        bounds.append(math.exp(sgn * tau1) if ok_side else math.nan)
+    note = "" if all(map(math.isfinite, bounds)) else "profile: a bound could not be found (a held fit failed)"
+    return (bounds[0], bounds[1]), note
+
+
+# Bootstrap replicates per compiled batch (the last is padded with copies).
+_BOOT_CHUNK = 32
+
+
+def _bootstrap_interval(res: FitResult, raw: dict, w: np.ndarray, info: dict, kw: dict, n_boot: int,
+                        seed: int) -> tuple[tuple[float, float], int, str]:
+    """The 95 % bootstrap percentile interval of `log E`: `n_boot` curves made from the
+    fitted forces plus standardized, leverage-corrected residuals (outliers left out)
+    drawn with replacement and scaled by each point's noise, each refitted with the
+    fit's final weights; all replicates of a chunk in one `vmap`-ed program, from the
+    fit's point and roots. A robust fit's replicates keep its final (robust) weights
+    and draw from its non-outlier residuals rescaled to its robust scale.
+
+    **Returns:** `((lo, hi)` as factors on `E`, replicates used, a note)."""
+    d, F, Fm = res.depth, res.force, res.fitted_force
+    n = d.size
+    w_noise = info.get("w_noise", w)
+    used = w > 0
+    J = raw["J"]
+    p = J.shape[1]
+    try:
+        Ainv = np.linalg.inv(J.T @ (w[:, None] * J))
+    except np.linalg.LinAlgError:
+        return (math.nan, math.nan), 0, "bootstrap: singular Jacobian"
+    lev = np.clip(w * np.einsum("ij,jk,ik->i", J, Ainv, J), 0.0, 0.99)
+    e = np.sqrt(w_noise) * (F - Fm) / np.sqrt(1.0 - lev)
+    pool_mask = used & (w_noise > 0)
+    if res.outliers:
+        pool_mask[list(res.outliers)] = False
+    pool = e[pool_mask] - np.mean(e[pool_mask])
+    if "s" in info:
+        # A robust fit: the pool (outliers left out) is rescaled to the robust scale of
+        # the noise, which leaving the outliers out would otherwise shrink.
+        pool = pool * (info["s"] / max(float(np.sqrt(np.mean(pool**2))), 1e-300))
+    rng = np.random.default_rng(seed)
+    draws = rng.choice(pool, size=(n_boot, n), replace=True)
+    with np.errstate(divide="ignore"):
+        sd = np.where(w_noise > 0, 1.0 / np.sqrt(np.where(w_noise > 0, w_noise, 1.0)), 0.0)
+    F_star = Fm[None, :] + draws * sd[None, :]
+    F_star[:, ~used] = F[~used]
+    order, d_pad, _, sw_pad = _sorted_setup(d, F, w)
+    nb = d_pad.size
+    warm = raw["warm"]
+    anchor = jax.tree_util.tree_map(np.asarray, warm["anchor"])
+    dscale = float(np.max(d))
+    depth_offset, fit_prestretch = kw["depth_offset"], kw["fit_prestretch"]
+    th = [0.0] + ([warm["delta"] / dscale] if depth_offset else []) + ([0.0] if fit_prestretch else [])
+    m = _BOOT_CHUNK
+    tile = lambda v: jnp.asarray(np.broadcast_to(np.asarray(v), (m, *np.shape(v))))  # noqa: E731
+    anchor_b = jax.tree_util.tree_map(tile, anchor)
+    cfg = _curve_config(kw["contact"], warm["seg"], kw["solve_rtol"])
+    logE = []
+    for k in range(0, n_boot, m):
+        rows = F_star[k:k + m]
+        rows = np.concatenate([rows, np.repeat(rows[-1:], m - rows.shape[0], axis=0)])
+        F_pad = np.stack([_pad(row[order], nb, 0.0) for row in rows])
+        theta, _, _, new_anchor, conv, _ = _lm_program_batch(
+            tile(th), tile(th), jnp.ones(p), tile(math.log(warm["E"])), anchor_b, tile(d_pad), jnp.asarray(F_pad),
+            tile(sw_pad), tile(kw["h0"]), kw["a"], kw["Re"], kw["rho"], kw["g"], tile(dscale),
+            jnp.asarray(float(warm["lp"])), cfg=cfg, use_offset=bool(depth_offset), use_lp=bool(fit_prestretch),
+            max_steps=2 * _STEPS_PER_ANCHOR, tol=kw["tol"])
+        theta, conv = np.asarray(theta), np.asarray(conv)
+        codes = np.asarray(new_anchor[0].result)[:, :n]
+        ok = conv & np.all((codes == RESULTS.successful) | ~used[order][None, :], axis=1)
+        take = min(m, n_boot - k)
+        logE.extend(float(theta[i, 0]) for i in range(take) if ok[i] and np.isfinite(theta[i, 0]))
+    n_ok = len(logE)
+    if n_ok < 0.9 * n_boot:
+        return (math.nan, math.nan), n_ok, (f"bootstrap: only {n_ok} of {n_boot} replicates converged; "
+                                            "no interval")
+    lo, hi = np.quantile(np.asarray(logE), [0.025, 0.975])
+    note = "" if n_ok == n_boot else f"bootstrap: {n_boot - n_ok} of {n_boot} replicates did not converge (left out)"
+    return (math.exp(float(lo)), math.exp(float(hi))), n_ok, note
+
+
 def _fit_impl(depth, force, *, h0, h0_known, contact, a, Re, rho, g, sigma, weights, absolute_sigma,
               depth_offset, loss, huber_delta, E0, max_steps, solve_rtol, tol, max_reweight,
-              prestretch=1.0, fit_prestretch=False):
+              prestretch=1.0, fit_prestretch=False, noise=None, interval="wald", bootstrap=200, seed=0):
     contact = _validate.check_contact(contact)
     p = 1 + bool(depth_offset) + bool(fit_prestretch)
     d, F, w = check_data(depth, force, sigma, weights, n_params=p, allow_zero_depth=depth_offset)
@@ -951,46 +1362,61 @@ def _fit_impl(depth, force, *, h0, h0_known, contact, a, Re, rho, g, sigma, weig
         raise ValueError(f"E0 must be finite and > 0 Pa; got {E0!r}")
     if loss not in ("linear", "huber"):
         raise ValueError(f"loss must be 'linear' or 'huber'; got {loss!r}")
+    noise = _check_noise(noise, sigma)
+    if interval not in INTERVALS:
+        raise ValueError(f"interval must be one of {', '.join(INTERVALS)}; got {interval!r}")
+    if interval == "bootstrap" and not (isinstance(bootstrap, (int, np.integer)) and 20 <= bootstrap <= 100_000):
+        raise ValueError(f"bootstrap must be an integer number of replicates, 20 to 100000; got {bootstrap!r}")
+    if not (isinstance(max_reweight, (int, np.integer)) and max_reweight >= 1):
+        raise ValueError(f"max_reweight must be an integer >= 1; got {max_reweight!r}")
     kw = dict(h0=h0, contact=contact, a=a, Re=Re, rho=rho, g=g, depth_offset=depth_offset,
               absolute_sigma=absolute_sigma, max_steps=max_steps, solve_rtol=solve_rtol, tol=tol,
               prestretch=prestretch, fit_prestretch=bool(fit_prestretch))
     fin = dict(h0=h0, h0_known=h0_known, contact=contact, a=a, Re=Re, rho=rho, g=g,
                depth_offset=depth_offset, loss=loss, absolute_sigma=absolute_sigma,
-               prestretch=prestretch, fit_prestretch=bool(fit_prestretch))
-    raw = _one_fit(d, F, w, E0=E0, **kw)
-    if loss == "linear" or "fail" in raw:
-        return _finish(raw, d, F, w, w, **fin)
-    # Huber loss by iteratively reweighted least squares: w_i = min(1, k s / |r_i|),
-    # s a robust (MAD) scale of the weighted residuals.
-    extra = 0
-    w_rob = w
-    note = ""
-    for it in range(max_reweight):
-        r = np.sqrt(w) * (F - raw["F"])
-        used = w > 0
-        s = 1.4826 * float(np.median(np.abs(r[used] - np.median(r[used]))))
-        if not s > 0:
-            note = f"robust: residual scale is zero after {it} reweighting(s)"
-            break
-        u = np.minimum(1.0, huber_delta * s / np.maximum(np.abs(r), 1e-300))
-        w_new = w * u
-        extra += int(raw["iterations"])
-        E_prev = raw["E"]
-        cheap = not (rho * g > 0 or depth_offset or fit_prestretch)
-        if fit_prestretch:
-            kw["prestretch"] = raw["lp"]
-        raw = _one_fit(d, F, w_new, E0=None if cheap else raw["E"], ref=raw.get("ref"), **kw)
-        w_rob = w_new
-        if "fail" in raw:
-            break
-        if abs(raw["E"] / E_prev - 1) < 1e-9:
-            note = f"robust: Huber IRLS converged in {it + 1} reweighting(s)"
-            break
+               prestretch=prestretch, fit_prestretch=bool(fit_prestretch), noise=noise)
+    raw, w_fit, info, note = _reweighted(d, F, w, noise=noise, loss=loss, huber_delta=huber_delta,
+                                         max_reweight=max_reweight, E0=E0, kw=kw)
+    res = _finish(raw, d, F, w_fit, w, robust_note=note, info=info, **fin)
+    if not res.success or interval == "wald":
+        return res
+    if "warm" not in raw:
+        # A closed-form fit (no gravity, no offset): the roots of its reference are
+        # the anchor of the held fits and the replicates.
+        raw = dict(raw, warm=_closed_form_warm(raw, d, F, w_fit, kw))
+    if interval == "profile":
+        factors, why = _profile_interval(res, raw, w_fit, kw)
+        extra = {}
     else:
-        note = f"robust: Huber IRLS stopped after {max_reweight} reweightings"
-    res = _finish(raw, d, F, w_rob, w, iterations_extra=extra if "fail" not in raw else 0,
-                  robust_note=note, **fin)
-    return res
+        factors, n_ok, why = _bootstrap_interval(res, raw, w_fit, info, kw, int(bootstrap), int(seed))
+        extra = dict(n_bootstrap=n_ok)
+    E_ci = (res.E * factors[0], res.E * factors[1]) if h0_known else (math.nan, math.nan)
+    S_ci = (res.stiffness * factors[0], res.stiffness * factors[1])
+    message = res.message + ("; " + why if why else "")
+    return dataclasses.replace(res, E_ci95=E_ci, stiffness_ci95=S_ci, interval=interval, message=message,
+                               intervals={**res.intervals, interval: E_ci if h0_known else S_ci}, **extra)
+
+
+def _closed_form_warm(raw: dict, d, F, w, kw) -> dict:
+    """The `warm` point of a closed-form fit: a cold-start sequence at its modulus."""
+    order, d_pad, _, _ = _sorted_setup(d, F, w)
+    seg = int(raw["n_segments"])
+    cfg = _curve_config(kw["contact"], seg, kw["solve_rtol"])
+    lp = float(raw.get("lp", 1.0) or 1.0)
+    anchor = _sequential_curve(cfg, d_pad, raw["E"], kw["h0"], kw["a"], kw["Re"], kw["rho"], kw["g"],
+                               verify=False, lp=lp)
+    return dict(anchor=jax.device_get(anchor), seg=seg, E=raw["E"], delta=0.0, lp=lp)
+
+
+def _check_noise(noise: Any, sigma: Any) -> str:
+    """The noise model: `noise`, or `DEFAULT_NOISE` for None; `"sigma"` when a `sigma`
+    is given (it overrides)."""
+    if noise is not None and noise not in NOISE_MODELS:
+        raise ValueError(f"noise must be one of {', '.join(NOISE_MODELS)} (or None: {DEFAULT_NOISE}); "
+                         f"got {noise!r}")
+    if sigma is not None:
+        return "sigma"
+    return DEFAULT_NOISE if noise is None else noise
 
 
 def fit(
@@ -1017,6 +1443,10 @@ def fit(
     max_reweight: int = 20,
     prestretch: float | None = 1.0,
     fit_prestretch: bool = False,
+    noise: str | None = None,
+    interval: str = "wald",
+    bootstrap: int = 200,
+    seed: int = 0,
 ) -> FitResult:
     """Fit Young's modulus `E` to a force-depth curve (weighted least squares in `log E`).
 
@@ -1027,14 +1457,29 @@ def fit(
       `fit_stiffness` when `h0` is unknown).
     - `contact`: "stick", "slip" or "rounded" (see `fit_contacts` for both laws).
     - `a`, `Re`, `rho`, `g`: as in `solve`; `rho = 0` or `g = 0` switches gravity off.
-    - `sigma`: per-point standard deviations of the force (N); `weights`: per-point
-      weights (multiply `1/sigma^2`). A zero weight drops a point.
+    - `noise`: the noise model of the force, "relative" (standard deviation
+      proportional to the model's force: load-cell and gain errors; the default, None),
+      "absolute" (constant) or "mixed" (`sqrt(s_abs^2 + (s_rel F)^2)`, a floor plus a
+      relative part). The scales are estimated from the residuals (reported as
+      `noise_abs` in N and `noise_rel`); the weights come from the model's forces at
+      the estimate, by reweighting until no parameter moves.
+    - `sigma`: per-point standard deviations of the force (N); it overrides `noise`
+      (reported as noise "sigma"). `weights`: per-point weights (multiply the noise
+      model's). A zero weight drops a point.
     - `absolute_sigma`: take `sigma` as absolute (covariance `(J^T W J)^-1`, normal
       quantile) instead of relative (scaled by the residual variance, t quantile).
     - `depth_offset`: also fit `delta` with model depth = depth + delta (unknown
       contact point); depths >= 0 are then allowed.
     - `loss`: "linear" (least squares) or "huber" (robust, by iterative reweighting,
-      threshold `huber_delta` robust standard deviations).
+      threshold `huber_delta` robust standard deviations of the standardized
+      residuals, with every noise model). A reweighting that has not converged after
+      `max_reweight` refits is a failure. Points given less than `OUTLIER_WEIGHT` of
+      their weight are listed in `outliers`.
+    - `interval`: the method of the 95 % interval of `E`: "wald" (t quantile on
+      `log E`, the default), "profile" (profile likelihood: the other parameters
+      refitted at each trial `E`; follows a curved `E`-offset valley) or "bootstrap"
+      (`bootstrap` residual-bootstrap replicates, vectorized, drawn with `seed`).
+      `intervals` holds every interval computed.
     - `E0`: start Levenberg-Marquardt from this modulus; default (None) is the
       scaling-law cold start, which is the exact answer without gravity.
     - `fit_h0`: asking for `h0` too raises `IdentifiabilityError` (see its message).
@@ -1064,7 +1509,8 @@ def fit(
                      sigma=sigma, weights=weights, absolute_sigma=absolute_sigma,
                      depth_offset=depth_offset, loss=loss, huber_delta=huber_delta, E0=E0,
                      max_steps=max_steps, solve_rtol=solve_rtol, tol=tol, max_reweight=max_reweight,
-                     prestretch=prestretch, fit_prestretch=fit_prestretch)
+                     prestretch=prestretch, fit_prestretch=fit_prestretch, noise=noise, interval=interval,
+                     bootstrap=bootstrap, seed=seed)
 
 
 # A thickness used only to carry the stiffness through the solver (the nondimensional
@@ -1097,7 +1543,7 @@ def fit_stiffness(
 def _fit_defaults(kwargs: dict[str, Any]) -> dict[str, Any]:
     out = dict(sigma=None, weights=None, absolute_sigma=False, depth_offset=False, loss="linear",
                huber_delta=HUBER_DELTA, max_steps=64, solve_rtol=1e-10, tol=1e-8, max_reweight=20,
-               prestretch=1.0, fit_prestretch=False)
+               prestretch=1.0, fit_prestretch=False, noise=None, interval="wald", bootstrap=200, seed=0)
     unknown = set(kwargs) - set(out)
     if unknown:
         raise TypeError(f"unexpected keyword argument(s): {', '.join(sorted(unknown))}")
@@ -1127,16 +1573,53 @@ def fit_contacts(
     return out
 
 
+# Akaike differences (Burnham & Anderson): below 2 the data cannot tell two models
+# apart; beyond 10 the worse one has essentially no support.
+AIC_INDISTINCT = 2.0
+AIC_DECISIVE = 10.0
+
+
+def compare_contacts(results: dict[str, FitResult]) -> dict[str, Any]:
+    """Which contact law the data support: the Akaike information criterion of each
+    successful fit (same data, same noise model), their differences from the best, and
+    a verdict.
+
+    **Returns:** `{"best": contact or None, "delta_aic": {contact: AIC - min AIC},
+    "verdict": text}`; the verdict says the data cannot tell the laws apart when the
+    difference is below `AIC_INDISTINCT` (2), prefer one weakly below `AIC_DECISIVE`
+    (10), and clearly beyond.
+    """
+    ok = {c: r for c, r in results.items() if r.success and math.isfinite(r.aic)}
+    if len(ok) < 2:
+        return dict(best=None, delta_aic={}, verdict="fewer than two successful fits: no comparison")
+    best = min(ok, key=lambda c: ok[c].aic)
+    delta = {c: ok[c].aic - ok[best].aic for c in ok}
+    gap = min(v for c, v in delta.items() if c != best)
+    if gap < AIC_INDISTINCT:
+        verdict = (f"the data cannot tell the contact laws apart (AIC differs by {gap:.2g} < "
+                   f"{AIC_INDISTINCT:g}); report both")
+    elif gap < AIC_DECISIVE:
+        verdict = f"{best} is preferred, weakly (AIC lower by {gap:.3g}; decisive beyond {AIC_DECISIVE:g})"
+    else:
+        verdict = f"{best} is clearly preferred (AIC lower by {gap:.3g} > {AIC_DECISIVE:g})"
+    return dict(best=best, delta_aic=delta, verdict=verdict)
+
+
 def format_contacts(results: dict[str, FitResult]) -> str:
-    """A side-by-side table of fits under different contact laws."""
+    """A side-by-side table of fits under different contact laws, with their
+    log-likelihoods and AIC, and the verdict of `compare_contacts`."""
     known = all(r.h0 is not None for r in results.values())
     name, unit = ("E", "Pa") if known else ("E*h0", "N/m")
-    head = f"{'contact':<8} {name + ' [' + unit + ']':>14} {'stderr':>11} {'95 % interval':>25} {'rms [N]':>11}  ok"
+    head = (f"{'contact':<8} {name + ' [' + unit + ']':>14} {'stderr':>11} {'95 % interval':>25} {'rms [N]':>11} "
+            f"{'log L':>10} {'AIC':>10} {'dAIC':>7}  ok")
     lines = [head]
+    cmp = compare_contacts(results)
     for c, r in results.items():
         v, se, ci = (r.E, r.E_stderr, r.E_ci95) if known else (r.stiffness, r.stiffness_stderr, r.stiffness_ci95)
-        lines.append(f"{c:<8} {v:>14.6g} {se:>11.3g} {ci[0]:>12.6g}..{ci[1]:<12.6g} {r.rms:>11.3g}  "
-                     f"{'yes' if r.success else 'NO: ' + r.message}")
+        dA = cmp["delta_aic"].get(c, math.nan)
+        lines.append(f"{c:<8} {v:>14.6g} {se:>11.3g} {ci[0]:>12.6g}..{ci[1]:<12.6g} {r.rms:>11.3g} "
+                     f"{r.log_likelihood:>10.2f} {r.aic:>10.2f} {dA:>7.2f}  {'yes' if r.success else 'NO: ' + r.message}")
+    lines.append(f"contact law: {cmp['verdict']}")
     return "\n".join(lines)
 
 
@@ -1262,7 +1745,7 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
                 anchor = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *anchors)
             theta0 = jnp.zeros((len(padded), p))
             theta, Fm, J, new_anchor, conv, steps = _lm_program_batch(
-                theta0, jnp.log(jnp.asarray(E)), anchor, jnp.asarray(d_pad),
+                theta0, theta0, jnp.ones(p), jnp.log(jnp.asarray(E)), anchor, jnp.asarray(d_pad),
                 jnp.asarray(np.stack([prep[i]["F_pad"] for i in padded])),
                 jnp.asarray(np.stack([prep[i]["sw"] for i in padded])), jnp.asarray(h0), a, Re, rho, g,
                 jnp.asarray([prep[i]["dscale"] for i in padded]), jnp.asarray(1.0),
@@ -1363,7 +1846,8 @@ def fit_batch(
             return _bad_input_result(e, contact, q["h0"] if known else None, opts["loss"])
 
     vector = (vectorize and opts["loss"] == "linear" and E0 is None and len(prepared) > 1
-              and opts["prestretch"] == 1.0 and not opts["fit_prestretch"])
+              and opts["prestretch"] == 1.0 and not opts["fit_prestretch"] and opts["interval"] == "wald"
+              and (sigmas is not None or _check_noise(opts["noise"], None) == "absolute"))
     if vector:
         g_ = {k: float(_validate.check_parameters(E=_E_REF, h0=1e-3, depth=1e-3, contact=contact,
                                                    **geometry)[k]) for k in ("a", "Re", "rho", "g")}
@@ -1378,7 +1862,8 @@ def fit_batch(
                 E_start = None if raw is None else raw["hint"][0]
                 results[i] = alone(i, E_start)
             else:
-                results[i] = _finish(raw, q["d"], q["F"], q["w"], q["w"], h0=q["h0"], **fin)
+                results[i] = _finish(raw, q["d"], q["F"], q["w"], q["w"], h0=q["h0"],
+                                     noise="absolute" if q["sigma"] is None else "sigma", **fin)
     for i in prepared:
         if results[i] is None:
             results[i] = alone(i, E0)
@@ -1428,6 +1913,10 @@ def plot_fit(results: FitResult | dict[str, FitResult], path: str | os.PathLike[
                 lab = f"{c}: E*h0 = {r.stiffness:.4g} N/m"
             ax.plot(r.depth[order] * 1e3, r.fitted_force[order], "-", label=lab)
             axr.plot(r.depth[order] * 1e3, r.residuals[order], ".-", label=c)
+            if r.outliers:
+                k = list(r.outliers)
+                ax.plot(r.depth[k] * 1e3, r.force[k], "x", ms=9, mew=2, color="tab:red",
+                        label=f"{c}: outliers ({len(k)}, down-weighted)")
         else:
             ax.plot([], [], " ", label=f"{c}: fit failed")
     axr.axhline(0.0, color="0.5", lw=0.8)

@@ -161,7 +161,7 @@ def test_huber_resists_outliers(curves):
     assert robust.success, robust.message
     assert abs(robust.E / 1e6 - 1) < 0.02
     assert abs(plain.E / 1e6 - 1) > 3 * abs(robust.E / 1e6 - 1)
-    assert robust.weights[11] < 0.2 and robust.weights[0] > 0.99
+    assert robust.robust_weights[11] < 0.2 and robust.robust_weights[0] > 0.99
 
 
 def test_sigma_and_zero_weight(curves):

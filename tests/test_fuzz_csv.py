@@ -518,7 +518,7 @@ CURVE_RANGE_BAD = {
     "sigma": [("0", "range"), ("-1", "range"), ("-0", "range"), ("1e-400", "range"),
               ("-1e-3", "range")],
 }
-UNKNOWN_CURVE_COLUMNS = ["time", "Force (N)", "d", "depth [m]", "E", "depth;force"]
+UNKNOWN_CURVE_COLUMNS = ["time", "Force/N", "d", "depth m", "E", "depth;force"]
 CURVE_MUTATIONS = [None] * 8 + ["dup", "unknown", "empty", "missing", "semicolon", "drop"]
 
 
@@ -827,6 +827,15 @@ def test_solve_cli_fuzzed_cases(case):
     solve_cli_case(*case)
 
 
+def loading_branch(columns: dict[str, list[float]]) -> dict[str, list[float]]:
+    """The rows the CLI fits: up to the first maximum depth if a smaller depth follows."""
+    depth = columns["depth"]
+    top = depth.index(max(depth))
+    if not any(d < depth[top] for d in depth[top + 1:]):
+        return columns
+    return {name: values[: top + 1] for name, values in columns.items()}
+
+
 @CLI_SETTINGS
 @given(spec=curve_files())
 def test_fit_cli_fuzzed_curves(spec):
@@ -835,7 +844,7 @@ def test_fit_cli_fuzzed_curves(spec):
     allow_zero = spec.extra["allow_zero"]
     expected = spec.outcome.ok
     if expected:
-        value = spec.outcome.value
+        value = loading_branch(spec.outcome.value)
         try:
             quietly(check_data, value["depth"], value["force"], value.get("sigma"),
                     n_params=2 if allow_zero else 1, allow_zero_depth=allow_zero)
@@ -905,7 +914,7 @@ HAND_PICKED_CURVES = [
     ("duplicate depth", b"Depth,depth,force\n0.001,0.001,0.1\n", "duplicate column(s) 'depth'"),
     ("no force", b"depth,sigma\n0.001,0.1\n", "no 'force' column"),
     ("no depth", b"force\n0.1\n", "no 'depth' column"),
-    ("unit in header", b"depth [m],force\n0.001,0.1\n", "unknown column(s) 'depth [m]'"),
+    ("unknown unit", b"depth [in],force\n0.001,0.1\n", "column 'depth [in]': unknown depth unit"),
     ("ragged", b"depth,force\n0.001,0.1\n0.002\n", "row 2 (line 3): expected 2 cells"),
     ("blank lines shift lines", b"depth,force\n\n\n0.001,x\n", "row 1 (line 4), column 'force'"),
     ("nan force", b"depth,force\n0.001,nan\n", "column 'force': 'nan' is not a finite"),
