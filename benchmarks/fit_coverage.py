@@ -5,7 +5,8 @@ geometry, on water; 25 depths from 0.5 to 10 mm as the device reads them, the co
 point 0.35 mm below the first reading, so an unknown depth offset is fitted), stick and
 slip, with two kinds of noise: relative (2 % of the force) and mixed (2 % of the force
 plus a floor of 0.5 % of the largest force), each clean and with two outliers (two
-random points scaled by 1.3 and 0.7, fitted with the Huber loss). Each curve is fitted
+random points scaled by 1.3 and 0.7, fitted with the Huber and with Tukey's bisquare
+loss). Each curve is fitted
 with the default noise model (mixed) and the profile-likelihood interval, which also
 reports the Wald interval; per configuration: fits that succeeded, the share of Wald and
 profile intervals that hold the true E, the median relative error of E and its ratio to
@@ -17,7 +18,7 @@ on the first `--bootstrap-curves` curves per configuration (slow on a CPU: ~1 s 
 replicate).
 
 How long, on the 2-core CPU machine: ~3 min of compilation, then ~5 s per curve; the
-default (50 seeds x 8 configurations, `--absolute 10`) ~45 min.
+default (50 seeds x 12 configurations, `--absolute 10`) ~70 min.
 
 Where it writes: one line per configuration as it goes, to stdout and to
 `benchmarks/results/fit_coverage.txt` (`--out FILE` elsewhere, `--out -` for stdout).
@@ -77,17 +78,16 @@ def main() -> None:
         f"JAX {jax.__version__})")
     say(f"E = {E_TRUE:g} Pa, h0 = {H0:g} m, water, depth offset {OFFSET * 1e3:g} mm fitted; {DEPTH.size} depths "
         f"{DEPTH[0] * 1e3:g}-{DEPTH[-1] * 1e3:g} mm; {args.seeds} seeds per configuration; fitted with the "
-        "default noise model (mixed), Huber loss where there are outliers")
+        "default noise model (mixed), robust losses where there are outliers")
     say("")
-    say("| contact | noise | outliers | ok | Wald covers | profile covers | E err median | bias / se | "
+    say("| contact | noise | outliers | loss | ok | Wald covers | profile covers | E err median | bias / se | "
         "outliers found | s/fit | absolute noise: covers, E err spread | bootstrap covers |")
-    say("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    say("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     totals = {"wald": [0, 0], "profile": [0, 0]}
     for contact in args.contacts.split(","):
         F0 = np.asarray(mj.solve(E=E_TRUE, h0=H0, depth=DEPTH + OFFSET, contact=contact).force)
         for noise in NOISES:
-            for outliers in (False, True):
-                loss = "huber" if outliers else "linear"
+            for outliers, loss in ((False, "linear"), (True, "huber"), (True, "tukey")):
                 ok = cov_w = cov_p = found = 0
                 err, se = [], []
                 t0 = time.perf_counter()
@@ -134,7 +134,7 @@ def main() -> None:
                     boot_text = f"{cov_b}/{n_b}"
                 e = np.asarray(err)
                 bias = np.median(e) / np.median(se) if e.size else float("nan")
-                say(f"| {contact} | {noise} | {2 if outliers else 0} | {ok}/{args.seeds} | {cov_w}/{ok} | "
+                say(f"| {contact} | {noise} | {2 if outliers else 0} | {loss} | {ok}/{args.seeds} | {cov_w}/{ok} | "
                     f"{cov_p}/{ok} | {np.median(e) if e.size else float('nan'):+.2%} | {bias:+.2f} | "
                     f"{f'{found}/{ok}' if outliers else '-'} | {per_fit:.1f} | {abs_text} | {boot_text} |")
                 release_if_crowded()

@@ -49,6 +49,8 @@ def say(line: str) -> None:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, default=40)
+    p.add_argument("--interval", default="wald", choices=("wald", "profile"),
+                   help="the interval of E whose coverage is counted (profile: also the Wald one)")
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "fit_prestretch.txt"))
     args = p.parse_args()
     _REPORT.path = args.out
@@ -58,21 +60,22 @@ def main() -> None:
         f"{DEPTH[0] * 1e3:g}-{DEPTH[-1] * 1e3:g} mm; 2 % relative noise, sigma = 0.02 F_true; "
         f"{args.seeds} seeds per pre-stretch")
     say("")
+    say(f"E interval: {args.interval}")
     say("| pre-stretch | exact: E err, lam err | ok / refused / failed | E err median (spread) | "
-        "lam-1 err median (spread) | E covered | lam covered | corr median | s/fit |")
-    say("|---|---|---|---|---|---|---|---|---|")
+        "lam-1 err median (spread) | E covered | E covered (Wald) | lam covered (Wald) | corr median | s/fit |")
+    say("|---|---|---|---|---|---|---|---|---|---|")
     for lam in PRESTRETCHES:
         F_true = np.asarray(mj.solve(E=E_TRUE, h0=H0, depth=DEPTH, prestretch=lam).force)
         exact = mj.fit(DEPTH, F_true, H0, fit_prestretch=True)
         exact_text = (f"{exact.E / E_TRUE - 1:.1e}, {exact.prestretch - lam:.1e}" if exact.success
                       else f"failed: {exact.message}")
         ok = refused = failed = 0
-        eE, eL, covE, covL, corr = [], [], 0, 0, []
+        eE, eL, covE, covL, covW, corr = [], [], 0, 0, 0, []
         t0 = time.perf_counter()
         for seed in range(args.seeds):
             rng = np.random.default_rng(seed)
             F = F_true * (1 + 0.02 * rng.standard_normal(F_true.size))
-            r = mj.fit(DEPTH, F, H0, sigma=0.02 * F_true, fit_prestretch=True)
+            r = mj.fit(DEPTH, F, H0, sigma=0.02 * F_true, fit_prestretch=True, interval=args.interval)
             if not r.success:
                 if "cannot be separated" in r.message:
                     refused += 1
@@ -84,6 +87,8 @@ def main() -> None:
             eE.append(r.E / E_TRUE - 1)
             eL.append((r.prestretch - 1) / (lam - 1) - 1)
             covE += r.E_ci95[0] <= E_TRUE <= r.E_ci95[1]
+            lo, hi = r.intervals["wald"]
+            covW += lo <= E_TRUE <= hi
             covL += r.prestretch_ci95[0] <= lam <= r.prestretch_ci95[1]
             corr.append(r.correlation)
         per_fit = (time.perf_counter() - t0) / max(1, args.seeds)
@@ -93,7 +98,7 @@ def main() -> None:
             return f"{np.median(v):+.2%} ({np.std(v):.2%})" if v.size else "n/a"
 
         say(f"| {lam:g} | {exact_text} | {ok} / {refused} / {failed} | {stat(eE)} | {stat(eL)} | "
-            f"{covE}/{ok} | {covL}/{ok} | {np.median(corr) if corr else float('nan'):+.3f} | {per_fit:.2f} |")
+            f"{covE}/{ok} | {covW}/{ok} | {covL}/{ok} | {np.median(corr) if corr else float('nan'):+.3f} | {per_fit:.2f} |")
         release_if_crowded()
     say("")
     say("Coverage counts the fits whose 95 % interval holds the true value; 'refused' fits "

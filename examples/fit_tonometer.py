@@ -8,8 +8,10 @@ depth at which the tip first touches is not known exactly, and a few readings ar
 spoiled. This script makes such a curve from the model itself (E = 0.5 MPa, h0 = 1 mm,
 the paper's punch and membrane; 1 % noise; the recorded depths start 0.4 mm late; two
 readings off by +30 % and -25 %), then fits `E` and the depth offset together with a
-robust (Huber) loss, which down-weights the outliers. Gravity is off here (`rho=0`,
-the fit's fastest path); for water under the membrane leave `rho` at its default 1000.
+robust (Huber) loss, which down-weights the outliers and lists them, under the default
+noise model (mixed: a floor plus a part proportional to the force), with the
+profile-likelihood interval of `E`. Gravity is off here (`rho=0`, the fit's fastest
+path); for water under the membrane leave `rho` at its default 1000.
 
 Writes `OUT_DIR/fit_tonometer.csv` (data, fitted force, robust weights),
 `OUT_DIR/fit_tonometer.png` (data, fit and residuals) and
@@ -42,15 +44,16 @@ def main(out_dir: str = "out") -> None:
     out.mkdir(parents=True, exist_ok=True)
     depth, force = measured_curve()
     # depth_offset=True: the model's depth is the recorded depth + an unknown offset.
-    res = mj.fit(depth, force, h0=H0, rho=0.0, depth_offset=True, loss="huber")
+    res = mj.fit(depth, force, h0=H0, rho=0.0, depth_offset=True, loss="huber", interval="profile")
     print(res.summary())
+    print(f"outliers (0-based points): {list(res.outliers)}")
     print(f"true values: E = {E_TRUE:.6g} Pa, depth offset = {OFFSET:.6g} m")
 
     mj.plot_fit(res, out / "fit_tonometer.png", title="tonometer curve: robust fit, unknown contact point")
     with open(out / "fit_tonometer.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["depth_recorded_m", "force_N", "fitted_force_N", "robust_weight"])
-        writer.writerows(zip(res.depth, res.force, res.fitted_force, res.weights, strict=True))
+        writer.writerows(zip(res.depth, res.force, res.fitted_force, res.robust_weights, strict=True))
     with open(out / "fit_tonometer.json", "w") as fh:
         json.dump(res.to_dict(), fh, indent=2)
     print(f"wrote {out / 'fit_tonometer.png'}, fit_tonometer.csv and fit_tonometer.json")

@@ -23,9 +23,18 @@ Data flow:
    point where the fit stops is re-verified with `solve`'s dense checks. The number
    of shooting segments is chosen once from concrete values and re-checked after
    convergence (a softer fitted modulus may need more).
-4. Uncertainty: `cov = s^2 (J^T W J)^-1` at the optimum (`s^2` the weighted residual
-   variance, or 1 with `absolute_sigma=True`), the 95 % interval from the Student t
-   quantile on `n - p` degrees of freedom, taken on `log E` (so it stays positive).
+4. Noise model and loss (`_reweighted`): with relative or mixed noise, or the Huber
+   loss, the fit is repeated with weights from the model's forces at the last estimate
+   (and Huber's weights of the standardized residuals), each refit started from the
+   last one's roots, until no parameter moves by more than 1 % of its standard error;
+   a reweighting that does not settle is a failure.
+5. Uncertainty: `cov = s^2 (J^T W J)^-1` at the optimum (`s^2` the weighted residual
+   variance, or 1 with `absolute_sigma=True`; Huber's M-estimate covariance for the
+   robust loss), the 95 % interval from the Student t quantile on `n - p` degrees of
+   freedom, taken on `log E` (so it stays positive). On request the profile-likelihood
+   interval (fits with `E` held, through the same compiled program: which parameters
+   are free is data) or a bootstrap percentile interval (replicates in one `vmap`-ed
+   program). docs/fitting.md has the statistics.
 
 Force data identify only `E h0` (docs/model.md): `fit` needs `h0`; `fit_stiffness` fits
 the membrane stiffness `E h0` (N/m) when `h0` is unknown; a joint `E`+`h0` fit is
@@ -97,6 +106,8 @@ _STEPS_PER_ANCHOR = 8
 _GUESS_POINTS = 4
 
 HUBER_DELTA = 1.345  # 95 % efficiency at the normal distribution
+TUKEY_C = 4.685  # Tukey's bisquare, 95 % efficiency at the normal distribution
+LOSSES = ("linear", "huber", "tukey")
 
 # Noise models of the force (`fit(noise=...)`): sigma_i = s (absolute), s F_i
 # (relative) or sqrt(s_abs^2 + (s_rel F_i)^2) (mixed), F_i the *model's* force at the
@@ -191,8 +202,9 @@ class FitResult:
       refits and robust reweightings.
     - `success`, `message`: whether the fit converged to a verified solution; why not.
     - `contact`, `h0`, `a`, `Re`, `rho`, `g`: the model the fit used.
-    - `loss`: "linear" or "huber"; `weights`: final per-point weights (robust weights
-      times the user's); `covariance`: of `(log E, delta)` (or `log E` alone).
+    - `loss`: "linear" or "huber"; `weights`: the final per-point weights of the
+      weighted least squares (1/N^2: the noise model's times the robust ones times the
+      user's); `covariance`: of `(log E, [delta], [log(prestretch - 1)])`.
     - `depth`, `force`, `fitted_force`, `residuals`: the data, the model at the
       optimum, and `force - fitted_force` (N).
     - `n_segments`: shooting segments used by the solver.
@@ -202,6 +214,24 @@ class FitResult:
     - `correlation`: the correlation of the estimates of `log E` and the pre-stretch
       (NaN unless fitted); `condition`: the condition number of `J^T W J` in the
       dimensionless parameters `(log E, [delta / max depth], [log(prestretch - 1)])`.
+    - `noise`: the noise model ("absolute", "relative", "mixed", or "sigma" when the
+      standard deviations were given); `noise_abs` (N) and `noise_rel` (-): its
+      estimated scales, sigma_i = `noise_abs`, `noise_rel * F_i` or
+      `sqrt(noise_abs^2 + (noise_rel F_i)^2)` with `F_i` the fitted force (NaN where
+      the model has no such part).
+    - `outliers`: indices (0-based, in the order of the data) of the points a robust
+      loss gave less than `OUTLIER_WEIGHT` of their weight; `robust_weights`: each
+      point's share of its weight under the robust loss (None without one).
+    - `offset_correlation`: the correlation of the estimates of `log E` and the depth
+      offset (NaN without an offset).
+    - `interval`: the method of `E_ci95` and `stiffness_ci95` ("wald", "profile",
+      "bootstrap"); `intervals`: method -> 95 % interval of `E` (Pa; of `E h0` in
+      N/m for `fit_stiffness`) for every method computed; `n_bootstrap`: bootstrap
+      replicates that converged.
+    - `log_likelihood`: the Gaussian log-likelihood of the data under the noise model
+      at its maximum-likelihood scale (with `absolute_sigma`, at the given sigma);
+      `aic`, `bic`: Akaike's and the Bayesian information criteria, counting the
+      noise scales as parameters (compare contact laws with `compare_contacts`).
     """
 
     E: float
@@ -912,7 +942,7 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
     `z` (standardized residuals), `s` (their robust scale) and `k` (Huber's threshold)."""
     info = info or {}
     w_noise = info.get("w_noise", w)
-    n = int(np.count_nonzero(w > 0))
+    n = int(np.count_nonzero(w_noise > 0))
     p = 1 + bool(depth_offset) + bool(fit_prestretch)
     dof = n - p
     nan = math.nan
@@ -933,7 +963,7 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
             fitted_force=np.full_like(F, nan), residuals=np.full_like(F, nan), n_segments=0, noise=noise)
     E, delta, Ff, J = raw["E"], raw["delta"], raw["F"], raw["J"]
     r = F - Ff
-    used = w > 0
+    used = w_noise > 0
     rms = float(np.sqrt(np.mean(r[used] ** 2)))
     wrss = float(np.sum(w * r**2))
     # J columns: dF/dlog E and dF/d(delta/dscale) -> convert the second to dF/d delta.
@@ -959,11 +989,18 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
     if absolute_sigma:
         s2 = 1.0
     elif robust and dof > 0 and determined:
-        # Huber's covariance of an M-estimate (his correction K for p/n):
+        # Huber's covariance of an M-estimate (his correction K for p/n; psi Huber's
+        # or Tukey's):
         # K^2 s^2 [sum psi^2 / (n - p)] / [mean psi']^2 (J^T W_noise J)^-1.
         u = info["z"][used] / info["s"]
         k_h = info["k"]
-        psi, dpsi = np.clip(u, -k_h, k_h), (np.abs(u) <= k_h).astype(float)
+        if info["psi"] == "huber":
+            psi, dpsi = np.clip(u, -k_h, k_h), (np.abs(u) <= k_h).astype(float)
+        else:
+            v = u / k_h
+            inside = np.abs(v) < 1.0
+            psi = np.where(inside, u * (1 - v**2) ** 2, 0.0)
+            dpsi = np.where(inside, (1 - v**2) * (1 - 5 * v**2), 0.0)
         m = max(float(np.mean(dpsi)), 1.0 / n)
         K = 1.0 + p / n * float(np.var(dpsi)) / m**2
         s2 = K**2 * info["s"] ** 2 * float(np.sum(psi**2)) / dof / m**2
@@ -974,6 +1011,17 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
     else:
         s2 = wrss / dof if dof > 0 else nan
     cov = cov * s2
+    if not (absolute_sigma or robust) and dof > 0 and determined:
+        # The noise model may be wrong, or its scales (a mixed noise's two) fitted to
+        # the same residuals: where the HC3 sandwich (heteroscedasticity-consistent,
+        # leverage-corrected) gives the larger variance of log E, it is used.
+        with np.errstate(all="ignore"):
+            Ainv = np.linalg.inv(A)
+            lev = np.clip(w * np.einsum("ij,jk,ik->i", Jp, Ainv, Jp), 0.0, 0.999)
+            g = (w * r / (1.0 - lev))[:, None] * Jp
+            hc3 = Ainv @ (g.T @ g) @ Ainv
+        if np.all(np.isfinite(hc3)) and hc3[0, 0] > cov[0, 0]:
+            cov = hc3
     if dof <= 0 and not absolute_sigma:
         message = (message + "; " if message else "") + (
             "as many parameters as points: no residual degrees of freedom, standard errors undefined")
@@ -1090,39 +1138,14 @@ def _mixed_ratio(r: np.ndarray, Fm: np.ndarray, c: np.ndarray) -> float:
     return math.exp(0.5 * (x0 + x1))
 
 
-def _theta_of(raw: dict, dscale: float, depth_offset: bool, fit_prestretch: bool) -> np.ndarray:
-    """A raw fit's point in the coordinates of its Jacobian: `(log E, [delta/dscale],
-    [log(prestretch - 1)])`."""
-    th = [math.log(raw["E"])]
-    if depth_offset:
-        th.append(raw["delta"] / dscale)
-    if fit_prestretch:
-        th.append(math.log(raw["lp"] - 1.0))
-    return np.asarray(th)
-
-
-def _settled(old: dict, new: dict, F: np.ndarray, w: np.ndarray, dscale: float, *, depth_offset, fit_prestretch,
-             tol) -> bool:
-    """Whether a refit moved every parameter by at most `_REWEIGHT_TOL` of its standard
-    error (or 10 `tol`, for data without noise)."""
-    step = np.abs(_theta_of(new, dscale, depth_offset, fit_prestretch)
-                  - _theta_of(old, dscale, depth_offset, fit_prestretch))
-    J = new["J"]
-    dof = int(np.count_nonzero(w > 0)) - J.shape[1]
-    with np.errstate(all="ignore"):
-        try:
-            var = np.diag(np.linalg.inv(J.T @ (w[:, None] * J))) * float(np.sum(w * (F - new["F"]) ** 2)) / max(dof, 1)
-        except np.linalg.LinAlgError:
-            var = np.zeros(J.shape[1])
-    se = np.sqrt(np.where(np.isfinite(var) & (var > 0), var, 0.0))
-    return bool(np.all(step <= np.maximum(_REWEIGHT_TOL * se, 10.0 * tol)))
-
-
 def _reweighted(d, F, w_base, *, noise, loss, huber_delta, max_reweight, E0, kw):
     """The fit under a noise model and a loss: a weighted least-squares fit, then
     refits with the weights `w_base / v(F_model)` (noise) times Huber's `min(1, k s/|z|)`
-    (robust, `z` the standardized residuals, `s` their MAD scale) until no parameter
-    moves (`_settled`); each refit starts from the last one's point and roots.
+    (robust, `z` the standardized residuals, `s` their MAD scale) until the weights at
+    the fitted point would move no parameter by more than `_REWEIGHT_TOL` standard
+    errors. Between refits the weights are iterated to their fixed point on the model
+    linearised at the last fit (its Jacobian; no solves), so that one refit usually
+    lands there; each refit starts from the last one's point and roots.
 
     **Returns:** `(raw, w, info, note)`: the raw fit, its final weights, the `info` of
     `_finish`, and a note on the reweighting (`raw` has `fail` when it did not converge)."""
@@ -1136,31 +1159,79 @@ def _reweighted(d, F, w_base, *, noise, loss, huber_delta, max_reweight, E0, kw)
         raw = _one_fit(d, F, w_base, E0=E0, **kw)
     if "fail" in raw or (noise in ("absolute", "sigma") and loss == "linear"):
         return raw, w_base, info, ""
-    dscale = float(np.max(d))
-    flags = dict(depth_offset=kw["depth_offset"], fit_prestretch=kw["fit_prestretch"])
     used = w_base > 0
     u = np.ones_like(F)
-    q = 0.0
     steps = int(raw["iterations"])
 
-    def weights(raw, u):
-        Fm = raw["F"]
+    stage = {"loss": "huber" if loss in ("huber", "tukey") else "linear", "s": None}
+
+    def weights(Fm, u):
+        """The weights at the model forces `Fm`: `(w, u, info)`."""
         r = F - Fm
         q_ = _mixed_ratio(r, Fm, w_base * u) if noise == "mixed" else 0.0
         w_noise = w_base / _noise_shape(noise, Fm, q_)
         info = dict(w_noise=w_noise, q=q_)
-        if loss == "huber":
+        if stage["loss"] != "linear":
             z = np.sqrt(w_noise) * r
-            s = _mad(z[used])
+            s = _mad(z[used]) if stage["s"] is None else stage["s"]
             if s > 0:
-                u = np.minimum(1.0, huber_delta * s / np.maximum(np.abs(z), 1e-300))
-                info.update(z=z, s=s, k=huber_delta)
+                if stage["loss"] == "huber":
+                    u = np.minimum(1.0, huber_delta * s / np.maximum(np.abs(z), 1e-300))
+                    info.update(z=z, s=s, k=huber_delta, psi="huber")
+                else:
+                    v = z / (TUKEY_C * s)
+                    u = np.where(np.abs(v) < 1.0, (1.0 - v**2) ** 2, 0.0)
+                    info.update(z=z, s=s, k=TUKEY_C, psi="tukey")
         return w_noise * u, u, info
 
+    def limit(J, w, r):
+        """How far a parameter may move and still count as settled."""
+        dof = max(int(np.count_nonzero(w > 0)) - J.shape[1], 1)
+        with np.errstate(all="ignore"):
+            try:
+                var = np.diag(np.linalg.inv(J.T @ (w[:, None] * J))) * float(np.sum(w * r**2)) / dof
+            except np.linalg.LinAlgError:
+                var = np.zeros(J.shape[1])
+        se = np.sqrt(np.where(np.isfinite(var) & (var > 0), var, 0.0))
+        return np.maximum(_REWEIGHT_TOL * se, 10.0 * kw["tol"])
+
+    def linear_step(raw, u):
+        """The reweighting's fixed point for the model linearised at `raw`'s point (no
+        solves): `(step in theta, w, u, info)`."""
+        J, Fm = raw["J"], raw["F"]
+        step = np.zeros(J.shape[1])
+        for _ in range(200):
+            w, u, info = weights(Fm + J @ step, u)
+            sw = np.sqrt(w)
+            new = np.linalg.lstsq(sw[:, None] * J, sw * (F - Fm), rcond=None)[0]
+            moved = np.abs(new - step)
+            step = new
+            if np.all(moved <= 1e-3 * limit(J, w, F - Fm - J @ step)):
+                break
+        return step, w, u, info
+
     what = " and ".join(x for x in (f"{noise} noise" if noise not in ("absolute", "sigma") else "",
-                                    "Huber loss" if loss == "huber" else "") if x)
-    for it in range(max_reweight):
-        w, u, info = weights(raw, u)
+                                    {"huber": "Huber loss", "tukey": "Tukey bisquare loss"}.get(loss, "")) if x)
+    refits = 0
+    while True:
+        # Settled when the weights at this point, reweighted to their fixed point on
+        # the linearised model, would move no parameter (a refit would stay put).
+        step, w, u, info = linear_step(raw, u)
+        if np.all(np.abs(step) <= limit(raw["J"], w, F - raw["F"])):
+            if loss == "tukey" and stage["loss"] == "huber":
+                # The redescending stage starts from the Huber estimate, with its
+                # robust scale held (a redescending loss from the least-squares start
+                # can lock onto the outliers).
+                stage.update(loss="tukey", s=info.get("s"))
+                if stage["s"] is None:
+                    break
+                continue
+            break
+        if refits == max_reweight:
+            return (dict(fail=f"the reweighting ({what}) did not converge in {max_reweight} refits: the weights "
+                         "still move the estimate (a curve the noise model or the model does not describe)",
+                         iterations=steps, E=raw["E"], delta=raw["delta"], lp=raw.get("lp")), w, info, "")
+        refits += 1
         kw_it = dict(kw, prestretch=raw.get("lp", kw["prestretch"]))
         if "warm" in raw:
             new = _one_fit(d, F, w, E0=None, warm=raw["warm"], **kw_it)
@@ -1170,17 +1241,10 @@ def _reweighted(d, F, w_base, *, noise, loss, huber_delta, max_reweight, E0, kw)
         if "fail" in new:
             new["iterations"] = steps
             return new, w, info, ""
-        done = _settled(raw, new, F, w, dscale, tol=kw["tol"], **flags)
         raw = new
-        if done:
-            break
-    else:
-        return (dict(fail=f"the reweighting ({what}) did not converge in {max_reweight} refits: the weights "
-                     "still move the estimate (a curve the noise model or the model does not describe)",
-                     iterations=steps, E=raw["E"], delta=raw["delta"], lp=raw.get("lp")), w, info, "")
     raw["iterations"] = steps
-    w, _, info = weights(raw, u)
-    return raw, w, info, f"{what}: reweighting converged in {it + 1} refit(s)"
+    w, _, info = weights(raw["F"], u)
+    return raw, w, info, f"{what}: reweighting converged in {refits} refit(s)"
 
 
 def _sorted_setup(d, F, w):
@@ -1360,15 +1424,15 @@ def _fit_impl(depth, force, *, h0, h0_known, contact, a, Re, rho, g, sigma, weig
     h0, a, Re, rho, g = (float(checked[k]) for k in ("h0", "a", "Re", "rho", "g"))
     if E0 is not None and not (np.isfinite(E0) and E0 > 0):
         raise ValueError(f"E0 must be finite and > 0 Pa; got {E0!r}")
-    if loss not in ("linear", "huber"):
-        raise ValueError(f"loss must be 'linear' or 'huber'; got {loss!r}")
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be 'linear', 'huber' or 'tukey'; got {loss!r}")
     noise = _check_noise(noise, sigma)
     if interval not in INTERVALS:
         raise ValueError(f"interval must be one of {', '.join(INTERVALS)}; got {interval!r}")
     if interval == "bootstrap" and not (isinstance(bootstrap, (int, np.integer)) and 20 <= bootstrap <= 100_000):
         raise ValueError(f"bootstrap must be an integer number of replicates, 20 to 100000; got {bootstrap!r}")
-    if not (isinstance(max_reweight, (int, np.integer)) and max_reweight >= 1):
-        raise ValueError(f"max_reweight must be an integer >= 1; got {max_reweight!r}")
+    if not (isinstance(max_reweight, (int, np.integer)) and max_reweight >= 0):
+        raise ValueError(f"max_reweight must be an integer >= 0; got {max_reweight!r}")
     kw = dict(h0=h0, contact=contact, a=a, Re=Re, rho=rho, g=g, depth_offset=depth_offset,
               absolute_sigma=absolute_sigma, max_steps=max_steps, solve_rtol=solve_rtol, tol=tol,
               prestretch=prestretch, fit_prestretch=bool(fit_prestretch))
@@ -1470,9 +1534,11 @@ def fit(
       quantile) instead of relative (scaled by the residual variance, t quantile).
     - `depth_offset`: also fit `delta` with model depth = depth + delta (unknown
       contact point); depths >= 0 are then allowed.
-    - `loss`: "linear" (least squares) or "huber" (robust, by iterative reweighting,
+    - `loss`: "linear" (least squares), "huber" (robust, by iterative reweighting,
       threshold `huber_delta` robust standard deviations of the standardized
-      residuals, with every noise model). A reweighting that has not converged after
+      residuals, with every noise model) or "tukey" (Tukey's bisquare, redescending:
+      gross outliers get weight 0; started from the Huber fit, whose robust scale it
+      keeps). A reweighting that has not converged after
       `max_reweight` refits is a failure. Points given less than `OUTLIER_WEIGHT` of
       their weight are listed in `outliers`.
     - `interval`: the method of the 95 % interval of `E`: "wald" (t quantile on
@@ -1823,8 +1889,8 @@ def fit_batch(
         try:
             if fit_h0:
                 raise IdentifiabilityError(JOINT_E_H0_MESSAGE)
-            if opts["loss"] not in ("linear", "huber"):
-                raise ValueError(f"loss must be 'linear' or 'huber'; got {opts['loss']!r}")
+            if opts["loss"] not in LOSSES:
+                raise ValueError(f"loss must be 'linear', 'huber' or 'tukey'; got {opts['loss']!r}")
             if E0 is not None and not (np.isfinite(E0) and E0 > 0):
                 raise ValueError(f"E0 must be finite and > 0 Pa; got {E0!r}")
             c = _validate.check_contact(contact)

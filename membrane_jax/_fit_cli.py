@@ -89,7 +89,11 @@ def add_fit_command(subparsers: Any) -> argparse.ArgumentParser:
                    "proportional to the force, both estimated), relative (proportional to the "
                    "model's force) or absolute (constant); a sigma column overrides it")
     p.add_argument("--robust", action="store_true",
-                   help="Huber loss: down-weights outliers and lists them (outlier_rows)")
+                   help="Huber loss (the same as --loss huber): down-weights outliers and lists "
+                   "them (outlier_rows)")
+    p.add_argument("--loss", choices=("linear", "huber", "tukey"), default=None,
+                   help="loss: linear (least squares, default), huber (robust) or tukey "
+                   "(Tukey's bisquare, redescending: gross outliers get no weight)")
     p.add_argument("--interval", choices=("wald", "profile", "bootstrap"), default=None,
                    help="95 %% interval of E: wald (default), profile (profile likelihood, "
                    "follows the curved E-offset valley) or bootstrap (see --bootstrap)")
@@ -484,7 +488,7 @@ def _fit_curve(args: argparse.Namespace, curve: Curve) -> dict[str, Any]:
 
     depth, force, sigma = curve.depth, curve.force, curve.sigma
     kw = dict(a=args.a, Re=args.Re, rho=args.rho, g=args.g, sigma=sigma, depth_offset=args.offset,
-              loss="huber" if args.robust else "linear", fit_prestretch=bool(args.fit_prestretch),
+              loss=args.loss or ("huber" if args.robust else "linear"), fit_prestretch=bool(args.fit_prestretch),
               noise=args.noise, seed=args.seed,
               interval=args.interval or ("bootstrap" if args.bootstrap is not None else "wald"),
               bootstrap=200 if args.bootstrap is None else args.bootstrap,
@@ -643,6 +647,8 @@ def run_fit(args: argparse.Namespace) -> int:
     files, a directory, or a file with a curve column give one report (or record) per
     curve and a closing summary (or a JSON list).
     """
+    if args.robust and args.loss not in (None, "huber"):
+        raise InputError(f"--robust is the Huber loss, but --loss is {args.loss}: give one of them")
     if args.bootstrap is not None:
         if args.interval not in (None, "bootstrap"):
             raise InputError(f"--bootstrap {args.bootstrap} asks for the bootstrap interval, but --interval "

@@ -102,5 +102,6 @@ def test_fit_tonometer_example(tmp_path):
     # the two spoiled readings get the smallest robust weights
     assert set(np.argsort(weights)[:2]) == {3, 8}
     assert weights[3] < 0.5 and weights[8] < 0.5
+    assert {3, 8} <= set(summary["outliers"]) and summary["interval"] == "profile"
     assert _is_png(tmp_path / "fit_tonometer.png")
     assert "E " in stdout

@@ -121,7 +121,7 @@ DEGENERATE = [
     case("unknown contact", "contact must be one of", contact="glued"),
     case("a >= Re", "a must be < Re", a=0.05),
     case("negative rho", "rho must be finite and >= 0", rho=-1.0),
-    case("unknown loss", "loss must be 'linear' or 'huber'", loss="cauchy"),
+    case("unknown loss", "loss must be 'linear', 'huber' or 'tukey'", loss="cauchy"),
     # options that concern h0 or E (only `fit`)
     case("h0 zero", "h0 must be finite and > 0", h0_only=True, h0=0.0),
     case("h0 NaN", "h0 must be finite and > 0", h0_only=True, h0=NAN),

@@ -113,8 +113,8 @@ def test_bad_noise_interval_and_bootstrap_are_refused(truth):
         fit(DEPTH, F, H0, rho=0.0, interval="bayes")
     with pytest.raises(ValueError, match="bootstrap must be an integer.*20 to 100000.*5"):
         fit(DEPTH, F, H0, rho=0.0, interval="bootstrap", bootstrap=5)
-    with pytest.raises(ValueError, match="max_reweight must be an integer >= 1"):
-        fit(DEPTH, F, H0, rho=0.0, max_reweight=0)
+    with pytest.raises(ValueError, match="max_reweight must be an integer >= 0"):
+        fit(DEPTH, F, H0, rho=0.0, max_reweight=-1)
 
 
 # --------------------------------------------------------------------------- robust
@@ -147,9 +147,10 @@ def test_a_reweighting_that_does_not_converge_is_a_failure(truth):
     F0 = truth["stick"]
     F = noisy(F0, rel=0.01, seed=5)
     F[6] *= 1.4
-    r = fit(DEPTH, F, H0, rho=0.0, noise="relative", loss="huber", max_reweight=1)
+    # No refit allowed: the Huber weights of the least-squares fit still move it.
+    r = fit(DEPTH, F, H0, rho=0.0, noise="relative", loss="huber", max_reweight=0)
     assert not r.success
-    assert "did not converge in 1 refit" in r.message
+    assert "did not converge in 0 refits" in r.message
     assert math.isnan(r.E_stderr)
 
 
@@ -284,3 +285,52 @@ def test_cli_noise_robust_and_interval_options(truth, tmp_path, capsys):
     assert code == 2 and "give one of them" in err
     code, out, err = _cli(capsys, *base, "--noise", "poisson")
     assert code == 2 and "poisson" in err
+
+
+def test_noise_models_robust_loss_and_profile_compile_no_program_of_their_own(truth):
+    """The options are data for one compiled Levenberg-Marquardt program: after a plain
+    fit with a depth offset, fits under every noise model, the Huber loss and the
+    profile interval compile (or load) nothing new in this process."""
+    import jax.monitoring
+
+    F = noisy(truth["stick"], rel=0.01, seed=12)
+    F[5] *= 1.3
+    base = dict(rho=0.0, depth_offset=True)
+    assert fit(DEPTH, F, H0, noise="absolute", **base).success
+    events = []
+
+    def count(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            events.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        for kw in (dict(noise="relative"), dict(noise="mixed"), dict(loss="huber"),
+                   dict(noise="relative", loss="huber", interval="profile")):
+            r = fit(DEPTH, F, H0, **base, **kw)
+            assert r.success, (kw, r.message)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
+    assert events == []
+
+
+def test_tukey_loss_rejects_gross_outliers_that_huber_still_feels(truth):
+    F0 = truth["stick"]
+    F = noisy(F0, rel=0.01, seed=13)
+    bad = [4, 9, 20]
+    F[bad] *= [1.5, 1.5, 1.5]
+    huber = fit(DEPTH, F, H0, rho=0.0, noise="relative", loss="huber")
+    tukey = fit(DEPTH, F, H0, rho=0.0, noise="relative", loss="tukey")
+    assert tukey.success, tukey.message
+    assert "Tukey bisquare loss: reweighting converged" in tukey.message
+    assert set(bad) <= set(tukey.outliers)
+    np.testing.assert_array_equal(tukey.robust_weights[bad], 0.0)
+    # Without the outliers, relative noise: E = E_TRUE * mean(F / F0) over the rest.
+    clean = np.delete(np.arange(F.size), bad)
+    expected = E_TRUE * float(np.mean(F[clean] / F0[clean]))
+    # Measured in standard errors: the bisquare fit sits within half of one of the
+    # clean estimate, the Huber fit (the outliers keep a bounded pull) beyond one.
+    se = tukey.E_stderr / tukey.E
+    assert abs(tukey.E / expected - 1) < 0.5 * se
+    assert abs(huber.E / expected - 1) > 1.0 * se
+    assert abs(tukey.E / E_TRUE - 1) < 3 * tukey.E_stderr / tukey.E
