@@ -1018,8 +1018,8 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
         with np.errstate(all="ignore"):
             Ainv = np.linalg.inv(A)
             lev = np.clip(w * np.einsum("ij,jk,ik->i", Jp, Ainv, Jp), 0.0, 0.999)
-            g = (w * r / (1.0 - lev))[:, None] * Jp
-            hc3 = Ainv @ (g.T @ g) @ Ainv
+            score = (w * r / (1.0 - lev))[:, None] * Jp
+            hc3 = Ainv @ (score.T @ score) @ Ainv
         if np.all(np.isfinite(hc3)) and hc3[0, 0] > cov[0, 0]:
             cov = hc3
     if dof <= 0 and not absolute_sigma:
@@ -1155,6 +1155,8 @@ def _reweighted(d, F, w_base, *, noise, loss, huber_delta, max_reweight, E0, kw)
         # near the answer, so that the refits (weights from the model) are short.
         F_start = np.maximum(np.abs(F), 0.01 * float(np.max(np.abs(F))))
         raw = _one_fit(d, F, w_base / F_start**2, E0=E0, **kw)
+        if "fail" in raw:
+            raw = _one_fit(d, F, w_base, E0=E0, **kw)  # noisy shallow points: start unweighted
     else:
         raw = _one_fit(d, F, w_base, E0=E0, **kw)
     if "fail" in raw or (noise in ("absolute", "sigma") and loss == "linear"):
@@ -1240,6 +1242,9 @@ def _reweighted(d, F, w_base, *, noise, loss, huber_delta, max_reweight, E0, kw)
         steps += int(new.get("iterations", 0))
         if "fail" in new:
             new["iterations"] = steps
+            if noise == "relative":
+                new["fail"] += ("; under relative noise the points where the model's force is smallest weigh "
+                                "the most: with a noise floor (noisy shallow points) use noise='mixed'")
             return new, w, info, ""
         raw = new
     raw["iterations"] = steps

@@ -30,6 +30,15 @@ def truth():
     return {c: np.asarray(mj.solve(E_TRUE, H0, DEPTH, c, rho=0.0).force) for c in ("stick", "slip")}
 
 
+def _hc3(r):
+    """The HC3 sandwich variance of log E of a gravity-free fit without offset
+    (J = dF/dlog E = F there)."""
+    w, Fm, res = r.weights, r.fitted_force, r.residuals
+    A = float(np.sum(w * Fm**2))
+    h = w * Fm**2 / A
+    return float(np.sum((w * res * Fm / (1 - h)) ** 2)) / A**2
+
+
 def noisy(F, rel=0.0, absolute=0.0, seed=0):
     rng = np.random.default_rng(seed)
     return F * (1 + rel * rng.standard_normal(F.size)) + absolute * rng.standard_normal(F.size)
@@ -49,7 +58,8 @@ def test_relative_noise_is_weighted_least_squares_with_model_weights(truth):
     assert r.E == pytest.approx(E_TRUE * s, rel=1e-9)
     rel_res = F / (s * F0) - 1
     assert r.noise_rel == pytest.approx(math.sqrt(np.sum(rel_res**2) / (F.size - 1)), rel=1e-7)
-    assert r.E_stderr / r.E == pytest.approx(r.noise_rel / math.sqrt(F.size), rel=1e-6)
+    model = r.noise_rel**2 / F.size  # var(log E) = s^2 / sum((F0/F0)^2)
+    assert (r.E_stderr / r.E) ** 2 == pytest.approx(max(model, _hc3(r)), rel=1e-6)
     assert math.isnan(r.noise_abs) and r.noise == "relative"
     data_weighted = float(np.sum(F0 / F) / np.sum(F0**2 / F**2))  # weights 1/F_data^2
     assert abs(r.E / E_TRUE - data_weighted) > 1e-6
@@ -334,3 +344,20 @@ def test_tukey_loss_rejects_gross_outliers_that_huber_still_feels(truth):
     assert abs(tukey.E / expected - 1) < 0.5 * se
     assert abs(huber.E / expected - 1) > 1.0 * se
     assert abs(tukey.E / E_TRUE - 1) < 3 * tukey.E_stderr / tukey.E
+
+
+def test_wald_variance_is_the_larger_of_model_and_hc3_sandwich(truth):
+    """An unweighted fit of relative noise (the wrong noise model): the deepest points'
+    scatter is larger than the model assumes; the HC3 sandwich, computed here, sets the
+    standard error (and for the right model the model-based variance does)."""
+    F0 = truth["stick"]
+    F = noisy(F0, rel=0.05, seed=14)
+    for noise in ("absolute", "relative"):
+        r = fit(DEPTH, F, H0, rho=0.0, noise=noise)
+        w, Fm, res = r.weights, r.fitted_force, r.residuals
+        A = float(np.sum(w * Fm**2))  # J = dF/dlog E = F without gravity
+        model = float(np.sum(w * res**2)) / (F.size - 1) / A
+        hc3 = _hc3(r)
+        assert (r.E_stderr / r.E) ** 2 == pytest.approx(max(model, hc3), rel=1e-9)
+        if noise == "absolute":
+            assert hc3 > 1.5 * model
