@@ -18,7 +18,8 @@ on the first `--bootstrap-curves` curves per configuration (slow on a CPU: ~1 s 
 replicate).
 
 How long, on the 2-core CPU machine: ~3 min of compilation, then ~5 s per curve; the
-default (50 seeds x 12 configurations, `--absolute 10`) ~70 min.
+default (50 seeds x 12 configurations, `--absolute 10`) ~70 min, `--seeds 30
+--absolute 5` ~40 min.
 
 Where it writes: one line per configuration as it goes, to stdout and to
 `benchmarks/results/fit_coverage.txt` (`--out FILE` elsewhere, `--out -` for stdout).
@@ -37,8 +38,9 @@ import time
 import jax
 import membrane_jax as mj
 import numpy as np
-from _report import Report
 from membrane_jax._process import release_if_crowded
+
+from _report import Report
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 E_TRUE, H0, OFFSET = 2e5, 1.1e-3, 0.35e-3
@@ -84,14 +86,19 @@ def main() -> None:
         "outliers found | s/fit | absolute noise: covers, E err spread | bootstrap covers |")
     say("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     totals = {"wald": [0, 0], "profile": [0, 0]}
+    config = 0
     for contact in args.contacts.split(","):
         F0 = np.asarray(mj.solve(E=E_TRUE, h0=H0, depth=DEPTH + OFFSET, contact=contact).force)
         for noise in NOISES:
             for outliers, loss in ((False, "linear"), (True, "huber"), (True, "tukey")):
+                # Each configuration draws its own noise (seeds config * 10^4 + 0, 1, ...),
+                # so that the configurations' coverages are independent.
+                config += 1
+                seeds = [config * 10_000 + k for k in range(args.seeds)]
                 ok = cov_w = cov_p = found = 0
                 err, se = [], []
                 t0 = time.perf_counter()
-                for seed in range(args.seeds):
+                for seed in seeds:
                     F, bad = curve(F0, noise, outliers, seed)
                     r = mj.fit(DEPTH, F, H0, contact=contact, depth_offset=True, loss=loss, interval="profile")
                     if not r.success:
@@ -113,7 +120,7 @@ def main() -> None:
                 abs_text = "-"
                 if args.absolute:
                     cov_a, err_a, n_a = 0, [], 0
-                    for seed in range(args.absolute):
+                    for seed in seeds[:args.absolute]:
                         F, _ = curve(F0, noise, outliers, seed)
                         r = mj.fit(DEPTH, F, H0, contact=contact, depth_offset=True, loss=loss, noise="absolute")
                         if r.success:
@@ -124,7 +131,7 @@ def main() -> None:
                 boot_text = "-"
                 if args.bootstrap:
                     cov_b, n_b = 0, 0
-                    for seed in range(args.bootstrap_curves):
+                    for seed in seeds[:args.bootstrap_curves]:
                         F, _ = curve(F0, noise, outliers, seed)
                         r = mj.fit(DEPTH, F, H0, contact=contact, depth_offset=True, loss=loss,
                                    interval="bootstrap", bootstrap=args.bootstrap, seed=seed)

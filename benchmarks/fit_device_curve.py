@@ -32,6 +32,7 @@ import time
 import jax
 import membrane_jax as mj
 import numpy as np
+
 from _report import Report
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -81,7 +82,7 @@ def main() -> None:
             say(f"| {name} | failed: {r.message} | | | | | | | |")
             continue
 
-        def ci(k):
+        def ci(k, r=r):
             lo, hi = r.intervals[k]
             return f"{lo / E_TRUE - 1:+.2%} .. {hi / E_TRUE - 1:+.2%} ({'yes' if lo <= E_TRUE <= hi else 'NO'})"
 

@@ -277,7 +277,7 @@ def test_cli_noise_robust_and_interval_options(truth, tmp_path, capsys):
     F = noisy(truth["stick"], rel=0.01, seed=5)
     F[6] *= 1.4
     path = tmp_path / "curve.csv"
-    path.write_text("depth,force\n" + "".join(f"{float(d)!r},{float(f)!r}\n" for d, f in zip(DEPTH, F)))
+    path.write_text("depth,force\n" + "".join(f"{float(d)!r},{float(f)!r}\n" for d, f in zip(DEPTH, F, strict=True)))
     base = ("fit", str(path), "--h0", "1e-3", "--rho", "0")
     code, out, err = _cli(capsys, *base, "--noise", "relative", "--robust", "--interval", "profile", "--json")
     assert code == 0, err
