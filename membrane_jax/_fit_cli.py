@@ -93,7 +93,8 @@ def add_fit_command(subparsers: Any) -> argparse.ArgumentParser:
                    "them (outlier_rows)")
     p.add_argument("--loss", choices=("linear", "huber", "tukey"), default=None,
                    help="loss: linear (least squares, default), huber (robust) or tukey "
-                   "(Tukey's bisquare, redescending: gross outliers get no weight)")
+                   "(Tukey's bisquare, redescending: gross outliers get no weight; its intervals "
+                   "covered less often than huber's in benchmarks/fit_coverage.py)")
     p.add_argument("--interval", choices=("wald", "profile", "bootstrap"), default=None,
                    help="95 %% interval of E: wald (default), profile (profile likelihood, "
                    "follows the curved E-offset valley) or bootstrap (see --bootstrap)")
