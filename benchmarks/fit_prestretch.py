@@ -9,14 +9,15 @@ error of E and of `prestretch - 1`, the share of 95 % intervals that cover the t
 (E and pre-stretch), the median correlation of the two estimates, and the time per fit.
 A noise-free curve per pre-stretch checks exact recovery first.
 
-How long, on the 2-core CPU machine: ~2 min of compilation, then ~1 s per fit; the
-default (40 seeds x 4 pre-stretches) ~4 min, `--seeds 100` ~9 min.
+How long, on the 2-core CPU machine: ~2 min of compilation, then ~1 s per fit (~2.5 s
+with `--interval profile`); the default (40 seeds x 4 pre-stretches) ~4 min,
+`--seeds 50 --interval profile` ~9 min.
 
 Where it writes: one line per pre-stretch as it goes, to stdout and to
 `benchmarks/results/fit_prestretch.txt` (`--out FILE` elsewhere, `--out -` for stdout
 only).
 
-    python benchmarks/fit_prestretch.py [--seeds 40]
+    python benchmarks/fit_prestretch.py [--seeds 40] [--interval wald|profile]
 """
 
 from __future__ import annotations
