@@ -202,7 +202,7 @@ class FitResult:
       refits and robust reweightings.
     - `success`, `message`: whether the fit converged to a verified solution; why not.
     - `contact`, `h0`, `a`, `Re`, `rho`, `g`: the model the fit used.
-    - `loss`: "linear" or "huber"; `weights`: the final per-point weights of the
+    - `loss`: "linear", "huber" or "tukey"; `weights`: the final per-point weights of the
       weighted least squares (1/N^2: the noise model's times the robust ones times the
       user's); `covariance`: of `(log E, [delta], [log(prestretch - 1)])`.
     - `depth`, `force`, `fitted_force`, `residuals`: the data, the model at the
@@ -782,19 +782,11 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     (a reweighted refit: no cold-start sequence)."""
     n = d.size
     # Sorted by depth: the cold-start sequence warm-starts each point from the last.
-    order = np.argsort(d, kind="stable")
+    order, d_pad, F_pad, sw_pad = _sorted_setup(d, F, w)
     inverse = np.argsort(order)
     d, F, w = d[order], F[order], w[order]
-    nb = _bucket(n)
+    nb = d_pad.size
     p = 1 + bool(depth_offset) + bool(fit_prestretch)
-    # Residuals sqrt(w) F / fscale ~ 1 (times 10: Levenberg-Marquardt's initial
-    # damping, 1, is then small against J^T J ~ 100 n, and its first step nearly a
-    # Gauss-Newton step).
-    fscale = float(np.sqrt(np.mean(w * F**2)))
-    sw = 10.0 * np.sqrt(w) / fscale
-    d_pad = _pad(d, nb, float(np.max(d)))
-    F_pad = _pad(F, nb, 0.0)
-    sw_pad = _pad(sw, nb, 0.0)
     used = w > 0
     gravity = rho * g > 0
 
@@ -939,7 +931,8 @@ def _finish(raw, d, F, w, w_user, *, h0, h0_known, contact, a, Re, rho, g, depth
     """The `FitResult` of a raw fit. `w`: the final weights (noise times robust times
     the user's); `info`: the reweighting's `w_noise` (weights without the robust
     factors), `q` (a mixed noise's `s_abs^2 / s_rel^2`, N^2) and, for a robust fit,
-    `z` (standardized residuals), `s` (their robust scale) and `k` (Huber's threshold)."""
+    `z` (standardized residuals), `s` (their robust scale), `k` (the loss's threshold)
+    and `psi` ("huber" or "tukey")."""
     info = info or {}
     w_noise = info.get("w_noise", w)
     n = int(np.count_nonzero(w_noise > 0))
@@ -1253,7 +1246,10 @@ def _reweighted(d, F, w_base, *, noise, loss, huber_delta, max_reweight, E0, kw)
 
 
 def _sorted_setup(d, F, w):
-    """The sorted, padded arrays of `_one_fit`: `(order, d_pad, F_pad, sw_pad)`."""
+    """The points sorted by depth and padded to their bucket, as the LM program takes
+    them: `(order, d_pad, F_pad, sw_pad)`. The residual weights `sw` make
+    `sqrt(w) F / fscale ~ 1`, times 10: Levenberg-Marquardt's initial damping, 1, is
+    then small against `J^T J ~ 100 n`, and its first step nearly a Gauss-Newton step."""
     n = d.size
     order = np.argsort(d, kind="stable")
     nb = _bucket(n)

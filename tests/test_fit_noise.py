@@ -361,3 +361,28 @@ def test_wald_variance_is_the_larger_of_model_and_hc3_sandwich(truth):
         assert (r.E_stderr / r.E) ** 2 == pytest.approx(max(model, hc3), rel=1e-9)
         if noise == "absolute":
             assert hc3 > 1.5 * model
+
+
+def test_robust_standard_error_is_hubers_m_estimate_covariance(truth):
+    """Huber's covariance K^2 s^2 [sum psi^2 / (n - p)] / mean(psi')^2 (J^T W J)^-1,
+    recomputed here from the fit's residuals (J = dF/dlog E = F without gravity), and
+    BIC - AIC = k (log n - 2)."""
+    F0 = truth["stick"]
+    F = noisy(F0, rel=0.01, seed=15)
+    F[[3, 15]] *= [1.3, 0.75]
+    r = fit(DEPTH, F, H0, rho=0.0, noise="relative", loss="huber")
+    assert r.success, r.message
+    w_noise = r.weights / r.robust_weights
+    z = np.sqrt(w_noise) * r.residuals
+    s = 1.4826 * float(np.median(np.abs(z - np.median(z))))
+    u = z / s
+    k = 1.345
+    psi, dpsi = np.clip(u, -k, k), (np.abs(u) <= k).astype(float)
+    n, p = F.size, 1
+    m = float(np.mean(dpsi))
+    K = 1 + p / n * float(np.var(dpsi)) / m**2
+    var = K**2 * s**2 * float(np.sum(psi**2)) / (n - p) / m**2 / float(np.sum(w_noise * r.fitted_force**2))
+    assert (r.E_stderr / r.E) ** 2 == pytest.approx(var, rel=1e-6)
+    assert r.noise_rel == pytest.approx(s, rel=1e-9)
+    n_par = 2  # log E and the relative scale
+    assert r.bic - r.aic == pytest.approx(n_par * (math.log(n) - 2), rel=1e-9)
