@@ -141,6 +141,7 @@ class HostResult:
     def __init__(self, n: int):
         nan = np.full(n, np.nan)
         self.fields = {name: nan.copy() for name in _core.Outputs.__dataclass_fields__}
+        self.fields["switch_R"] = np.full((n, _core.MAX_REPORTED_SWITCHES), np.nan)
         self.result = np.full(n, RESULTS.boundary_layer_too_thin, dtype=np.int64)
         self.iterations = np.zeros(n, dtype=np.int64)
         self.n_segments = np.zeros(n, dtype=np.int64)
@@ -158,6 +159,8 @@ def result_codes(out: _core.Outputs, converged, rtol, xp=jnp):
     disc_ok = out.discretisation_error <= DISCRETISATION_FACTOR * rtol
     steep = xp.abs(out.max_alpha) > 1.0
     verified = xp.where(fi_ok, xp.where(disc_ok, RESULTS.successful, RESULTS.mesh_too_coarse), RESULTS.verification_failed)
+    verified = xp.where(out.switch_overflow, RESULTS.wrinkles_unresolved, verified)
+    verified = xp.where(out.min_T_s <= 0.0, RESULTS.membrane_slack, verified)
     return xp.where(
         ~converged,
         xp.where(steep, RESULTS.no_convergence_steep, RESULTS.no_convergence),
@@ -168,7 +171,7 @@ def result_codes(out: _core.Outputs, converged, rtol, xp=jnp):
 def solve_lanes(
     a, delta, G, contact: int, rtol: float, n_segments: int | None = None,
     material: AbstractMaterial = NeoHookean(), budget: _core.Budget = _core.Budget(),
-    keep_roots: bool = False, prestretch=1.0,
+    keep_roots: bool = False, prestretch=1.0, wrinkling: str = "taut",
 ) -> HostResult:
     """Solve the lanes `(a, delta, G, prestretch)` (nondimensional, concrete, 1-D) with
     one contact law code, choosing and refining each lane's mesh (see the module
@@ -202,12 +205,12 @@ def solve_lanes(
     while queue:
         queue.sort(key=lambda item: item[0])
         N, idx, warm = queue.pop(0)
-        mesh = _core.Mesh(N, material=material)
+        mesh = _core.Mesh(N, material=material, wrinkling=wrinkling)
         if warm is None:
             fn = functools.partial(cold_batch, mesh, budget, tol)
             out = _run_chunked(fn, idx.size, N, (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx]))
         else:
-            coarse = _core.Mesh(N // 2, material=material)
+            coarse = _core.Mesh(N // 2, material=material, wrinkling=wrinkling)
             x0 = np.asarray(_refined_x_jit(coarse, warm.x, warm.midpoints))
             fn = functools.partial(warm_batch, mesh, budget, tol)
             arrays = (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx], warm.scale, warm.pressure_scale, x0)

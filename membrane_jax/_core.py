@@ -39,7 +39,7 @@ import numpy as np
 import optimistix as optx
 
 from ._custom_types import Array
-from ._material import AbstractMaterial, NeoHookean, Prestretched
+from ._material import AbstractMaterial, NeoHookean, Prestretched, Relaxed, Switched
 from ._ode import mesh_map, rhs_R, rhs_u
 
 STICK, SLIP, ROUNDED = 0, 1, 2
@@ -61,12 +61,20 @@ class Mesh(eqx.Module):
     - `cluster`: node clustering `beta` in [0, 1) towards both ends
       (`R = R0 + (Re - R0) g(u)`, `g(u) = u - beta sin(2 pi u) / (2 pi)`).
     - `material`: the strain-energy law.
+    - `wrinkling`: "taut" (the law as it is, compressive hoop tension allowed) or
+      "relaxed" (Pipkin's tension-field law: wrinkled where the hoop tension would be
+      compressive; every step then locates its switch points, `switching_step`).
     """
 
     n_segments: int = eqx.field(static=True)
     substeps: int = eqx.field(static=True, default=1)
     cluster: float = eqx.field(static=True, default=0.7)
     material: AbstractMaterial = eqx.field(static=True, default=NeoHookean())
+    wrinkling: str = eqx.field(static=True, default="taut")
+
+    @property
+    def relaxed(self) -> bool:
+        return self.wrinkling == "relaxed"
 
     @property
     def n_unknowns(self) -> int:
@@ -76,7 +84,7 @@ class Mesh(eqx.Module):
         return jnp.linspace(0.0, 1.0, self.n_segments + 1)
 
     def refined(self) -> "Mesh":
-        return Mesh(2 * self.n_segments, self.substeps, self.cluster, self.material)
+        return Mesh(2 * self.n_segments, self.substeps, self.cluster, self.material, self.wrinkling)
 
 
 class Problem(eqx.Module):
@@ -111,9 +119,16 @@ class Problem(eqx.Module):
         )
 
 
-def material_of(mesh: Mesh, problem: Problem) -> AbstractMaterial:
-    """The strain-energy law of `problem`: the mesh's material, pre-stretched."""
+def taut_material_of(mesh: Mesh, problem: Problem) -> AbstractMaterial:
+    """The taut law of `problem`: the mesh's material, pre-stretched."""
     return Prestretched(mesh.material, problem.prestretch)
+
+
+def material_of(mesh: Mesh, problem: Problem) -> AbstractMaterial:
+    """The law of `problem` for pointwise evaluations: the taut law, or with
+    `mesh.wrinkling == "relaxed"` its relaxed (tension-field) version."""
+    taut = taut_material_of(mesh, problem)
+    return Relaxed(taut) if mesh.relaxed else taut
 
 
 # ---------------------------------------------------------------------------------
@@ -156,6 +171,100 @@ def rk_step(f, t0, h, y0):
     return y0 + h * jnp.sum(b[expand] * ks, axis=0)
 
 
+# Switch points located per step and lane (over all of its segments at once); more in
+# one step are counted (`Outputs.switch_overflow`) and fail the verification.
+MAX_SWITCHES = 4
+# Newton steps locating a switch point from the secant guess (quadratic convergence:
+# the secant's error ~h^2 is at rounding after two, the third is a margin).
+SWITCH_NEWTON = 3
+
+
+class Switches(eqx.Module):
+    """Switch points located by one `switching_step`: mesh coordinates `u` (`(K,)`,
+    NaN where unused) and the number of segments whose law switched (`count`, which
+    may exceed `K`)."""
+
+    u: Array
+    count: Array
+
+
+def switching_step(field, taut: AbstractMaterial, scale: Array, t0, h, y0: Array):
+    """One Runge-Kutta step of every column of `y0` (`(d, N)`, scaled, the strains in
+    rows 0 and 1) under the relaxed law, with its switch points located.
+
+    Each column is integrated with the law of its start (taut or wrinkled, `Switched`),
+    a smooth law; where the switch function (the taut hoop tension) changes sign over
+    the step, the crossing `tau` is found by Newton's method on the step's length (from
+    the secant guess), and the column is integrated again as two steps, to the switch
+    with the first law and on with the other. The step's order is kept across the kink.
+    The crossing's derivative is the implicit one, `dtau = -ds / (ds/dtau)`. At most
+    `MAX_SWITCHES` columns per call are located (the first ones); `Switches.count`
+    says how many switched. `field(material, u, y)` is `dy/du` of the columns.
+
+    **Returns:** `(y1, Switches)`."""
+
+    def switch(y):
+        return taut.tensions_from_strains(y[0] * scale[0], y[1] * scale[1])[1]
+
+    n = y0.shape[-1]
+    t0 = jnp.broadcast_to(t0, (n,))
+    h = jnp.broadcast_to(h, (n,))
+    s0 = switch(y0)
+    w0 = s0 < 0.0
+    y1 = rk_step(lambda u, y: field(Switched(taut, w0), u, y), t0, h, y0)
+    s1 = switch(y1)
+    crossed = (s1 < 0.0) != w0
+    k = min(MAX_SWITCHES, n)
+    idx = jnp.argsort(~crossed, stable=True)[:k]
+    hit = crossed[idx]
+    tk, hk, yk, wk = t0[idx], h[idx], y0[:, idx], w0[idx]
+    s0k, s1k = s0[idx], s1[idx]
+
+    def first(u, y):
+        return field(Switched(taut, wk), u, y)
+
+    def second(u, y):
+        return field(Switched(taut, ~wk), u, y)
+
+    def slope(y, u):
+        _, ds = jax.jvp(switch, (y,), (first(u, y),))
+        return jnp.where(ds != 0.0, ds, 1.0)
+
+    tau = jnp.where(hit, hk * s0k / jnp.where(hit, s0k - s1k, 1.0), 0.5 * hk)
+    tau = jax.lax.stop_gradient(jnp.clip(tau, 0.0, hk))
+    for _ in range(SWITCH_NEWTON):
+        ym = rk_step(first, tk, tau, yk)
+        tau = jax.lax.stop_gradient(jnp.clip(tau - switch(ym) / slope(ym, tk + tau), 0.0, hk))
+    ym = rk_step(first, tk, tau, yk)
+    sm = switch(ym)
+    fm = jax.lax.stop_gradient(first(tk + tau, ym))
+    # Zero in value; in tangent the implicit derivative of the crossing, carried into
+    # the state at the switch along `dy/dtau = f`.
+    dtau = -(sm - jax.lax.stop_gradient(sm)) / jax.lax.stop_gradient(slope(ym, tk + tau))
+    ym = ym + dtau * fm
+    y_end = rk_step(second, tk + tau + dtau, hk - tau - dtau, ym)
+    y1 = y1.at[:, idx].set(jnp.where(hit, y_end, y1[:, idx]))
+    u_switch = jnp.where(hit, tk + tau, jnp.nan)
+    return y1, Switches(u=u_switch, count=jnp.sum(crossed.astype(jnp.int32)))
+
+
+def advance(mesh: Mesh, problem: Problem, field, u0, h, y: Array, steps: int):
+    """`steps` Runge-Kutta steps of length `h` from `u0` of the columns `y` (`(d, N)`,
+    scaled), with `field(material, u, y)`: the taut law, or with the relaxed law
+    switching steps (`switching_step`). **Returns:** `(y, [Switches per step])`."""
+    switches = []
+    if not mesh.relaxed:
+        material = material_of(mesh, problem)
+        for i in range(steps):
+            y = rk_step(lambda uu, yy: field(material, uu, yy), u0 + i * h, h, y)
+        return y, switches
+    taut = taut_material_of(mesh, problem)
+    for i in range(steps):
+        y, sw = switching_step(field, taut, problem.scale, u0 + i * h, h, y)
+        switches.append(sw)
+    return y, switches
+
+
 def globals_of(p: Array, problem: Problem):
     """`(P0, rho, R0)` from the scaled globals."""
     P0 = p[0] * problem.pressure_scale
@@ -172,14 +281,11 @@ def segment_ends(mesh: Mesh, Y: Array, P0, R0, problem: Problem, steps: int | No
     h = (u[1:] - u[:-1]) / steps
     scale = problem.scale[:, None]
 
-    material = material_of(mesh, problem)
 
-    def f(uu, y):
+    def field(material, uu, y):
         return rhs_u(uu, y, P0, R0, problem.G, scale, mesh.cluster, material)
 
-    y = Y.T
-    for i in range(steps):
-        y = rk_step(f, u[:-1] + i * h, h, y)
+    y, _ = advance(mesh, problem, field, u[:-1], h, Y.T, steps)
     return y.T
 
 
@@ -850,6 +956,10 @@ def target_problem(mesh: Mesh, a, delta, G, contact, prestretch=1.0):
 # Outputs and the verification pass.
 
 
+# Switch points reported per lane (a wrinkled zone has two, or one from the edge).
+MAX_REPORTED_SWITCHES = 8
+
+
 class Outputs(eqx.Module):
     """Nondimensional outputs of one lane (forces / (C Re), tensions / C, pressure /
     (C / Re), lengths / Re) and the checks of the verification pass."""
@@ -867,6 +977,11 @@ class Outputs(eqx.Module):
     first_integral_error: Array
     discretisation_error: Array
     max_alpha: Array
+    min_T_s: Array
+    switch_R: Array  # (MAX_REPORTED_SWITCHES,) R / Re of the law's switch points, sorted, NaN-padded
+    n_switches: Array
+    switch_overflow: Array  # a step had more switches than it locates
+    wrinkled_at_edge: Array
 
 
 def edge_outputs(mesh: Mesh, problem: Problem, x: Array):
@@ -882,31 +997,31 @@ def edge_outputs(mesh: Mesh, problem: Problem, x: Array):
 
 def _augmented_field(mesh: Mesh, problem: Problem, P0, R0):
     """`d/du` of `(y / scale, I)` with `I = int pi G r^2 dz` (the first integral's
-    gravity term)."""
-    material = material_of(mesh, problem)
+    gravity term), as `f(material, u, w)`; `w` is `(6,)` or columns `(6, N)`."""
 
-    def f(u, w):
+    def f(material, u, w):
         g, dg = mesh_map(u, mesh.cluster)
         R = R0 + (1.0 - R0) * g
         dR = (1.0 - R0) * dg
-        y = w[:N_STATE] * problem.scale
+        scale = problem.scale.reshape((N_STATE,) + (1,) * (w.ndim - 1))
+        y = w[:N_STATE] * scale
         dy = rhs_R(R, y, P0, problem.G, material)
         r = R * (1.0 + y[1])
         dI = jnp.pi * problem.G * r**2 * dy[3]
-        return jnp.concatenate([dy / problem.scale, dI[None]]) * dR
+        return jnp.concatenate([dy / scale, dI[None]]) * dR
 
     return f
 
 
 def _vertical_balance(mesh: Mesh, problem: Problem, P0, R0, u, w):
-    """`Q(R) = 2 pi r T_s sin(alpha) + pi p r^2` and `T_phi` at mesh coordinate `u`."""
+    """`Q(R) = 2 pi r T_s sin(alpha) + pi p r^2`, `T_phi` and `T_s` at mesh coordinate `u`."""
     g, _ = mesh_map(u, mesh.cluster)
     R = R0 + (1.0 - R0) * g
     y = w[:N_STATE] * problem.scale
     T_s, T_phi = material_of(mesh, problem).tensions_from_strains(y[0], y[1])
     r = R * (1.0 + y[1])
     pressure = P0 - problem.G * y[3]
-    return 2.0 * jnp.pi * r * T_s * jnp.sin(y[2]) + jnp.pi * pressure * r**2, T_phi
+    return 2.0 * jnp.pi * r * T_s * jnp.sin(y[2]) + jnp.pi * pressure * r**2, T_phi, T_s
 
 
 def verify(mesh: Mesh, problem: Problem, x: Array) -> tuple[Outputs, Array]:
@@ -920,28 +1035,41 @@ def verify(mesh: Mesh, problem: Problem, x: Array) -> tuple[Outputs, Array]:
     Y, p = split(mesh, x)
     P0, _, R0 = globals_of(p, problem)
     F, Fm, Fp, _, _, alpha0, T_s0, e_s0, e_phi0 = edge_outputs(mesh, problem, x)
-    f = _augmented_field(mesh, problem, P0, R0)
+    field = _augmented_field(mesh, problem, P0, R0)
     u = mesh.nodes()
     steps = mesh.substeps
+    switches = []
+    if mesh.relaxed:
+        # Every segment at once (columns), each half step locating its switch points.
+        hm = 0.5 * (u[1:] - u[:-1])
+        w = jnp.concatenate([Y[:-1].T, jnp.zeros((1, mesh.n_segments), Y.dtype)])
+        mid, sw1 = advance(mesh, problem, field, u[:-1], hm / steps, w, steps)
+        end, sw2 = advance(mesh, problem, field, u[:-1] + hm, hm / steps, mid, steps)
+        mid, end, switches = mid.T, end.T, sw1 + sw2
+    else:
+        material = material_of(mesh, problem)
 
-    def seg(u0, u1, y0):
-        w = jnp.concatenate([y0, jnp.zeros(1, y0.dtype)])
-        hm = 0.5 * (u1 - u0)
-        h = hm / steps
-        for i in range(steps):
-            w = rk_step(f, u0 + i * h, h, w)
-        mid = w
-        for i in range(steps):
-            w = rk_step(f, u0 + hm + i * h, h, w)
-        return mid, w
+        def f(uu, w):
+            return field(material, uu, w)
 
-    mid, end = jax.vmap(seg)(u[:-1], u[1:], Y[:-1])
+        def seg(u0, u1, y0):
+            w = jnp.concatenate([y0, jnp.zeros(1, y0.dtype)])
+            hm = 0.5 * (u1 - u0)
+            h = hm / steps
+            for i in range(steps):
+                w = rk_step(f, u0 + i * h, h, w)
+            mid = w
+            for i in range(steps):
+                w = rk_step(f, u0 + hm + i * h, h, w)
+            return mid, w
+
+        mid, end = jax.vmap(seg)(u[:-1], u[1:], Y[:-1])
     disc = jnp.max(jnp.abs(end[:, :N_STATE] - Y[1:]))
     I_nodes = jnp.concatenate([jnp.zeros(1, x.dtype), jnp.cumsum(end[:, N_STATE])])
     I_mid = I_nodes[:-1] + mid[:, N_STATE]
-    Q_nodes, Tp_nodes = jax.vmap(lambda uu, w: _vertical_balance(mesh, problem, P0, R0, uu, w))(u, Y)
+    Q_nodes, Tp_nodes, Ts_nodes = jax.vmap(lambda uu, w: _vertical_balance(mesh, problem, P0, R0, uu, w))(u, Y)
     u_mid = 0.5 * (u[:-1] + u[1:])
-    Q_mid, Tp_mid = jax.vmap(lambda uu, w: _vertical_balance(mesh, problem, P0, R0, uu, w))(u_mid, mid)
+    Q_mid, Tp_mid, Ts_mid = jax.vmap(lambda uu, w: _vertical_balance(mesh, problem, P0, R0, uu, w))(u_mid, mid)
     balance = jnp.concatenate([Q_nodes + I_nodes, Q_mid + I_mid]) - F
     first_integral = jnp.max(jnp.abs(balance)) / jnp.maximum(jnp.abs(F), 1e-300)
     alphas = jnp.concatenate([Y[:, 2], mid[:, 2]]) * problem.scale[2]
@@ -951,8 +1079,32 @@ def verify(mesh: Mesh, problem: Problem, x: Array) -> tuple[Outputs, Array]:
         first_integral_error=first_integral,
         discretisation_error=disc,
         max_alpha=jnp.max(jnp.abs(alphas)),
+        min_T_s=jnp.minimum(jnp.min(Ts_nodes), jnp.min(Ts_mid)),
+        **_switch_outputs(mesh, problem, R0, Y[0], switches),
     )
     return out, mid[:, :N_STATE]
+
+
+def _switch_outputs(mesh: Mesh, problem: Problem, R0, y0: Array, switches: list) -> dict:
+    """The switch points of the verification pass's half steps as `Outputs` fields."""
+    n = MAX_REPORTED_SWITCHES
+    zero = jnp.zeros((), jnp.int32)
+    if not switches:
+        return dict(switch_R=jnp.full(n, jnp.nan), n_switches=zero, switch_overflow=zero > 0, wrinkled_at_edge=zero > 0)
+    u_sw = jnp.concatenate([sw.u for sw in switches])
+    counts = jnp.stack([sw.count for sw in switches])
+    u_sw = jnp.sort(u_sw)  # NaN last
+    u_sw = jnp.concatenate([u_sw, jnp.full(n, jnp.nan)])[:n]
+    g, _ = mesh_map(jnp.where(jnp.isfinite(u_sw), u_sw, 0.0), mesh.cluster)
+    R_sw = jnp.where(jnp.isfinite(u_sw), R0 + (1.0 - R0) * g, jnp.nan)
+    taut = taut_material_of(mesh, problem)
+    edge_hoop = taut.tensions_from_strains(y0[0] * problem.scale[0], y0[1] * problem.scale[1])[1]
+    return dict(
+        switch_R=R_sw,
+        n_switches=jnp.sum(counts),
+        switch_overflow=jnp.any(counts > MAX_SWITCHES),
+        wrinkled_at_edge=edge_hoop < 0.0,
+    )
 
 
 def refine_root(mesh: Mesh, x: Array, midpoints: Array) -> Array:
@@ -971,21 +1123,36 @@ def dense_states(mesh: Mesh, problem: Problem, x: Array, per_segment: int):
     Y, p = split(mesh, x)
     P0, _, R0 = globals_of(p, problem)
     u = mesh.nodes()
-    material = material_of(mesh, problem)
+    if mesh.relaxed:
+        # Every segment at once (columns), each step locating its switch points.
+        h = (u[1:] - u[:-1]) / per_segment
 
-    def f(uu, y):
-        return rhs_u(uu, y, P0, R0, problem.G, problem.scale, mesh.cluster, material)
-
-    def seg(u0, u1, y0):
-        h = (u1 - u0) / per_segment
+        def field(material, uu, y):
+            return rhs_u(uu, y, P0, R0, problem.G, problem.scale[:, None], mesh.cluster, material)
 
         def step(y, i):
-            return rk_step(f, u0 + i * h, h, y), y
+            y_next, _ = advance(mesh, problem, field, u[:-1] + i * h, h, y, 1)
+            return y_next, y
 
-        _, ys = jax.lax.scan(step, y0, jnp.arange(per_segment))
-        return ys, u0 + h * jnp.arange(per_segment)
+        _, ys = jax.lax.scan(step, Y[:-1].T, jnp.arange(per_segment))  # (per_segment, 5, N)
+        ys = ys.transpose(2, 0, 1)
+        us = u[:-1, None] + h[:, None] * jnp.arange(per_segment)
+    else:
+        material = material_of(mesh, problem)
 
-    ys, us = jax.vmap(seg)(u[:-1], u[1:], Y[:-1])
+        def f(uu, y):
+            return rhs_u(uu, y, P0, R0, problem.G, problem.scale, mesh.cluster, material)
+
+        def seg(u0, u1, y0):
+            h = (u1 - u0) / per_segment
+
+            def step(y, i):
+                return rk_step(f, u0 + i * h, h, y), y
+
+            _, ys = jax.lax.scan(step, y0, jnp.arange(per_segment))
+            return ys, u0 + h * jnp.arange(per_segment)
+
+        ys, us = jax.vmap(seg)(u[:-1], u[1:], Y[:-1])
     ys = jnp.concatenate([ys.reshape(-1, N_STATE), Y[-1:]]) * problem.scale
     us = jnp.concatenate([us.reshape(-1), u[-1:]])
     g, _ = mesh_map(us, mesh.cluster)

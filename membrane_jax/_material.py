@@ -107,6 +107,24 @@ class AbstractMaterial(eqx.Module):
         d = e_phi - e_s
         return self.tension_s_change(e_s, e_phi, d, -d)
 
+    def natural_tension_from_strain(self, e_s: Scalar) -> tuple[Scalar, Scalar]:
+        """The wrinkled (tension-field) meridional tension and its derivative,
+        `(T_w, dT_w/dlam_s)` (/ C), at the meridional strain `e_s = lam_s - 1`: `T_s` at
+        the natural hoop stretch `lam_n(lam_s)`, where `T_phi(lam_s, lam_n) = 0`
+        (docs/model.md, "Wrinkling"). Generic version: `lam_n` by 8 Newton steps from
+        `lam_s^(-1/2)` (the neo-Hookean root), differentiated through them."""
+
+        def natural(ls):
+            def T_phi(lp):
+                return self.tensions(ls, lp)[1]
+
+            lp = ls**-0.5
+            for _ in range(8):
+                lp = lp - T_phi(lp) / jax.grad(T_phi)(lp)
+            return self.tensions(ls, lp)[0]
+
+        return jnp.vectorize(jax.value_and_grad(natural))(1.0 + e_s)
+
 
 class NeoHookean(AbstractMaterial):
     """Incompressible neo-Hookean material (the paper's eq. 3; the default).
@@ -162,6 +180,15 @@ class NeoHookean(AbstractMaterial):
         dm = de_s * p + s * de_phi + de_s * de_phi
         m1 = m + dm
         return (de_s * p - s * de_phi) / (p * p1) + dm * (m1 * m1 + m1 * m + m * m) / (m1 * m) ** 3
+
+
+    # Uniaxial tension: `lam_n = lam_s^(-1/2)`, `T_w = lam_s^(3/2) - lam_s^(-3/2)
+    # = (lam_s^3 - 1) / lam_s^(3/2)`, `lam_s^3 - 1 = e (3 + 3 e + e^2)` (no cancellation).
+    def natural_tension_from_strain(self, e_s: Scalar) -> tuple[Scalar, Scalar]:
+        ls = 1.0 + e_s
+        root = jnp.sqrt(ls)
+        cube = e_s * (3.0 + e_s * (3.0 + e_s))
+        return cube / (ls * root), 1.5 * (root + 1.0 / (ls * ls * root))
 
 
 class MooneyRivlin(AbstractMaterial):
@@ -251,6 +278,119 @@ class Prestretched(AbstractMaterial):
     def tension_s_change(self, e_s: Scalar, e_phi: Scalar, de_s: Scalar, de_phi: Scalar) -> Scalar:
         L = self.prestretch
         return self.base.tension_s_change(self._total(e_s), self._total(e_phi), L * de_s, L * de_phi)
+
+    def natural_tension_from_strain(self, e_s: Scalar) -> tuple[Scalar, Scalar]:
+        T, d = self.base.natural_tension_from_strain(self._total(e_s))
+        return T, self.prestretch * d
+
+
+class Switched(AbstractMaterial):
+    """The taut law of `base` where `wrinkled` is False and its wrinkled (tension-field)
+    law where True (docs/model.md, "Wrinkling"): `T_phi = 0`, `T_s = T_w(lam_s)`
+    independent of `lam_phi`. `wrinkled` is data, elementwise, and held fixed along an
+    integration step, so that each step integrates a smooth law (the switch points are
+    located between steps, `_core.switching_step`).
+
+    **Arguments:**
+
+    - `base`: the (pre-stretched) material's taut law.
+    - `wrinkled`: boolean array broadcasting with the strains.
+    """
+
+    base: AbstractMaterial
+    wrinkled: Scalar
+
+    def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
+        raise NotImplementedError("Switched is evaluated through its tensions")
+
+    def tensions(self, lam_s: Scalar, lam_phi: Scalar) -> tuple[Scalar, Scalar]:
+        return self.tensions_from_strains(lam_s - 1.0, lam_phi - 1.0)
+
+    def tensions_from_strains(self, e_s: Scalar, e_phi: Scalar) -> tuple[Scalar, Scalar]:
+        T_s, T_phi = self.base.tensions_from_strains(e_s, e_phi)
+        T_w, _ = self.base.natural_tension_from_strain(e_s)
+        return jnp.where(self.wrinkled, T_w, T_s), jnp.where(self.wrinkled, 0.0, T_phi)
+
+    def tension_s_derivatives_from_strains(self, e_s: Scalar, e_phi: Scalar) -> tuple[Scalar, Scalar, Scalar]:
+        T_s, d_s, d_phi = self.base.tension_s_derivatives_from_strains(e_s, e_phi)
+        T_w, d_w = self.base.natural_tension_from_strain(e_s)
+        w = self.wrinkled
+        return jnp.where(w, T_w, T_s), jnp.where(w, d_w, d_s), jnp.where(w, 0.0, d_phi)
+
+    def tension_s_change(self, e_s: Scalar, e_phi: Scalar, de_s: Scalar, de_phi: Scalar) -> Scalar:
+        T1, _ = self.base.natural_tension_from_strain(e_s + de_s)
+        T2, _ = self.base.natural_tension_from_strain(e_s)
+        return jnp.where(self.wrinkled, T1 - T2, self.base.tension_s_change(e_s, e_phi, de_s, de_phi))
+
+    def hoop_minus_meridional(self, e_s: Scalar, e_phi: Scalar) -> Scalar:
+        T_w, _ = self.base.natural_tension_from_strain(e_s)
+        return jnp.where(self.wrinkled, -T_w, self.base.hoop_minus_meridional(e_s, e_phi))
+
+
+class Relaxed(AbstractMaterial):
+    """Pipkin's relaxed law of `base` (docs/model.md, "Wrinkling"): wrinkled where the
+    taut hoop tension would be compressive (`T_phi(lam_s, lam_phi) < 0`), taut
+    elsewhere. Pointwise evaluations (boundary rows, outputs, checks); the integrator
+    holds the law fixed along each step (`Switched`). The tensions are continuous
+    across the switch, their derivatives are not.
+
+    **Arguments:**
+
+    - `base`: the (pre-stretched) material's taut law.
+    """
+
+    base: AbstractMaterial
+
+    def wrinkled(self, e_s: Scalar, e_phi: Scalar) -> Scalar:
+        """Where the law is the wrinkled one (the taut hoop tension is negative)."""
+        return self.base.tensions_from_strains(e_s, e_phi)[1] < 0.0
+
+    def _law(self, e_s, e_phi) -> Switched:
+        return Switched(self.base, self.wrinkled(e_s, e_phi))
+
+    def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
+        raise NotImplementedError("Relaxed is evaluated through its tensions")
+
+    def tensions(self, lam_s: Scalar, lam_phi: Scalar) -> tuple[Scalar, Scalar]:
+        return self.tensions_from_strains(lam_s - 1.0, lam_phi - 1.0)
+
+    def tensions_from_strains(self, e_s: Scalar, e_phi: Scalar) -> tuple[Scalar, Scalar]:
+        return self._law(e_s, e_phi).tensions_from_strains(e_s, e_phi)
+
+    def tension_s_derivatives_from_strains(self, e_s: Scalar, e_phi: Scalar) -> tuple[Scalar, Scalar, Scalar]:
+        return self._law(e_s, e_phi).tension_s_derivatives_from_strains(e_s, e_phi)
+
+    def hoop_minus_meridional(self, e_s: Scalar, e_phi: Scalar) -> Scalar:
+        return self._law(e_s, e_phi).hoop_minus_meridional(e_s, e_phi)
+
+    def tension_s_change(self, e_s: Scalar, e_phi: Scalar, de_s: Scalar, de_phi: Scalar) -> Scalar:
+        # Both ends taut: the base law's cancellation-free difference; otherwise the
+        # difference of the two relaxed tensions.
+        w0 = self.wrinkled(e_s, e_phi)
+        w1 = self.wrinkled(e_s + de_s, e_phi + de_phi)
+        T1, _ = self.tensions_from_strains(e_s + de_s, e_phi + de_phi)
+        T0, _ = self.tensions_from_strains(e_s, e_phi)
+        return jnp.where(w0 | w1, T1 - T0, self.base.tension_s_change(e_s, e_phi, de_s, de_phi))
+
+    def natural_tension_from_strain(self, e_s: Scalar) -> tuple[Scalar, Scalar]:
+        return self.base.natural_tension_from_strain(e_s)
+
+
+def natural_hoop_stretch(material: AbstractMaterial, lam_s: Scalar) -> Scalar:
+    """The natural hoop stretch `lam_n` of `material` under the meridional stretch
+    `lam_s` (the hoop stretch of uniaxial tension, where the taut `T_phi` vanishes;
+    `lam_s^(-1/2)` for the neo-Hookean law), by 8 Newton steps. Elementwise."""
+
+    def one(ls):
+        def T_phi(lp):
+            return material.tensions(ls, lp)[1]
+
+        lp = ls**-0.5
+        for _ in range(8):
+            lp = lp - T_phi(lp) / jax.grad(T_phi)(lp)
+        return lp
+
+    return jnp.vectorize(one)(lam_s)
 
 
 def prestretched(material: AbstractMaterial, prestretch) -> AbstractMaterial:

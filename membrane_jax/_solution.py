@@ -45,6 +45,17 @@ _RESULT_TABLE = (
         "mesh too coarse: the estimated discretisation error is above rtol on the finest "
         "mesh tried (with a fixed n_segments, pass a larger one, or None to refine)",
     ),
+    (
+        "membrane_slack",
+        "outside the model: with wrinkling='relaxed' the meridional tension reaches zero "
+        "(the membrane is slack in both directions somewhere); no number is returned",
+    ),
+    (
+        "wrinkles_unresolved",
+        "wrinkling not resolved: more switches between taut and wrinkled membrane in one "
+        "integration step than the solver locates (a numerical limit; pass a larger "
+        "n_segments)",
+    ),
 )
 
 
@@ -65,6 +76,8 @@ class RESULTS:
     invalid_input: int
     boundary_layer_too_thin: int
     mesh_too_coarse: int
+    membrane_slack: int
+    wrinkles_unresolved: int
 
     @classmethod
     def message(cls, code: int) -> str:
@@ -89,7 +102,10 @@ class Profiles(eqx.Module):
     (pre-stretched) flat state; `R` is the radius there.
 
     **Fields:** `R` (m, material radius), `r` (m, deformed radius), `z` (m),
-    `lam_s`, `lam_phi` (-), `T_s`, `T_phi` (N/m), `alpha` (rad).
+    `lam_s`, `lam_phi` (-), `T_s`, `T_phi` (N/m), `alpha` (rad), `wrinkle` (-): the
+    wrinkled fraction of the hoop length, `1 - lam_phi / lam_n` with `lam_n` the natural
+    hoop stretch of uniaxial tension (`lam_s^(-1/2)`, neo-Hookean), where the membrane
+    is wrinkled (`wrinkling="relaxed"`), 0 where it is taut.
     """
 
     R: Array
@@ -100,6 +116,7 @@ class Profiles(eqx.Module):
     T_s: Array
     T_phi: Array
     alpha: Array
+    wrinkle: Array
 
 
 class Solution(eqx.Module):
@@ -117,7 +134,13 @@ class Solution(eqx.Module):
     - `lam_s0`, `lam_phi0`: stretches at `R0+` (-), measured from the flat state (the
       pre-stretched one when `prestretch > 1`; the total stretch is `prestretch` times).
     - `min_hoop_tension`: minimum of `T_phi` over `R0 <= R <= Re` (N/m), sampled
-      densely; `wrinkled` is true where it is negative (the real membrane wrinkles).
+      densely. With `wrinkling="taut"`, `wrinkled` is true where it is negative (the
+      real membrane wrinkles there, and the taut answer is not the membrane's); with
+      `wrinkling="relaxed"` it is >= 0, and `wrinkled` is true where the membrane has a
+      wrinkled zone.
+    - `wrinkled_zones`: `(..., 4, 2)`, the wrinkled zones `[R_start, R_end]` (m,
+      material radius in the flat state), in order, NaN-padded (relaxed law only; NaN
+      with the taut law); `n_wrinkled_zones` their count (int).
     - `first_integral_error`: largest relative violation of the global vertical
       balance `Q(R) + int pi rho g r^2 dz = F` along the membrane (-).
     - `success`, `result` (code, see `RESULTS`), `message` (property),
@@ -140,6 +163,8 @@ class Solution(eqx.Module):
     lam_phi0: Array
     min_hoop_tension: Array
     wrinkled: Array
+    wrinkled_zones: Array
+    n_wrinkled_zones: Array
     first_integral_error: Array
     success: Array
     result: Array

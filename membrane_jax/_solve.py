@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _batch, _core, _validate
-from ._material import AbstractMaterial, NeoHookean, Prestretched
+from ._material import AbstractMaterial, NeoHookean, Prestretched, Relaxed, natural_hoop_stretch
 from ._solution import RESULTS, Profiles, Solution
 
 SEGMENT_LADDER = _batch.SEGMENT_LADDER
@@ -35,6 +35,8 @@ TRACED_SEGMENTS = 32
 
 _EDGE = ("F", "Fm", "Fp", "P0", "R0", "alpha0", "T_s0", "e_s0", "e_phi0")
 _CHECKS = ("min_T_phi", "first_integral_error", "result", "iterations")
+# The law's switch points (R / Re, `(n, 8)`) and whether the edge is wrinkled.
+_ZONES = ("switch_R", "wrinkled_at_edge")
 
 
 class SolverError(RuntimeError):
@@ -48,15 +50,20 @@ def _is_concrete(*values: Any) -> bool:
 class _Config:
     """Static options of one call (hashable, for `custom_jvp`'s nondiff argument)."""
 
-    def __init__(self, contact: str, rtol: float, n_segments: int | None, material: AbstractMaterial):
+    def __init__(self, contact: str, rtol: float, n_segments: int | None, material: AbstractMaterial,
+                 wrinkling: str = "taut"):
         self.contact = contact
         self.code = _core.CONTACT_CODES[contact]
         self.rtol = float(rtol)
         self.n_segments = n_segments
         self.material = material
+        self.wrinkling = wrinkling
+
+    def mesh(self, n_segments: int) -> _core.Mesh:
+        return _core.Mesh(int(n_segments), material=self.material, wrinkling=self.wrinkling)
 
     def _key(self):
-        return (self.contact, self.rtol, self.n_segments, self.material)
+        return (self.contact, self.rtol, self.n_segments, self.material, self.wrinkling)
 
     def __hash__(self):
         return hash(self._key())
@@ -66,25 +73,27 @@ class _Config:
 
 
 def _forward(a, delta, G, lp, config: _Config):
-    """Outputs (tuple: `_EDGE` then `_CHECKS`, each `(n,)`) and the roots as groups
+    """Outputs (tuple: `_EDGE`, `_CHECKS` (each `(n,)`), `_ZONES`) and the roots as groups
     `(indices, mesh, LaneResult)` for derivatives and profiles."""
     n = a.shape[0]
     if _is_concrete(a, delta, G, lp):
         res = _batch.solve_lanes(
             np.asarray(a), np.asarray(delta), np.asarray(G), config.code, config.rtol,
             config.n_segments, config.material, keep_roots=True, prestretch=np.asarray(lp),
+            wrinkling=config.wrinkling,
         )
         ok = res.result == RESULTS.successful
         out = [np.where(ok | (name == "first_integral_error"), res.fields[name], np.nan) for name in _EDGE + _CHECKS[:2]]
         out += [res.result.astype(np.float64), res.iterations.astype(np.float64)]
+        out += [np.where(ok[:, None], res.fields["switch_R"], np.nan), np.where(ok, res.fields["wrinkled_at_edge"], 0.0)]
         groups = [
-            (idx, _core.Mesh(N, material=config.material), lanes)
+            (idx, config.mesh(N), lanes)
             for N, parts in res.roots.items()
             for idx, lanes in parts
         ]
         return tuple(out), groups
     N = int(config.n_segments or TRACED_SEGMENTS)
-    mesh = _core.Mesh(N, material=config.material)
+    mesh = config.mesh(N)
     codes = jnp.full((n,), config.code)
     tol = jnp.asarray(0.1 * config.rtol)
     lanes = _batch.cold_batch(mesh, _core.Budget(), tol, a, delta, G, lp, codes)
@@ -93,6 +102,7 @@ def _forward(a, delta, G, lp, config: _Config):
     ok = result == RESULTS.successful
     out = [jnp.where(ok, getattr(o, name), jnp.nan) for name in _EDGE + _CHECKS[:1]]
     out += [o.first_integral_error, result.astype(jnp.float64), lanes.evaluations.astype(jnp.float64)]
+    out += [jnp.where(ok[:, None], o.switch_R, jnp.nan), jnp.where(ok, o.wrinkled_at_edge, False).astype(jnp.float64)]
     return tuple(out), [(np.arange(n), mesh, lanes)]
 
 
@@ -130,7 +140,13 @@ def _apply_sensitivities(parts, order, ok, tangents):
     S = jnp.concatenate(parts + (jnp.zeros((pad,) + parts[0].shape[1:], parts[0].dtype),))[order]
     t = jnp.stack([jnp.broadcast_to(v, (n,)) for v in tangents], axis=1)
     t_edge = jnp.where(ok[:, None], jnp.einsum("njk,nk->nj", S, t), jnp.nan)
-    return tuple(t_edge.T) + tuple(jnp.zeros(n, t_edge.dtype) for _ in _CHECKS)
+    return tuple(t_edge.T) + _zero_tangents(n)
+
+
+def _zero_tangents(n):
+    """Tangents of the checks and zones (not differentiated)."""
+    zeros = jnp.zeros(n)
+    return tuple(zeros for _ in _CHECKS) + (jnp.zeros((n, _core.MAX_REPORTED_SWITCHES)), zeros)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
@@ -152,7 +168,7 @@ def _outputs_jvp(config, primals, tangents):
     )
     if not parts:  # no lane reached a root
         nan = jnp.full_like(a, jnp.nan)
-        return out, tuple(nan for _ in _EDGE) + tuple(jnp.zeros_like(nan) for _ in _CHECKS)
+        return out, tuple(nan for _ in _EDGE) + _zero_tangents(a.shape[0])
     solved = np.concatenate([np.asarray(idx) for idx, _, _ in groups])
     rest = np.setdiff1d(np.arange(a.shape[0]), solved)
     order = np.argsort(np.concatenate([solved, rest]))
@@ -180,7 +196,15 @@ def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, lp, R0_n
         R_under = R0 * t[None, :]
         laws = jax.vmap(lambda q: Prestretched(material, q))(lp_idx)
         T_under = jax.vmap(lambda m, e: jax.vmap(lambda ee: m.tensions_from_strains(ee, ee)[0])(e))(laws, e_under)
-        T_s, T_phi = jax.vmap(lambda m, es, ep: jax.vmap(m.tensions_from_strains)(es, ep))(laws, y[..., 0], y[..., 1])
+        if config.wrinkling == "relaxed":
+            relaxed = jax.vmap(Relaxed)(laws)
+            T_s, T_phi = jax.vmap(lambda m, es, ep: jax.vmap(m.tensions_from_strains)(es, ep))(relaxed, y[..., 0], y[..., 1])
+            wrinkled = jax.vmap(lambda m, es, ep: jax.vmap(m.wrinkled)(es, ep))(relaxed, y[..., 0], y[..., 1])
+            lam_n = jax.vmap(natural_hoop_stretch)(laws, 1.0 + y[..., 0])
+            wrinkle = jnp.where(wrinkled, 1.0 - (1.0 + y[..., 1]) / lam_n, 0.0)
+        else:
+            T_s, T_phi = jax.vmap(lambda m, es, ep: jax.vmap(m.tensions_from_strains)(es, ep))(laws, y[..., 0], y[..., 1])
+            wrinkle = jnp.zeros_like(T_s)
         lam_under = 1.0 + e_under
         z_under = y[:, :1, 3] * jnp.ones_like(R_under)
         Re_, C_ = Re[idx][:, None], C[idx][:, None]
@@ -197,6 +221,7 @@ def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, lp, R0_n
             T_s=cat(T_under, T_s) * C_,
             T_phi=cat(T_under, T_phi) * C_,
             alpha=cat(jnp.zeros_like(R_under), y[..., 2]),
+            wrinkle=cat(jnp.zeros_like(R_under), wrinkle),
         )
         k = values["R"].shape[1]
         for name, v in values.items():
@@ -235,10 +260,22 @@ def _nondimensional_jit(shape, *values):
 
 def _dimensional(xp, shape, out, C, Re):
     """`Solution`'s fields (SI, shaped) from the core's nondimensional outputs."""
-    F, Fm, Fp, P0, R0, alpha0, T_s0, e_s0, e_phi0, min_T_phi, fi, result, iterations = out
+    F, Fm, Fp, P0, R0, alpha0, T_s0, e_s0, e_phi0, min_T_phi, fi, result, iterations, switch_R, edge = out
 
     def shaped(v):
         return xp.reshape(v, shape)
+
+    # Wrinkled zones: the switch points in order, from the edge R0 when it is wrinkled;
+    # a zone left open ends at the clamp.
+    n_zones = _core.MAX_REPORTED_SWITCHES // 2
+    switch_R = xp.asarray(switch_R)
+    start = xp.where(xp.asarray(edge) > 0.0, R0, xp.nan)[:, None]
+    points = xp.sort(xp.concatenate([start, switch_R], axis=1), axis=1)[:, : 2 * n_zones]
+    points = xp.reshape(points, (-1, n_zones, 2))
+    starts = points[..., 0]
+    ends = xp.where(xp.isfinite(starts) & ~xp.isfinite(points[..., 1]), 1.0, points[..., 1])
+    zones = xp.stack([starts, ends], axis=-1) * xp.reshape(Re, (-1, 1, 1))
+    count = xp.sum(xp.isfinite(starts), axis=1)
 
     result = xp.asarray(result).astype(xp.int64)
     return dict(
@@ -252,7 +289,9 @@ def _dimensional(xp, shape, out, C, Re):
         lam_s0=shaped(1.0 + e_s0),
         lam_phi0=shaped(1.0 + e_phi0),
         min_hoop_tension=shaped(min_T_phi * C),
-        wrinkled=shaped(min_T_phi < 0.0),
+        wrinkled=shaped((min_T_phi < 0.0) | (count > 0)),
+        wrinkled_zones=xp.reshape(zones, shape + (n_zones, 2)),
+        n_wrinkled_zones=shaped(count.astype(xp.int64)),
         first_integral_error=shaped(fi),
         success=shaped(result == RESULTS.successful),
         result=shaped(result),
@@ -282,6 +321,7 @@ def solve(
     solver: str = "dopri8",
     material: AbstractMaterial = NeoHookean(),
     sequential: bool = False,
+    wrinkling: str = "taut",
 ) -> Solution:
     """Solve the indentation of a membrane on an incompressible liquid.
 
@@ -329,6 +369,11 @@ def solve(
     - `material`: strain-energy law, `NeoHookean()` by default.
     - `sequential`: accepted for compatibility; every case is solved in the batch
       (the results do not depend on it).
+    - `wrinkling`: "taut" (default: the law as it is; where the hoop tension comes out
+      compressive, `wrinkled` says so and the answer is not the real membrane's) or
+      "relaxed" (Pipkin's tension-field membrane: wrinkled, with no hoop tension, where
+      it would be compressive; docs/model.md, "Wrinkling"). `wrinkled_zones` reports
+      the zones; a membrane that goes slack fails with `membrane_slack`.
 
     **Returns:** a `Solution` (SI units; see its docstring).
     """
@@ -336,7 +381,8 @@ def solve(
     del sequential
     numeric = dict(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, g=g, prestretch=prestretch)
     concrete = _is_concrete(*numeric.values())
-    config = _Config(_validate.check_contact(contact), rtol, None if n_segments is None else int(n_segments), material)
+    config = _Config(_validate.check_contact(contact), rtol, None if n_segments is None else int(n_segments), material,
+                     _validate.check_wrinkling(wrinkling))
     if concrete:
         # Concrete inputs: NumPy on the host around the batched core (no JAX
         # dispatch per field).

@@ -157,6 +157,18 @@ MAX_SEGMENTS = 65536
 MAX_PROFILE_POINTS = 1_000_000
 
 
+WRINKLING_LAWS: tuple[str, ...] = ("taut", "relaxed")
+
+
+def check_wrinkling(wrinkling: Any) -> str:
+    """The wrinkling law, checked: "taut" or "relaxed" (case-insensitive)."""
+    if isinstance(wrinkling, str) and wrinkling.strip().lower() in WRINKLING_LAWS:
+        return wrinkling.strip().lower()
+    raise ParameterError(
+        f"wrinkling = {wrinkling!r} is not allowed; allowed: {', '.join(map(repr, WRINKLING_LAWS))}", "wrinkling"
+    )
+
+
 def _is_integer(value: Any) -> bool:
     if isinstance(value, bool):
         return False
