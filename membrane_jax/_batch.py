@@ -194,53 +194,73 @@ def solve_lanes(
     codes = np.full(n, int(contact), dtype=np.int64)
     top = int(n_segments) if n_segments else SEGMENT_LADDER[-1]
 
-    # Work queue: (mesh size, lane indices, warm start or None).
-    queue: list[tuple[int, np.ndarray, LaneResult | None]] = []
-    for N in np.unique(seg[seg > 0]):
-        # Chunks run in lockstep: similar depths together, so that the few deep lanes
-        # that need long continuations share chunks.
-        idx = np.nonzero(seg == N)[0]
-        queue.append((int(N), idx[np.argsort(delta[idx] / a[idx], kind="stable")], None))
-    cold_retried = np.zeros(n, dtype=bool)
-    while queue:
-        queue.sort(key=lambda item: item[0])
-        N, idx, warm = queue.pop(0)
-        mesh = _core.Mesh(N, material=material, wrinkling=wrinkling)
-        if warm is None:
-            fn = functools.partial(cold_batch, mesh, budget, tol)
-            out = _run_chunked(fn, idx.size, N, (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx]))
-        else:
-            coarse = _core.Mesh(N // 2, material=material, wrinkling=wrinkling)
-            x0 = np.asarray(_refined_x_jit(coarse, warm.x, warm.midpoints))
-            fn = functools.partial(warm_batch, mesh, budget, tol)
-            arrays = (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx], warm.scale, warm.pressure_scale, x0)
-            out = _run_chunked(fn, idx.size, N, arrays)
-        out_np = jax.tree_util.tree_map(np.asarray, out.outputs)
-        result = result_codes(out_np, np.asarray(out.status) == 1, rtol, xp=np)
-        res.iterations[idx] += np.asarray(out.evaluations)
-        auto = (N < top) and n_segments is None
-        # Converged but not accurate enough: the mesh twice as fine, from this root.
-        refine = np.isin(result, (RESULTS.mesh_too_coarse, RESULTS.verification_failed)) & ~(
-            out_np.discretisation_error <= disc_tol
-        ) & auto
-        # Not converged (or a wrong root) on a mesh that resolves the case: once more,
-        # cold, on the mesh twice as fine.
-        retry = (
-            np.isin(result, (RESULTS.no_convergence, RESULTS.no_convergence_steep, RESULTS.verification_failed))
-            & ~refine & auto & ~cold_retried[idx]
-        )
-        final = ~refine & ~retry
-        fi = idx[final]
-        res.result[fi] = result[final]
-        res.n_segments[fi] = N
-        for name in res.fields:
-            res.fields[name][fi] = np.asarray(getattr(out.outputs, name))[final]
-        if keep_roots and final.any():
-            res.roots[N] = res.roots.get(N, ()) + ((fi, jax.tree_util.tree_map(lambda v: v[final], out)),)
-        if refine.any():
-            sub = jax.tree_util.tree_map(lambda v: v[refine], out)
-            queue.append((2 * N, idx[refine], sub))
-        if retry.any():
-            cold_retried[idx[retry]] = True
-            queue.append((2 * N, idx[retry], None))
+    def run(lanes: np.ndarray, wrinkling: str):
+        """The work queue over `lanes` with one wrinkling law, into `res`."""
+        # Work queue: (mesh size, lane indices, warm start or None).
+        queue: list[tuple[int, np.ndarray, LaneResult | None]] = []
+        for N in np.unique(seg[lanes][seg[lanes] > 0]):
+            # Chunks run in lockstep: similar depths together, so that the few deep lanes
+            # that need long continuations share chunks.
+            idx = lanes[seg[lanes] == N]
+            queue.append((int(N), idx[np.argsort(delta[idx] / a[idx], kind="stable")], None))
+        cold_retried = np.zeros(n, dtype=bool)
+        while queue:
+            queue.sort(key=lambda item: item[0])
+            N, idx, warm = queue.pop(0)
+            mesh = _core.Mesh(N, material=material, wrinkling=wrinkling)
+            if warm is None:
+                fn = functools.partial(cold_batch, mesh, budget, tol)
+                out = _run_chunked(fn, idx.size, N, (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx]))
+            else:
+                coarse = _core.Mesh(N // 2, material=material, wrinkling=wrinkling)
+                x0 = np.asarray(_refined_x_jit(coarse, warm.x, warm.midpoints))
+                fn = functools.partial(warm_batch, mesh, budget, tol)
+                arrays = (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx], warm.scale, warm.pressure_scale, x0)
+                out = _run_chunked(fn, idx.size, N, arrays)
+            out_np = jax.tree_util.tree_map(np.asarray, out.outputs)
+            result = result_codes(out_np, np.asarray(out.status) == 1, rtol, xp=np)
+            res.iterations[idx] += np.asarray(out.evaluations)
+            auto = (N < top) and n_segments is None
+            # Converged but not accurate enough: the mesh twice as fine, from this root.
+            refine = np.isin(result, (RESULTS.mesh_too_coarse, RESULTS.verification_failed)) & ~(
+                out_np.discretisation_error <= disc_tol
+            ) & auto
+            # Not converged (or a wrong root) on a mesh that resolves the case: once more,
+            # cold, on the mesh twice as fine.
+            retry = (
+                np.isin(result, (RESULTS.no_convergence, RESULTS.no_convergence_steep, RESULTS.verification_failed))
+                & ~refine & auto & ~cold_retried[idx]
+            )
+            final = ~refine & ~retry
+            fi = idx[final]
+            res.result[fi] = result[final]
+            res.n_segments[fi] = N
+            for name in res.fields:
+                res.fields[name][fi] = np.asarray(getattr(out.outputs, name))[final]
+            if keep_roots and final.any():
+                res.roots[N] = res.roots.get(N, ()) + ((fi, jax.tree_util.tree_map(lambda v: v[final], out)),)
+            if refine.any():
+                sub = jax.tree_util.tree_map(lambda v: v[refine], out)
+                queue.append((2 * N, idx[refine], sub))
+            if retry.any():
+                cold_retried[idx[retry]] = True
+                queue.append((2 * N, idx[retry], None))
+
+    everything = np.arange(n)
+    run(everything, "taut")
+    if wrinkling == "relaxed":
+        # The relaxed law is the taut one wherever the hoop tension is not compressive,
+        # so a taut solution with `T_phi >= 0` everywhere is the relaxed solution (bit
+        # for bit); the other lanes are solved again with the relaxed law.
+        done = (res.result == RESULTS.successful) & (res.fields["min_T_phi"] >= 0.0)
+        redo = everything[~done & (seg > 0)]
+        if redo.size:
+            for N, parts in list(res.roots.items()):
+                kept = []
+                for fi, lanes in parts:
+                    keep = ~np.isin(fi, redo)
+                    if keep.any():
+                        kept.append((fi[keep], jax.tree_util.tree_map(lambda v, k=keep: v[k], lanes)))
+                res.roots[N] = tuple(kept)
+            run(redo, "relaxed")
     return res

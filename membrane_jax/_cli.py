@@ -33,6 +33,7 @@ from ._validate import (
     DEFAULTS,
     NUMERIC_PARAMETERS,
     UNITS,
+    WRINKLING_LAWS,
     check_parameters,
     read_cases_csv,
 )
@@ -70,7 +71,7 @@ _MUST_BE_FINITE: tuple[str, ...] = (
     "pressure",
     "R0",
 )
-PROFILE_KEYS: tuple[str, ...] = ("R", "r", "z", "lam_s", "lam_phi", "T_s", "T_phi")
+PROFILE_KEYS: tuple[str, ...] = ("R", "r", "z", "lam_s", "lam_phi", "T_s", "T_phi", "wrinkle")
 
 
 class InputError(Exception):
@@ -181,6 +182,10 @@ def _case_records(sol: Any, inputs: Sequence[dict[str, Any]]) -> list[dict[str, 
         for key in _FLOAT_RESULTS:
             record[key] = float(_element(getattr(sol, key), i))
         record["wrinkled"] = bool(_element(sol.wrinkled, i))
+        zones = getattr(sol, "wrinkled_zones", None)
+        if zones is not None:
+            zones = np.asarray(zones).reshape(-1, *np.shape(zones)[-2:])[i]
+            record["wrinkled_zones"] = [[float(v) for v in z] for z in zones if np.isfinite(z[0])]
         record["success"] = bool(_element(sol.success, i))
         record["message"] = str(_element(sol.message, i))
         if record["success"]:
@@ -200,7 +205,7 @@ def _case_records(sol: Any, inputs: Sequence[dict[str, Any]]) -> list[dict[str, 
 
 
 def _solve_cases(
-    cases: Sequence[dict[str, Any]], profiles: bool = False
+    cases: Sequence[dict[str, Any]], profiles: bool = False, wrinkling: str = "taut"
 ) -> tuple[list[dict[str, Any]], Any]:
     """Solve cases, one batched call per contact law; records come back in order.
 
@@ -226,7 +231,7 @@ def _solve_cases(
         }
         if len(cases) == 1:
             arrays = {n: float(v[0]) for n, v in arrays.items()}
-        kwargs: dict[str, Any] = dict(arrays, contact=contact, throw=False)
+        kwargs: dict[str, Any] = dict(arrays, contact=contact, throw=False, wrinkling=wrinkling)
         if profiles:
             kwargs["profiles"] = True
         try:
@@ -290,6 +295,8 @@ def _format_single(record: dict[str, Any]) -> str:
             f"wrinkled: {'yes' if record['wrinkled'] else 'no'}",
         ),
     ]
+    for k, (r1, r2) in enumerate(record.get("wrinkled_zones", [])):
+        rows.append((f"wrinkled zone {k + 1}", r1, "m", f"to R = {_num(r2)} m (material radius)"))
     lines.append("  results")
     for label, value, unit, note in rows:
         tail = f"   ({note})" if note else ""
@@ -430,7 +437,15 @@ def add_solve_command(subparsers: Any) -> argparse.ArgumentParser:
         "--profiles-out",
         metavar="FILE.csv",
         default=None,
-        help="write the profiles R, r, z, lam_s, lam_phi, T_s, T_phi (SI) to a CSV",
+        help="write the profiles R, r, z, lam_s, lam_phi, T_s, T_phi, wrinkle (SI) to a CSV",
+    )
+    p.add_argument(
+        "--wrinkling",
+        choices=WRINKLING_LAWS,
+        default="taut",
+        help="taut: the membrane law as it is (compressive hoop tension allowed, flagged "
+        "'wrinkled'); relaxed: tension-field membrane, wrinkled with no hoop tension where "
+        "it would be compressive (default taut)",
     )
     p.add_argument(
         "--cases",
@@ -492,7 +507,7 @@ def run_solve(args: argparse.Namespace) -> int:
         if target is not None:
             _check_writable_target(option, target)
 
-    records, sol = _solve_cases(cases, profiles=args.profiles_out is not None)
+    records, sol = _solve_cases(cases, profiles=args.profiles_out is not None, wrinkling=args.wrinkling)
 
     text = _to_json(records, single) if (args.json or args.out) else ""
     outputs = []

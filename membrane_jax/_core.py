@@ -231,16 +231,23 @@ def switching_step(field, taut: AbstractMaterial, scale: Array, t0, h, y0: Array
         return jnp.where(ds != 0.0, ds, 1.0)
 
     tau = jnp.where(hit, hk * s0k / jnp.where(hit, s0k - s1k, 1.0), 0.5 * hk)
-    tau = jax.lax.stop_gradient(jnp.clip(tau, 0.0, hk))
-    for _ in range(SWITCH_NEWTON):
-        ym = rk_step(first, tk, tau, yk)
-        tau = jax.lax.stop_gradient(jnp.clip(tau - switch(ym) / slope(ym, tk + tau), 0.0, hk))
+    tau = jnp.clip(tau, 0.0, hk)
+    # The crossing's value only (its derivative is added below): from inputs without
+    # tangents, so that derivatives do not trace through the iteration.
+    yk_, tk_, hk_ = jax.lax.stop_gradient((yk, tk, hk))
+
+    def newton(_, tau):
+        ym = rk_step(first, tk_, tau, yk_)
+        return jnp.clip(tau - switch(ym) / slope(ym, tk_ + tau), 0.0, hk_)
+
+    tau = jax.lax.stop_gradient(jax.lax.fori_loop(0, SWITCH_NEWTON, newton, jax.lax.stop_gradient(tau)))
     ym = rk_step(first, tk, tau, yk)
     sm = switch(ym)
     fm = jax.lax.stop_gradient(first(tk + tau, ym))
+    _, ds = jax.jvp(switch, (jax.lax.stop_gradient(ym),), (fm,))
     # Zero in value; in tangent the implicit derivative of the crossing, carried into
     # the state at the switch along `dy/dtau = f`.
-    dtau = -(sm - jax.lax.stop_gradient(sm)) / jax.lax.stop_gradient(slope(ym, tk + tau))
+    dtau = -(sm - jax.lax.stop_gradient(sm)) / jnp.where(ds != 0.0, ds, 1.0)
     ym = ym + dtau * fm
     y_end = rk_step(second, tk + tau + dtau, hk - tau - dtau, ym)
     y1 = y1.at[:, idx].set(jnp.where(hit, y_end, y1[:, idx]))

@@ -34,8 +34,8 @@ class CurveConfig(eqx.Module):
     rtol: float = 1e-10
 
 
-def make_config(contact: str, n_segments: int, rtol: float = 1e-10) -> CurveConfig:
-    return CurveConfig(_core.Mesh(int(n_segments)), _core.CONTACT_CODES[contact], rtol)
+def make_config(contact: str, n_segments: int, rtol: float = 1e-10, wrinkling: str = "taut") -> CurveConfig:
+    return CurveConfig(_core.Mesh(int(n_segments), wrinkling=wrinkling), _core.CONTACT_CODES[contact], rtol)
 
 
 class CurveOutput(eqx.Module):

@@ -201,7 +201,7 @@ class FitResult:
     - `iterations`: Levenberg-Marquardt steps (0 for the closed-form case), summed over
       refits and robust reweightings.
     - `success`, `message`: whether the fit converged to a verified solution; why not.
-    - `contact`, `h0`, `a`, `Re`, `rho`, `g`: the model the fit used.
+    - `contact`, `h0`, `a`, `Re`, `rho`, `g`, `wrinkling`: the model the fit used.
     - `loss`: "linear", "huber" or "tukey"; `weights`: the final per-point weights of the
       weighted least squares (1/N^2: the noise model's times the robust ones times the
       user's); `covariance`: of `(log E, [delta], [log(prestretch - 1)])`.
@@ -276,6 +276,7 @@ class FitResult:
     offset_correlation: float = math.nan
     interval: str = "wald"
     intervals: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
+    wrinkling: str = "taut"
     log_likelihood: float = math.nan
     aic: float = math.nan
     bic: float = math.nan
@@ -306,6 +307,7 @@ class FitResult:
             "success": bool(self.success),
             "message": self.message,
             "contact": self.contact,
+            "wrinkling": self.wrinkling,
             "loss": self.loss,
             "h0": None if self.h0 is None else f(self.h0),
             "a": f(self.a),
@@ -336,7 +338,8 @@ class FitResult:
         def n(x, unit=""):
             return f"{x:.6g} {unit}".rstrip() if math.isfinite(x) else "n/a"
 
-        lines = [f"fit: contact = {self.contact}, loss = {self.loss}, noise = {self.noise}, n = {self.n_points}"]
+        law = "" if self.wrinkling == "taut" else f", wrinkling = {self.wrinkling}"
+        lines = [f"fit: contact = {self.contact}{law}, loss = {self.loss}, noise = {self.noise}, n = {self.n_points}"]
         how = f"95 % {self.interval}"
         if self.h0 is not None:
             lo, hi = self.E_ci95
@@ -695,8 +698,8 @@ def _sequences_batch(cfg, verify, a, delta, G):
     return jax.vmap(one, axis_name=CURVES)(delta, G)
 
 
-def _curve_config(contact: str, n_segments: int, rtol: float):
-    return make_config(contact, int(n_segments), rtol)
+def _curve_config(contact: str, n_segments: int, rtol: float, wrinkling: str = "taut"):
+    return make_config(contact, int(n_segments), rtol, wrinkling)
 
 
 def _sequential_curve(cfg, d, E, h0, a, Re, rho, g, *, verify, lp=1.0):
@@ -773,7 +776,8 @@ _PRESTRETCH_STARTS = (1.002, 1.01, 1.03, 1.1, 1.3)
 
 
 def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_sigma,
-             max_steps, solve_rtol, tol, ref=None, prestretch=1.0, fit_prestretch=False, warm=None):
+             max_steps, solve_rtol, tol, ref=None, prestretch=1.0, fit_prestretch=False, warm=None,
+             wrinkling="taut"):
     """A weighted least-squares fit (no robust loss); returns a dict of raw results.
 
     `prestretch`: the membrane's pre-stretch, or with `fit_prestretch` the start of the
@@ -818,7 +822,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
             starts = _PRESTRETCH_STARTS if (fit_prestretch and prestretch is None) else (lp_cur,)
             refs = {}
             for lp_try in starts:
-                out_ref, _, _, _ = _sequential_curve(_curve_config(contact, seg_ref, solve_rtol), d_ref, _E_REF,
+                out_ref, _, _, _ = _sequential_curve(_curve_config(contact, seg_ref, solve_rtol, wrinkling), d_ref, _E_REF,
                                                      h0, a, Re, 0.0, 0.0, verify=not gravity, lp=lp_try)
                 refs[lp_try] = (pick, jax.device_get(out_ref))
         else:
@@ -858,7 +862,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     args = (jnp.asarray(d_pad), h0, a, Re, rho, g, dscale)
     budget = max_steps
     for _ in range(math.ceil(max_steps / _STEPS_PER_ANCHOR) + 3):
-        cfg = _curve_config(contact, seg, solve_rtol)
+        cfg = _curve_config(contact, seg, solve_rtol, wrinkling)
         logE = jnp.asarray(math.log(E_cur))
         if anchor is None or anchor_seg != seg or refresh:
             # A cold-start sequence at the start point (the LM program verifies
@@ -1260,7 +1264,7 @@ def _sorted_setup(d, F, w):
 
 
 def _held_fit(d, F, w, warm, E_held, *, h0, contact, a, Re, rho, g, depth_offset, fit_prestretch, solve_rtol,
-              tol, max_steps):
+              tol, max_steps, wrinkling="taut"):
     """The fit with `E` held at `E_held` (the other parameters free), started from the
     point and roots `warm`: `(ok, F_model, warm)`, one run of the LM program."""
     order, d_pad, F_pad, sw_pad = _sorted_setup(d, F, w)
@@ -1275,7 +1279,7 @@ def _held_fit(d, F, w, warm, E_held, *, h0, contact, a, Re, rho, g, depth_offset
     theta, Fm, _, new_anchor, conv, _ = _lm_program(
         theta0, theta_a, free, jnp.asarray(math.log(E_held)), jax.tree_util.tree_map(np.asarray, warm["anchor"]),
         jnp.asarray(d_pad), jnp.asarray(F_pad), jnp.asarray(sw_pad), h0, a, Re, rho, g, dscale, jnp.asarray(lp_a),
-        cfg=_curve_config(contact, warm["seg"], solve_rtol), use_offset=bool(depth_offset),
+        cfg=_curve_config(contact, warm["seg"], solve_rtol, wrinkling), use_offset=bool(depth_offset),
         use_lp=bool(fit_prestretch), max_steps=max_steps, tol=tol)
     theta = np.asarray(theta)
     codes = np.asarray(new_anchor[0].result)[:n]
@@ -1309,7 +1313,7 @@ def _profile_interval(res: FitResult, raw: dict, w: np.ndarray, kw: dict) -> tup
     if not (math.isfinite(c) and c > 0 and math.isfinite(t)):
         return (math.nan, math.nan), "profile: no residual degrees of freedom"
     held = {k: kw[k] for k in ("h0", "contact", "a", "Re", "rho", "g", "depth_offset", "fit_prestretch",
-                               "solve_rtol", "tol")}
+                               "solve_rtol", "tol", "wrinkling")}
     psi_hat = math.log(raw["E"])
     bounds = []
     for sgn in (-1.0, 1.0):
@@ -1384,7 +1388,7 @@ def _bootstrap_interval(res: FitResult, raw: dict, w: np.ndarray, info: dict, kw
     m = _BOOT_CHUNK
     tile = lambda v: jnp.asarray(np.broadcast_to(np.asarray(v), (m, *np.shape(v))))  # noqa: E731
     anchor_b = jax.tree_util.tree_map(tile, anchor)
-    cfg = _curve_config(kw["contact"], warm["seg"], kw["solve_rtol"])
+    cfg = _curve_config(kw["contact"], warm["seg"], kw["solve_rtol"], kw["wrinkling"])
     logE = []
     for k in range(0, n_boot, m):
         rows = F_star[k:k + m]
@@ -1411,8 +1415,10 @@ def _bootstrap_interval(res: FitResult, raw: dict, w: np.ndarray, info: dict, kw
 
 def _fit_impl(depth, force, *, h0, h0_known, contact, a, Re, rho, g, sigma, weights, absolute_sigma,
               depth_offset, loss, huber_delta, E0, max_steps, solve_rtol, tol, max_reweight,
-              prestretch=1.0, fit_prestretch=False, noise=None, interval="wald", bootstrap=200, seed=0):
+              prestretch=1.0, fit_prestretch=False, noise=None, interval="wald", bootstrap=200, seed=0,
+              wrinkling="taut"):
     contact = _validate.check_contact(contact)
+    wrinkling = _validate.check_wrinkling(wrinkling)
     p = 1 + bool(depth_offset) + bool(fit_prestretch)
     d, F, w = check_data(depth, force, sigma, weights, n_params=p, allow_zero_depth=depth_offset)
     if fit_prestretch and prestretch is not None and not float(prestretch) > 1.0:
@@ -1436,13 +1442,14 @@ def _fit_impl(depth, force, *, h0, h0_known, contact, a, Re, rho, g, sigma, weig
         raise ValueError(f"max_reweight must be an integer >= 0; got {max_reweight!r}")
     kw = dict(h0=h0, contact=contact, a=a, Re=Re, rho=rho, g=g, depth_offset=depth_offset,
               absolute_sigma=absolute_sigma, max_steps=max_steps, solve_rtol=solve_rtol, tol=tol,
-              prestretch=prestretch, fit_prestretch=bool(fit_prestretch))
+              prestretch=prestretch, fit_prestretch=bool(fit_prestretch), wrinkling=wrinkling)
     fin = dict(h0=h0, h0_known=h0_known, contact=contact, a=a, Re=Re, rho=rho, g=g,
                depth_offset=depth_offset, loss=loss, absolute_sigma=absolute_sigma,
                prestretch=prestretch, fit_prestretch=bool(fit_prestretch), noise=noise)
     raw, w_fit, info, note = _reweighted(d, F, w, noise=noise, loss=loss, huber_delta=huber_delta,
                                          max_reweight=max_reweight, E0=E0, kw=kw)
     res = _finish(raw, d, F, w_fit, w, robust_note=note, info=info, **fin)
+    res = dataclasses.replace(res, wrinkling=wrinkling)
     if not res.success or interval == "wald":
         return res
     if "warm" not in raw:
@@ -1466,7 +1473,7 @@ def _closed_form_warm(raw: dict, d, F, w, kw) -> dict:
     """The `warm` point of a closed-form fit: a cold-start sequence at its modulus."""
     order, d_pad, _, _ = _sorted_setup(d, F, w)
     seg = int(raw["n_segments"])
-    cfg = _curve_config(kw["contact"], seg, kw["solve_rtol"])
+    cfg = _curve_config(kw["contact"], seg, kw["solve_rtol"], kw["wrinkling"])
     lp = float(raw.get("lp", 1.0) or 1.0)
     anchor = _sequential_curve(cfg, d_pad, raw["E"], kw["h0"], kw["a"], kw["Re"], kw["rho"], kw["g"],
                                verify=False, lp=lp)
@@ -1512,6 +1519,7 @@ def fit(
     interval: str = "wald",
     bootstrap: int = 200,
     seed: int = 0,
+    wrinkling: str = "taut",
 ) -> FitResult:
     """Fit Young's modulus `E` to a force-depth curve (weighted least squares in `log E`).
 
@@ -1562,6 +1570,9 @@ def fit(
       relative change of `E`; the default 1e-8 sits above the ~1e-9 noise of the
       forward forces, which no smaller step can resolve); `solve_rtol`: accuracy of
       the forward solves.
+    - `wrinkling`: the membrane law of the model, "taut" (default) or "relaxed"
+      (tension-field membrane, as in `solve`); a soft membrane on liquid wrinkles, and
+      a modulus fitted with the taut law is then biased (docs/fitting.md).
 
     **Returns:** a `FitResult`; `success` is False (with `message`) when the fit failed.
 
@@ -1577,7 +1588,7 @@ def fit(
                      depth_offset=depth_offset, loss=loss, huber_delta=huber_delta, E0=E0,
                      max_steps=max_steps, solve_rtol=solve_rtol, tol=tol, max_reweight=max_reweight,
                      prestretch=prestretch, fit_prestretch=fit_prestretch, noise=noise, interval=interval,
-                     bootstrap=bootstrap, seed=seed)
+                     bootstrap=bootstrap, seed=seed, wrinkling=wrinkling)
 
 
 # A thickness used only to carry the stiffness through the solver (the nondimensional
@@ -1610,7 +1621,8 @@ def fit_stiffness(
 def _fit_defaults(kwargs: dict[str, Any]) -> dict[str, Any]:
     out = dict(sigma=None, weights=None, absolute_sigma=False, depth_offset=False, loss="linear",
                huber_delta=HUBER_DELTA, max_steps=64, solve_rtol=1e-10, tol=1e-8, max_reweight=20,
-               prestretch=1.0, fit_prestretch=False, noise=None, interval="wald", bootstrap=200, seed=0)
+               prestretch=1.0, fit_prestretch=False, noise=None, interval="wald", bootstrap=200, seed=0,
+               wrinkling="taut")
     unknown = set(kwargs) - set(out)
     if unknown:
         raise TypeError(f"unexpected keyword argument(s): {', '.join(sorted(unknown))}")
@@ -1914,6 +1926,7 @@ def fit_batch(
 
     vector = (vectorize and opts["loss"] == "linear" and E0 is None and len(prepared) > 1
               and opts["prestretch"] == 1.0 and not opts["fit_prestretch"] and opts["interval"] == "wald"
+              and opts["wrinkling"] == "taut"
               and (sigmas is not None or _check_noise(opts["noise"], None) == "absolute"))
     if vector:
         g_ = {k: float(_validate.check_parameters(E=_E_REF, h0=1e-3, depth=1e-3, contact=contact,

@@ -72,6 +72,9 @@ def add_fit_command(subparsers: Any) -> argparse.ArgumentParser:
                    help="membrane thickness, m (omit to fit E*h0)")
     p.add_argument("--contact", choices=(*CONTACT_LAWS, "both"), default="stick",
                    help="contact law; 'both' fits stick and slip side by side (default stick)")
+    p.add_argument("--wrinkling", choices=("taut", "relaxed"), default="taut",
+                   help="membrane law of the model: taut, or relaxed (tension-field: wrinkled, "
+                   "no hoop tension, where it would be compressive; default taut)")
     for key, text in (("a", "punch radius, m"), ("Re", "membrane radius, m"),
                       ("rho", "liquid density, kg/m^3 (0: no gravity)"), ("g", "gravity, m/s^2")):
         p.add_argument(f"--{key}", type=float, default=DEFAULTS[key],
@@ -490,7 +493,7 @@ def _fit_curve(args: argparse.Namespace, curve: Curve) -> dict[str, Any]:
     depth, force, sigma = curve.depth, curve.force, curve.sigma
     kw = dict(a=args.a, Re=args.Re, rho=args.rho, g=args.g, sigma=sigma, depth_offset=args.offset,
               loss=args.loss or ("huber" if args.robust else "linear"), fit_prestretch=bool(args.fit_prestretch),
-              noise=args.noise, seed=args.seed,
+              noise=args.noise, seed=args.seed, wrinkling=args.wrinkling,
               interval=args.interval or ("bootstrap" if args.bootstrap is not None else "wald"),
               bootstrap=200 if args.bootstrap is None else args.bootstrap,
               prestretch=(None if args.fit_prestretch else 1.0) if args.prestretch is None else args.prestretch)

@@ -51,10 +51,12 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.integrate import solve_bvp
+from scipy.optimize import brentq
 
 __all__ = ["reference_solve", "reference_profile"]
 
 _CONTACTS = ("stick", "slip", "rounded")
+_WRINKLING = ("taut", "relaxed")
 
 
 # --------------------------------------------------------------------------- material
@@ -64,7 +66,7 @@ def _total(es, ep, k):
     return (k - 1.0) + k * es, (k - 1.0) + k * ep
 
 
-def _tensions(es, ep, k=1.0):
+def _taut_tensions(es, ep, k=1.0):
     """Nondimensional neo-Hookean tensions (T_s, T_phi) from strains e = lam - 1
     relative to the state pre-stretched equibiaxially by ``k`` (the law is evaluated at
     the total stretches ``L = k lam``)."""
@@ -79,22 +81,74 @@ def _tensions(es, ep, k=1.0):
     return T_s, T_phi
 
 
-def _tension_diff(es, ep, k=1.0):
-    """T_phi - T_s = (L_phi - L_s) (1/L_s + 1/L_phi), with L_phi - L_s = k (e_phi - e_s)."""
+def _wrinkled_tension(es, k=1.0):
+    """Uniaxial (tension-field) meridional tension ``T_w = L^(3/2) - L^(-3/2)`` at the
+    total meridional stretch ``L = k lam_s`` (natural hoop stretch ``L^(-1/2)``, where
+    ``T_phi = 0``), written ``(L^3 - 1) / L^(3/2)`` with ``L^3 - 1 = E (3 + 3 E + E^2)``,
+    ``E = L - 1``, without cancellation at small strain; and its derivative with respect
+    to ``lam_s`` (relative to the pre-stretched state), ``k 1.5 (L^(1/2) + L^(-5/2))``."""
+    Es = (k - 1.0) + k * es
+    Ls = 1.0 + Es
+    T_w = Es * (3.0 + 3.0 * Es + Es * Es) / Ls**1.5
+    dTw_dls = k * 1.5 * (np.sqrt(Ls) + Ls**-2.5)
+    return T_w, dTw_dls
+
+
+def _wrinkled(es, ep, k=1.0):
+    """Where Pipkin's relaxed law is the wrinkled one: the taut hoop tension is < 0."""
+    return _taut_tensions(es, ep, k)[1] < 0.0
+
+
+def _tensions(es, ep, k=1.0, relaxed=False):
+    """Nondimensional tensions (T_s, T_phi): the neo-Hookean (taut) law, or with
+    ``relaxed`` Pipkin's relaxed (tension-field) law, which replaces them where the taut
+    hoop tension is negative by ``(T_w(L_s), 0)`` (see :func:`_wrinkled_tension`)."""
+    T_s, T_phi = _taut_tensions(es, ep, k)
+    if not relaxed:
+        return T_s, T_phi
+    w = T_phi < 0.0
+    T_w, _ = _wrinkled_tension(es, k)
+    return np.where(w, T_w, T_s), np.where(w, 0.0, T_phi)
+
+
+def _tension_diff(es, ep, k=1.0, relaxed=False):
+    """T_phi - T_s = (L_phi - L_s) (1/L_s + 1/L_phi), with L_phi - L_s = k (e_phi - e_s);
+    with ``relaxed``, ``-T_w`` where wrinkled."""
     Es, Ep = _total(es, ep, k)
-    return k * (ep - es) * (1.0 / (1.0 + Es) + 1.0 / (1.0 + Ep))
+    diff = k * (ep - es) * (1.0 / (1.0 + Es) + 1.0 / (1.0 + Ep))
+    if not relaxed:
+        return diff
+    T_w, _ = _wrinkled_tension(es, k)
+    return np.where(_wrinkled(es, ep, k), -T_w, diff)
 
 
-def _dTs(es, ep, k=1.0):
+def _dTs(es, ep, k=1.0, relaxed=False):
     """Partial derivatives dT_s/dlam_s and dT_s/dlam_phi (nondimensional) with respect to
     the stretches relative to the pre-stretched state: ``k`` times those of the law at
-    the total stretches (chain rule)."""
+    the total stretches (chain rule). With ``relaxed``, where wrinkled: ``dT_w/dlam_s``
+    and 0 (the wrinkled tension does not depend on ``lam_phi``)."""
     Es, Ep = _total(es, ep, k)
     Ls = 1.0 + Es
     Lp = 1.0 + Ep
     dTs_dls = k * (1.0 / Lp + 3.0 / (Ls**4 * Lp**3))
     dTs_dlp = k * (-Ls / Lp**2 + 3.0 / (Ls**3 * Lp**4))
-    return dTs_dls, dTs_dlp
+    if not relaxed:
+        return dTs_dls, dTs_dlp
+    w = _wrinkled(es, ep, k)
+    _, dTw_dls = _wrinkled_tension(es, k)
+    return np.where(w, dTw_dls, dTs_dls), np.where(w, 0.0, dTs_dlp)
+
+
+def _switched_law(es, ep, k, w):
+    """The relaxed law with the wrinkled set ``w`` given (held fixed on a segment of the
+    multipoint problem, instead of the sign test): ``(T_s, T_phi, T_phi - T_s,
+    dT_s/dlam_s, dT_s/dlam_phi)``, the taut law's where ``w`` is False."""
+    T_s, T_phi = _taut_tensions(es, ep, k)
+    diff = _tension_diff(es, ep, k)
+    dls, dlp = _dTs(es, ep, k)
+    T_w, dTw = _wrinkled_tension(es, k)
+    return (np.where(w, T_w, T_s), np.where(w, 0.0, T_phi), np.where(w, -T_w, diff),
+            np.where(w, dTw, dls), np.where(w, 0.0, dlp))
 
 
 def _flat_tension(k):
@@ -106,8 +160,10 @@ def _flat_tension(k):
 class _Problem:
     """Nondimensional BVP on s in [0, 1] with scaled states."""
 
-    def __init__(self, contact, a, d, G, scale=None, SP=None, k=1.0):
+    def __init__(self, contact, a, d, G, scale=None, SP=None, k=1.0, wrinkling="taut"):
         self.contact = contact
+        self.wrinkling = wrinkling
+        self.relaxed = wrinkling == "relaxed"  # Pipkin's tension-field law
         self.a = a
         self.d = d
         self.G = G
@@ -134,26 +190,48 @@ class _Problem:
         """Same problem (optionally another G) with scales measured from ``sol``."""
         G = self.G if G is None else G
         if sol is None:
-            return _Problem(self.contact, self.a, self.d, G, self.scale[:, 0], self.SP, self.k)
+            return _Problem(self.contact, self.a, self.d, G, self.scale[:, 0], self.SP, self.k,
+                            self.wrinkling)
         y = sol.y * self.scale
         mag = np.max(np.abs(y), axis=1)
         floor = np.array([self.d**2, self.d**2, self.d, self.d, self.d]) * 1e-3
         P0 = abs(sol.p[0] * self.SP)
         SP = max(P0, 1e-3 * self._SP_apriori(G))
-        return _Problem(self.contact, self.a, self.d, G, np.maximum(mag, floor), SP, self.k)
+        return _Problem(self.contact, self.a, self.d, G, np.maximum(mag, floor), SP, self.k,
+                        self.wrinkling)
 
     # parameters: p[0] = P0 / SP, (p[1] = R0 for slip / rounded)
     def R0(self, p):
         return self.a if self.contact == "stick" else p[1]
 
-    def rhs_R(self, R, y, P0):
-        """dy/dR in physical nondimensional variables y = (es, ep, alpha, z, V)."""
+    def params_ok(self, p):
+        return self.contact == "stick" or 0.0 < p[1] < 1.0
+
+    def nodes(self, sol):
+        """Material radii and physical states ``(R, y)`` at the mesh nodes."""
+        R0 = self.R0(sol.p)
+        return R0 + (1.0 - R0) * sol.x, sol.y * self.scale
+
+    def states(self, sol, R):
+        """Physical states at material radii ``R`` (clipped to ``[R0, 1]``)."""
+        R0 = self.R0(sol.p)
+        L = 1.0 - R0
+        s = np.clip((R - R0) / L, 0.0, 1.0)
+        return sol.sol(s) * self.scale
+
+    def rhs_R(self, R, y, P0, w=None):
+        """dy/dR in physical nondimensional variables y = (es, ep, alpha, z, V); ``w``
+        (relaxed law only): the wrinkled set held fixed, else from the sign test."""
         es, ep, alpha, z, _ = y
         ls = 1.0 + es
         lp = 1.0 + ep
         r = R * lp
-        T_s, T_phi = _tensions(es, ep, self.k)
-        dTs_dls, dTs_dlp = _dTs(es, ep, self.k)
+        if w is None:
+            T_s, T_phi = _tensions(es, ep, self.k, self.relaxed)
+            dTs_dls, dTs_dlp = _dTs(es, ep, self.k, self.relaxed)
+            T_diff = _tension_diff(es, ep, self.k, self.relaxed)  # T_phi - T_s
+        else:
+            T_s, T_phi, T_diff, dTs_dls, dTs_dlp = _switched_law(es, ep, self.k, w)
         sa = np.sin(alpha)
         ca = np.cos(alpha)
         pres = P0 - self.G * z
@@ -161,7 +239,6 @@ class _Problem:
         dep = (es - ep - 2.0 * ls * np.sin(0.5 * alpha) ** 2) / R
         dz = ls * sa
         dalpha = -ls * (pres + T_phi * sa / r) / T_s
-        T_diff = _tension_diff(es, ep, self.k)  # T_phi - T_s
         des = (ls * ca * T_diff / r - dTs_dlp * dep) / dTs_dls
         dV = 2.0 * np.pi * r * z * ls * ca
         return np.array([des, dep, dalpha, dz, dV])
@@ -175,9 +252,11 @@ class _Problem:
         return L * dy / self.scale
 
     def bc(self, Ya, Yb, p):
+        return self._bc_ends(Ya * self.scale[:, 0], Yb * self.scale[:, 0], p)
+
+    def _bc_ends(self, ya, yb, p):
+        """Boundary residuals at R0 and R = 1 from the physical end states."""
         a, d = self.a, self.d
-        ya = Ya * self.scale[:, 0]
-        yb = Yb * self.scale[:, 0]
         es0, ep0, alpha0, z0, V0 = ya
         res = [
             (z0 + d) / self.S1,
@@ -193,13 +272,132 @@ class _Problem:
             lam = a / R0
             res.append((1.0 + ep0 - lam) / self.S2)
             if self.contact == "slip":
-                T_s, _ = _tensions(es0, ep0, self.k)
+                T_s, _ = _tensions(es0, ep0, self.k, self.relaxed)
                 # 1 - L^-6 of the flat part, total stretch L = k lam_phi
                 T_minus = -np.expm1(-6.0 * (np.log(self.k) + np.log1p(ep0)))
                 res.append((T_minus - T_s * np.cos(alpha0)) / self.S2)
             else:  # rounded
                 res.append((es0 - ep0) / self.S2)
         return np.array(res)
+
+
+class _Segmented(_Problem):
+    """The relaxed problem as a multipoint BVP: ``[R0, 1]`` cut at the switch points
+    ``R0 < R_1 < ... < R_{n-1} < 1`` into ``n`` segments, each with its law held fixed
+    (``laws[j]``: wrinkled or taut), each mapped onto ``s in [0, 1]`` with its own copy of
+    the five states (stacked: ``5 n`` rows, one mesh). The ``R_j`` are unknown parameters
+    (after ``P0``, ``R0``); at each interface the states are continuous and the taut hoop
+    tension is zero, so that every segment's right-hand side is smooth (the kink of the
+    relaxed law sits exactly at a mesh end, where solve_bvp's C1 collocation polynomial
+    is not asked to follow it)."""
+
+    def __init__(self, contact, a, d, G, laws, scale=None, SP=None, k=1.0):
+        super().__init__(contact, a, d, G, scale, SP, k, "relaxed")
+        self.laws = tuple(bool(w) for w in laws)
+        self.n = len(self.laws)
+        self.nb = 1 if contact == "stick" else 2  # P0 (, R0) before the switch points
+        self.scale5 = self.scale
+        self.scale = np.tile(self.scale5, (self.n, 1))
+
+    def rescaled(self, sol=None, G=None):
+        G = self.G if G is None else G
+        if sol is None:
+            return _Segmented(self.contact, self.a, self.d, G, self.laws, self.scale5[:, 0],
+                              self.SP, self.k)
+        _, y = self.nodes(sol)
+        mag = np.max(np.abs(y), axis=1)
+        floor = np.array([self.d**2, self.d**2, self.d, self.d, self.d]) * 1e-3
+        P0 = abs(sol.p[0] * self.SP)
+        SP = max(P0, 1e-3 * self._SP_apriori(G))
+        return _Segmented(self.contact, self.a, self.d, G, self.laws, np.maximum(mag, floor),
+                          SP, self.k)
+
+    def bounds(self, p):
+        return np.concatenate([[self.R0(p)], np.asarray(p[self.nb:], dtype=float), [1.0]])
+
+    def params_ok(self, p):
+        B = self.bounds(p)
+        return bool(B[0] > 0.0 and np.all(np.diff(B) > 0.0))
+
+    def nodes(self, sol):
+        B = self.bounds(sol.p)
+        y = sol.y * self.scale
+        R = np.concatenate([B[j] + (B[j + 1] - B[j]) * sol.x for j in range(self.n)])
+        y = np.concatenate([y[5 * j:5 * j + 5] for j in range(self.n)], axis=1)
+        return R, y
+
+    def states(self, sol, R):
+        B = self.bounds(sol.p)
+        R = np.asarray(R, dtype=float)
+        j = np.clip(np.searchsorted(B, R, side="right") - 1, 0, self.n - 1)
+        s = np.clip((R - B[j]) / (B[j + 1] - B[j]), 0.0, 1.0)
+        Y = sol.sol(s) * self.scale
+        rows = 5 * j[None, :] + np.arange(5)[:, None]
+        return np.take_along_axis(Y, rows, axis=0)
+
+    def fun(self, s, Y, p):
+        B = self.bounds(p)
+        y = Y * self.scale
+        P0 = p[0] * self.SP
+        out = np.empty_like(y)
+        for j, w in enumerate(self.laws):
+            L = B[j + 1] - B[j]
+            out[5 * j:5 * j + 5] = L * self.rhs_R(B[j] + L * s, y[5 * j:5 * j + 5], P0, w)
+        return out / self.scale
+
+    def bc(self, Ya, Yb, p):
+        sc = self.scale5[:, 0]
+        res = [self._bc_ends(Ya[:5] * sc, Yb[-5:] * sc, p)]
+        for j in range(self.n - 1):
+            left, right = Yb[5 * j:5 * j + 5], Ya[5 * j + 5:5 * j + 10]
+            es, ep = left[0] * sc[0], left[1] * sc[1]
+            res.append(left - right)  # continuity (scaled states)
+            res.append([_taut_tensions(es, ep, self.k)[1] / sc[0]])  # switch: taut T_phi = 0
+        return np.concatenate(res)
+
+    def guess_from(self, prob, sol, B, s):
+        """Initial guess from a solution ``sol`` of ``prob`` and switch points ``B``."""
+        Y = np.vstack([prob.states(sol, B[j] + (B[j + 1] - B[j]) * s) for j in range(self.n)])
+        p = [sol.p[0] * prob.SP / self.SP] + ([] if self.contact == "stick" else [B[0]])
+        return Y / self.scale, np.array(p + list(B[1:-1]))
+
+
+def _zones(prob, sol, rel=1e-8):
+    """Wrinkled zones of a solution: the laws (wrinkled or not) of the segments between
+    sign changes of the taut hoop tension at the nodes (nodes with ``|T_phi| <= rel
+    max|T_s|`` are left out, so that the zeros at switch points do not count), and the
+    bounds ``[R0, switches (linear interpolation), 1]``."""
+    R, y = prob.nodes(sol)
+    order = np.argsort(R, kind="stable")
+    R, y = R[order], y[:, order]
+    T_s, T_phi = _taut_tensions(y[0], y[1], prob.k)
+    keep = np.abs(T_phi) > rel * np.max(np.abs(T_s))
+    R, T = R[keep], T_phi[keep]
+    if R.size == 0:
+        return (False,), np.array([prob.R0(sol.p), 1.0])
+    w = T < 0.0
+    laws, B = [bool(w[0])], [prob.R0(sol.p)]
+    for i in np.nonzero(w[1:] != w[:-1])[0]:
+        B.append(R[i] - T[i] * (R[i + 1] - R[i]) / (T[i + 1] - T[i]))
+        laws.append(bool(w[i + 1]))
+    B.append(1.0)
+    return tuple(laws), np.array(B)
+
+
+def _hoop_violation(prob, sol):
+    """Largest taut hoop tension of the wrong sign for the law used (relative to
+    max |T_s|): 0 for a consistent relaxed solution (up to the switch conditions)."""
+    if not isinstance(prob, _Segmented):
+        _, y = prob.nodes(sol)
+        T_s, T_phi = _taut_tensions(y[0], y[1], prob.k)
+        return float(max(0.0, -np.min(T_phi)) / np.max(np.abs(T_s)))
+    worst, Tmax = 0.0, 0.0
+    y = sol.y * prob.scale
+    for j, w in enumerate(prob.laws):
+        T_s, T_phi = _taut_tensions(y[5 * j], y[5 * j + 1], prob.k)
+        Tmax = max(Tmax, np.max(np.abs(T_s)))
+        worst = max(worst, np.max(T_phi) if w else -np.min(T_phi))
+    return float(max(worst, 0.0) / Tmax)
 
 
 # --------------------------------------------------------------------------- guess
@@ -258,7 +456,7 @@ def _initial_guess(prob, s):
     # V from the guess (trapezoid in R) so that V(R0) = 0
     integrand = 2 * np.pi * r * z * ls * np.cos(alpha)
     V = np.concatenate([[0.0], np.cumsum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(R))])
-    T_s, T_phi = _tensions(es, ep, prob.k)
+    T_s, T_phi = _tensions(es, ep, prob.k, prob.relaxed)
     dalpha_dR = zpp / (1.0 + zp**2)
     # normal equilibrium: P0 - G z = -T_s alpha'/lam_s - T_phi sin(alpha)/r
     P0 = np.mean(-T_s * dalpha_dR / ls - T_phi * np.sin(alpha) / r + prob.G * z)
@@ -278,7 +476,7 @@ def _run(prob, s, Y, p, tol, max_nodes):
         return None
     if not np.all(np.isfinite(sol.y)) or not np.all(np.isfinite(sol.p)):
         return None
-    if prob.contact != "stick" and not (0.0 < sol.p[1] < 1.0):
+    if not prob.params_ok(sol.p):
         return None
     return sol
 
@@ -299,17 +497,17 @@ def _ok(sol):
     return sol is not None and sol.status == 0
 
 
-def _depth_continuation(contact, a, d, G, s, tol, max_nodes, log, k=1.0):
+def _depth_continuation(contact, a, d, G, s, tol, max_nodes, log, k=1.0, wrinkling="taut"):
     """Solve at d/8 from the parabolic guess, then step the depth up to d."""
     frac, step = 1.0 / 8.0, 1.0 / 8.0
-    prob = _Problem(contact, a, d * frac, G, k=k)
+    prob = _Problem(contact, a, d * frac, G, k=k, wrinkling=wrinkling)
     sol = _run(prob, s, *_initial_guess(prob, s), tol, max_nodes)
     log.append(("depth", G, d * frac, _ok(sol)))
     if not _ok(sol):
         return None, None
     while frac < 1.0:
         f_new = min(1.0, frac + step)
-        prob_new = _Problem(contact, a, d * f_new, G, k=k)
+        prob_new = _Problem(contact, a, d * f_new, G, k=k, wrinkling=wrinkling)
         sol_new = _run(prob_new, *_transfer(sol, prob, prob_new), tol, max_nodes)
         log.append(("depth", G, d * f_new, _ok(sol_new)))
         if _ok(sol_new):
@@ -347,19 +545,21 @@ def _gravity_continuation(prob, sol, G, tol, max_nodes, log):
             G_next = min(G, G_cur * factor)
 
 
-def _solve_nd(contact, a, d, G, tol, n_nodes, max_nodes, log, k=1.0):
+def _solve_nd(contact, a, d, G, tol, n_nodes, max_nodes, log, k=1.0, wrinkling="taut"):
     """Two stages: a loose solve (direct, else continuation), then tighten to ``tol``."""
     s = _mesh(n_nodes)
     tol_loose = max(tol, 1e-6)
-    prob = _Problem(contact, a, d, G, k=k)
+    prob = _Problem(contact, a, d, G, k=k, wrinkling=wrinkling)
     sol = _run(prob, s, *_initial_guess(prob, s), tol_loose, max_nodes)
     log.append(("direct", G, d, _ok(sol)))
     if not _ok(sol):
-        prob0 = _Problem(contact, a, d, 0.0, k=k)
+        prob0 = _Problem(contact, a, d, 0.0, k=k, wrinkling=wrinkling)
         sol0 = _run(prob0, s, *_initial_guess(prob0, s), tol_loose, max_nodes)
         log.append(("G=0", 0.0, d, _ok(sol0)))
         if not _ok(sol0):
-            prob0, sol0 = _depth_continuation(contact, a, d, 0.0, s, tol_loose, max_nodes, log, k)
+            prob0, sol0 = _depth_continuation(
+                contact, a, d, 0.0, s, tol_loose, max_nodes, log, k, wrinkling
+            )
         if sol0 is None:
             return prob, sol, False, None
         if G == 0.0:
@@ -371,6 +571,12 @@ def _solve_nd(contact, a, d, G, tol, n_nodes, max_nodes, log, k=1.0):
             prob, sol = prob_c, sol_c
     if tol_loose == tol:
         return prob, sol, _ok(sol), (tol if _ok(sol) else None)
+    return _tighten(prob, sol, s, tol_loose, tol, max_nodes, log)
+
+
+def _tighten(prob, sol, s, tol_loose, tol, max_nodes, log):
+    """From a solution converged at ``tol_loose``, tighten to ``tol``."""
+    d = prob.d
     # tighten by decades, with states rescaled to their measured magnitudes; on failure
     # keep the last converged (looser) solution and report the tolerance it met
     ladder = []
@@ -393,6 +599,46 @@ def _solve_nd(contact, a, d, G, tol, n_nodes, max_nodes, log, k=1.0):
     return prob, sol, True, tol_met
 
 
+def _solve_relaxed(contact, a, d, G, tol, n_nodes, max_nodes, log, k=1.0):
+    """Pipkin's relaxed law: the taut solution (loose) locates the compressive zones; the
+    multipoint problem (:class:`_Segmented`) with those zones wrinkled is solved from it
+    and re-segmented until the zones agree with the sign of the taut hoop tension, then
+    tightened to ``tol``. Where the taut solution is nowhere compressive it is the relaxed
+    one (the laws agree there) and is returned as it is (tightened like the taut one)."""
+    s = _mesh(n_nodes)
+    tol_loose = max(tol, 1e-6)
+    prob, sol, ok, tol_met = _solve_nd(contact, a, d, G, tol_loose, n_nodes, max_nodes, log, k)
+    if not ok:
+        return prob, sol, False, tol_met
+    laws, B = _zones(prob, sol)
+    if laws == (False,):
+        if tol_loose != tol:
+            prob, sol, ok, tol_met = _tighten(prob, sol, s, tol_loose, tol, max_nodes, log)
+        laws, B = _zones(prob, sol)
+        if laws == (False,):
+            relaxed = _Problem(contact, a, d, G, prob.scale[:, 0], prob.SP, k, "relaxed")
+            return relaxed, sol, ok, tol_met
+        tol_loose = tol_met  # compressive after tightening: segment from here
+    for _ in range(6):
+        ref = prob.rescaled(sol)
+        scale = ref.scale5[:, 0] if isinstance(ref, _Segmented) else ref.scale[:, 0]
+        seg = _Segmented(contact, a, d, G, laws, scale, ref.SP, k)
+        sol_seg = _run(seg, s, *seg.guess_from(prob, sol, B, s), tol_loose, max_nodes)
+        log.append(("relaxed", len(laws), d, _ok(sol_seg)))
+        if not _ok(sol_seg):
+            return prob, sol, False, None
+        prob, sol = seg, sol_seg
+        laws_new, B_new = _zones(prob, sol)
+        if laws_new == laws:
+            break
+        laws, B = laws_new, B_new
+    else:
+        return prob, sol, False, None
+    if tol_loose == tol:
+        return prob, sol, True, tol
+    return _tighten(prob, sol, s, tol_loose, tol, max_nodes, log)
+
+
 def reference_solve(
     E,
     h0,
@@ -406,6 +652,7 @@ def reference_solve(
     n_nodes=401,
     max_nodes=100000,
     prestretch=1.0,
+    wrinkling="taut",
 ) -> dict:
     """Solve the indentation problem with scipy's solve_bvp (independent reference).
 
@@ -415,7 +662,10 @@ def reference_solve(
     ``g`` gravity (m/s^2), ``tol`` solve_bvp tolerance (on the scaled collocation
     residual), ``n_nodes`` initial mesh size, ``max_nodes`` mesh cap, ``prestretch``
     equibiaxial pre-stretch ``lam_pre >= 1`` of the membrane before clamping (``E`` and
-    ``h0`` are those of the stress-free membrane; 1: none).
+    ``h0`` are those of the stress-free membrane; 1: none), ``wrinkling`` ``"taut"`` (the
+    neo-Hookean law as it is, compressive hoop tension allowed) or ``"relaxed"`` (Pipkin's
+    tension-field law: where the taut hoop tension would be negative the membrane is
+    wrinkled, ``T_phi = 0`` and ``T_s = L_s^(3/2) - L_s^(-3/2)``).
 
     **Returns:** dict with ``force``, ``force_membrane``, ``force_pressure`` (N),
     ``pressure`` (P0, Pa), ``R0`` (m), ``lam_s0``, ``lam_phi0``, ``alpha0`` (at R0+;
@@ -424,7 +674,10 @@ def reference_solve(
     (``|alpha| >= pi/2`` somewhere: outside the model), ``tol_met`` (tightest tolerance
     at which solve_bvp converged; when tightening to ``tol`` fails, the numbers are
     those of that looser solution and ``success`` is False), ``bvp`` (scipy result),
-    ``log`` (continuation steps), and the scales needed by :func:`reference_profile`.
+    ``log`` (continuation steps), ``switch_R`` (m: the radii where the taut hoop tension
+    of the solution changes sign, i.e. the ends of the wrinkled zones under the relaxed
+    law, of the compressive zones under the taut one), ``wrinkled_at_edge`` (taut hoop
+    tension < 0 at ``Re``), and the scales needed by :func:`reference_profile`.
     """
     if contact not in _CONTACTS:
         raise ValueError(f"contact must be one of {_CONTACTS}, got {contact!r}")
@@ -432,33 +685,42 @@ def reference_solve(
         raise ValueError(f"depth must be > 0, got {depth!r}")
     if not (np.isfinite(prestretch) and prestretch >= 1.0):
         raise ValueError(f"prestretch must be a finite number >= 1, got {prestretch!r}")
+    if wrinkling not in _WRINKLING:
+        raise ValueError(f"wrinkling must be one of {_WRINKLING}, got {wrinkling!r}")
     k = float(prestretch)
     C = E * h0 / 3.0
     a_nd = a / Re
     d_nd = depth / Re
     G = rho * g * Re**2 / C
     log: list = []
-    prob, sol, converged, tol_met = _solve_nd(
-        contact, a_nd, d_nd, G, tol, n_nodes, max_nodes, log, k
-    )
+    if wrinkling == "relaxed":
+        prob, sol, converged, tol_met = _solve_relaxed(
+            contact, a_nd, d_nd, G, tol, n_nodes, max_nodes, log, k
+        )
+    else:
+        prob, sol, converged, tol_met = _solve_nd(
+            contact, a_nd, d_nd, G, tol, n_nodes, max_nodes, log, k
+        )
 
     out = dict(
         success=False, folded=False, bvp=sol, log=log, contact=contact, tol_met=tol_met,
         C=C, Re=Re, a=a, depth=depth, G=G, rho=rho, g=g, prestretch=k, _problem=prob,
+        wrinkling=wrinkling,
     )
     nan = float("nan")
     if sol is None:
         out.update(force=nan, force_membrane=nan, force_pressure=nan, pressure=nan,
-                   R0=nan, lam_s0=nan, lam_phi0=nan, alpha0=nan)
+                   R0=nan, lam_s0=nan, lam_phi0=nan, alpha0=nan,
+                   switch_R=np.array([]), wrinkled_at_edge=False)
         return out
     y0 = sol.y[:, 0] * prob.scale[:, 0]
     es0, ep0, alpha0 = y0[0], y0[1], y0[2]
     P0 = sol.p[0] * prob.SP
     R0 = prob.R0(sol.p)
-    T_s0, _ = _tensions(es0, ep0, prob.k)
+    T_s0, _ = _tensions(es0, ep0, prob.k, prob.relaxed)
     Fm = 2.0 * np.pi * a_nd * T_s0 * np.sin(alpha0)
     Fp = np.pi * a_nd**2 * (P0 + G * d_nd)
-    alpha_all = sol.y[2] * prob.scale[2, 0]
+    alpha_all = prob.nodes(sol)[1][2]
     folded = bool(np.max(np.abs(alpha_all)) >= np.pi / 2)
     out.update(
         force=float((Fm + Fp) * C * Re),
@@ -472,7 +734,37 @@ def reference_solve(
         folded=folded,
         success=bool(converged and sol.status == 0 and not folded),
     )
+    if isinstance(prob, _Segmented):
+        R_sw = prob.bounds(sol.p)[1:-1]
+        edge_wrinkled = prob.laws[-1]
+    else:
+        switch_s, edge_hoop = _hoop_sign_changes(prob, sol)
+        R_sw = R0 + (1.0 - R0) * switch_s
+        edge_wrinkled = bool(edge_hoop < 0.0)
+    violation = _hoop_violation(prob, sol) if prob.relaxed else 0.0
+    out.update(switch_R=R_sw * Re, wrinkled_at_edge=edge_wrinkled, hoop_violation=violation)
     return out
+
+
+def _hoop_sign_changes(prob, sol):
+    """Sign changes of the taut hoop tension along the solution (s in [0, 1]): bracketed
+    between the mesh nodes, then located on solve_bvp's interpolant. Returns the switch
+    points ``s`` and the taut hoop tension at ``s = 1``."""
+
+    def hoop(x):
+        y = sol.sol(x) * prob.scale[:, 0] if np.ndim(x) == 0 else sol.sol(x) * prob.scale
+        return _taut_tensions(y[0], y[1], prob.k)[1]
+
+    x = sol.x
+    y = sol.y * prob.scale
+    T = _taut_tensions(y[0], y[1], prob.k)[1]
+    roots = []
+    for i in np.nonzero(np.sign(T[:-1]) * np.sign(T[1:]) < 0)[0]:
+        try:
+            roots.append(brentq(hoop, x[i], x[i + 1], xtol=1e-15, rtol=4 * np.finfo(float).eps))
+        except ValueError:  # no sign change on the interpolant: take the linear root
+            roots.append(x[i] - T[i] * (x[i + 1] - x[i]) / (T[i + 1] - T[i]))
+    return np.array(roots), float(T[-1])
 
 
 def reference_profile(result: dict, R):
@@ -486,7 +778,9 @@ def reference_profile(result: dict, R):
     those of the total stretches.
 
     **Returns:** dict with ``lam_s``, ``lam_phi``, ``alpha`` (rad), ``z`` (m), ``r`` (m),
-    ``T_s``, ``T_phi`` (N/m).
+    ``T_s``, ``T_phi`` (N/m) of the solution's law (``result["wrinkling"]``), and
+    ``wrinkled`` (bool: the taut hoop tension is negative; under the relaxed law the
+    tensions there are the wrinkled ones).
     """
     sol = result["bvp"]
     prob = result["_problem"]
@@ -494,9 +788,7 @@ def reference_profile(result: dict, R):
     C = result["C"]
     R_nd = np.atleast_1d(np.asarray(R, dtype=float)) / Re
     R0 = prob.R0(sol.p)
-    L = 1.0 - R0
-    s = np.clip((R_nd - R0) / L, 0.0, 1.0)
-    y = sol.sol(s) * prob.scale
+    y = prob.states(sol, R_nd)
     es, ep, alpha, z = y[0], y[1], y[2], y[3]
     under = R_nd < R0
     lam_under = prob.a / R0
@@ -504,26 +796,26 @@ def reference_profile(result: dict, R):
     ep = np.where(under, lam_under - 1.0, ep)
     alpha = np.where(under, 0.0, alpha)
     z = np.where(under, -prob.d, z)
-    T_s, T_phi = _tensions(es, ep, prob.k)
+    T_s, T_phi = _tensions(es, ep, prob.k, prob.relaxed)
     return dict(
         lam_s=1.0 + es, lam_phi=1.0 + ep, alpha=alpha, z=z * Re,
         r=R_nd * (1.0 + ep) * Re, T_s=T_s * C, T_phi=T_phi * C,
+        wrinkled=_wrinkled(es, ep, prob.k),
     )
 
 
 def first_integral(result: dict, at_nodes: bool = True):
-    """Nondimensional Q(R) = 2 pi r T_s sin(alpha) + pi p r^2 at the mesh nodes.
+    """Nondimensional Q(R) = 2 pi r T_s sin(alpha) + pi p r^2 at the mesh nodes (``T_s``
+    of the solution's law, taut or relaxed).
 
     **Returns:** ``(R, Q)`` nondimensional (R by Re, Q by C Re).
     """
     sol = result["bvp"]
     prob = result["_problem"]
-    R0 = prob.R0(sol.p)
-    R = R0 + (1.0 - R0) * sol.x
-    y = sol.y * prob.scale
+    R, y = prob.nodes(sol)
     es, ep, alpha, z = y[0], y[1], y[2], y[3]
     P0 = sol.p[0] * prob.SP
     r = R * (1.0 + ep)
-    T_s, _ = _tensions(es, ep, prob.k)
+    T_s, _ = _tensions(es, ep, prob.k, prob.relaxed)
     Q = 2 * np.pi * r * T_s * np.sin(alpha) + np.pi * (P0 - prob.G * z) * r**2
     return R, Q

@@ -30,7 +30,7 @@ RESULT_KEYS = [
     "message",
 ]
 INPUT_KEYS = ["E", "h0", "depth", "contact", "a", "Re", "rho", "g", "prestretch"]
-PROFILE_KEYS = ["R", "r", "z", "lam_s", "lam_phi", "T_s", "T_phi"]
+PROFILE_KEYS = ["R", "r", "z", "lam_s", "lam_phi", "T_s", "T_phi", "wrinkle"]
 
 
 class FakeSolver:
@@ -443,7 +443,7 @@ def test_profiles_out(fake, capsys, tmp_path):
     assert lines[0] == ",".join(PROFILE_KEYS)
     assert len(lines) == 6
     last = [float(x) for x in lines[-1].split(",")]
-    assert last == pytest.approx([0.05 * (i + 1) for i in range(7)])
+    assert last == pytest.approx([0.05 * (i + 1) for i in range(len(PROFILE_KEYS))])
 
 
 def test_force_only_path_does_not_ask_for_profiles(fake, capsys):
