@@ -86,10 +86,12 @@ def _forward(a, delta, G, lp, config: _Config):
         out = [np.where(ok | (name == "first_integral_error"), res.fields[name], np.nan) for name in _EDGE + _CHECKS[:2]]
         out += [res.result.astype(np.float64), res.iterations.astype(np.float64)]
         out += [np.where(ok[:, None], res.fields["switch_R"], np.nan), np.where(ok, res.fields["wrinkled_at_edge"], 0.0)]
+        # One group per mesh (the parts of a mesh's chunks and passes joined), so that
+        # each mesh's derivative and profile programs are compiled once.
         groups = [
-            (idx, config.mesh(N), lanes)
-            for N, parts in res.roots.items()
-            for idx, lanes in parts
+            (np.concatenate([idx for idx, _ in parts]), config.mesh(N),
+             jax.tree_util.tree_map(lambda *v: np.concatenate(v), *(lanes for _, lanes in parts)))
+            for N, parts in res.roots.items() if parts
         ]
         return tuple(out), groups
     N = int(config.n_segments or TRACED_SEGMENTS)
@@ -130,6 +132,14 @@ def _edge_sensitivities(mesh, a, delta, G, lp, contact, scale, pressure_scale, x
     return jax.vmap(lane)(a, delta, G, lp, contact, scale, pressure_scale, x)
 
 
+def _padded(fn, n, mesh, *arrays):
+    """`fn(mesh, *arrays)` on the lanes padded to a power of two (repeating the last),
+    so that batches of nearby sizes share one program; the padding is cut off."""
+    size = 1 << max(0, math.ceil(math.log2(max(n, 1))))
+    padded = [jnp.concatenate([v, jnp.repeat(v[-1:], size - n, axis=0)]) for v in map(jnp.asarray, arrays)]
+    return jax.tree_util.tree_map(lambda v: v[:n], fn(mesh, *padded))
+
+
 @jax.jit
 def _apply_sensitivities(parts, order, ok, tangents):
     """The edge outputs' tangents in input order (`order` inverts the concatenated
@@ -162,8 +172,8 @@ def _outputs_jvp(config, primals, tangents):
     groups = [(idx, mesh, lanes) for idx, mesh, lanes in groups if len(idx)]
     a, delta, G, lp = primals
     parts = tuple(
-        _edge_sensitivities(mesh, a[idx], delta[idx], G[idx], lp[idx], jnp.full((len(idx),), config.code),
-                            lanes.scale, lanes.pressure_scale, lanes.x)
+        _padded(_edge_sensitivities, len(idx), mesh, a[idx], delta[idx], G[idx], lp[idx],
+                jnp.full((len(idx),), config.code), lanes.scale, lanes.pressure_scale, lanes.x)
         for idx, mesh, lanes in groups
     )
     if not parts:  # no lane reached a root

@@ -27,6 +27,19 @@ Method
   ``L_s - L_phi = k (e_s - e_phi)`` without cancellation), their derivatives in ``lam``
   carry the factor ``k``. ``E``, ``h0`` (hence ``C``) are the stress-free membrane's.
   The flat state carries ``T0 = 1 - k^-6``, so the pressure scale gains a ``T0 d`` term.
+* Wrinkling (``wrinkling="relaxed"``): Pipkin's relaxed (tension-field) law. Where the
+  taut hoop tension is negative the membrane is wrinkled: ``T_phi = 0`` and
+  ``T_s = T_w(L_s) = L_s^(3/2) - L_s^(-3/2)`` (uniaxial tension, natural hoop stretch
+  ``L_s^(-1/2)``), independent of ``lam_phi``; elementwise with ``np.where``. The law
+  has a kink (tensions continuous, derivatives not), so ``e_s'`` jumps at a switch
+  point; solve_bvp's C1 collocation cubic cannot follow such a jump inside an interval
+  (its relative residual there stays O(1) however small the interval: mesh refinement
+  alone does not converge). The relaxed problem is therefore solved as a multipoint
+  BVP (``_Segmented``): ``[R0, 1]`` cut at the switch points, which are unknown
+  parameters fixed by ``taut T_phi = 0``, each segment with its law held fixed and its
+  own copy of the states, continuous across the interfaces. The zones come from the
+  (loose) taut solution and are re-derived from the relaxed one until they agree; a
+  taut solution that is nowhere compressive is the relaxed one and is returned as is.
 * Boundary conditions: at ``R0``: ``z = -d``, ``V = 0`` and the contact law (stick:
   ``R0 = a``, ``lam_phi = 1``; slip: ``lam_phi = a/R0`` and A4,
   ``1 - L^-6 = T_s cos(alpha)`` with the flat part's total stretch ``L = k lam_phi``;
@@ -674,10 +687,13 @@ def reference_solve(
     (``|alpha| >= pi/2`` somewhere: outside the model), ``tol_met`` (tightest tolerance
     at which solve_bvp converged; when tightening to ``tol`` fails, the numbers are
     those of that looser solution and ``success`` is False), ``bvp`` (scipy result),
-    ``log`` (continuation steps), ``switch_R`` (m: the radii where the taut hoop tension
-    of the solution changes sign, i.e. the ends of the wrinkled zones under the relaxed
-    law, of the compressive zones under the taut one), ``wrinkled_at_edge`` (taut hoop
-    tension < 0 at ``Re``), and the scales needed by :func:`reference_profile`.
+    ``log`` (continuation steps), ``wrinkling``, ``hoop_violation`` (relaxed: largest
+    taut hoop tension of the wrong sign for the law used at a node, relative to max
+    ``|T_s|``; ~0 when the zones are consistent), ``switch_R`` (m: the radii where the
+    taut hoop tension of the solution changes sign, i.e. the ends of the wrinkled zones
+    under the relaxed law, of the compressive zones under the taut one),
+    ``wrinkled_at_edge`` (taut hoop tension < 0 at ``Re``), and the scales needed by
+    :func:`reference_profile`.
     """
     if contact not in _CONTACTS:
         raise ValueError(f"contact must be one of {_CONTACTS}, got {contact!r}")
