@@ -59,6 +59,7 @@ RESULT_KEYS: tuple[str, ...] = (
     "edge_tension",
     "min_hoop_tension",
     "wrinkled",
+    "wrinkled_zones",
     "success",
     "message",
 )
@@ -160,6 +161,8 @@ def _json_value(x: Any) -> Any:
     """A JSON-safe Python value: non-finite floats become None (null)."""
     if isinstance(x, (str, bool)) or x is None:
         return x
+    if isinstance(x, (list, tuple)):
+        return [_json_value(v) for v in x]
     if isinstance(x, np.bool_):
         return bool(x)
     if isinstance(x, np.str_):
@@ -183,6 +186,7 @@ def _case_records(sol: Any, inputs: Sequence[dict[str, Any]]) -> list[dict[str, 
             record[key] = float(_element(getattr(sol, key), i))
         record["wrinkled"] = bool(_element(sol.wrinkled, i))
         zones = getattr(sol, "wrinkled_zones", None)
+        record["wrinkled_zones"] = []
         if zones is not None:
             zones = np.asarray(zones).reshape(-1, *np.shape(zones)[-2:])[i]
             record["wrinkled_zones"] = [[float(v) for v in z] for z in zones if np.isfinite(z[0])]
@@ -296,7 +300,7 @@ def _format_single(record: dict[str, Any]) -> str:
         ),
     ]
     for k, (r1, r2) in enumerate(record.get("wrinkled_zones", [])):
-        rows.append((f"wrinkled zone {k + 1}", r1, "m", f"to R = {_num(r2)} m (material radius)"))
+        rows.append((f"wrinkled zone {k + 1}", r1, "m", f"R from here to {_num(r2).strip()} m"))
     lines.append("  results")
     for label, value, unit, note in rows:
         tail = f"   ({note})" if note else ""

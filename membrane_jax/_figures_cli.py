@@ -30,7 +30,8 @@ def add_figures_command(subparsers: Any) -> argparse.ArgumentParser:
             "Reproduce the paper's Figs. 3-9 on its parameters (a = 5.5 mm, h0 = 1 mm, "
             "Re = 50 mm, E = 1 MPa, depths 2, 6, 10 mm, stick vs slip), plus a gravity "
             "on/off figure, a force-depth curve and force-depth curves of pre-stretched "
-            "membranes (pre-stretch 1-1.1). Writes "
+            "membranes (pre-stretch 1-1.1) and a map of where wrinkling changes the "
+            "force (relaxed against taut membrane, E 1 kPa-10 MPa x depth 0.1-15 mm). Writes "
             + ", ".join(FIGURE_FILES.values())
             + " and measured_claims.json into --out. Every case is solved in one batch "
             "per contact law (two compilations); takes a few minutes."
@@ -76,11 +77,24 @@ def run_figures(args: argparse.Namespace) -> int:
     print("membrane-jax figures: solving (one batch per contact law; each compiles once)...",
           file=sys.stderr)  # fmt: skip
     data = _plot.paper_data(E_values=np.logspace(4, 7, args.n_E))
-    t_solve = time.perf_counter() - t0
     for c, s in data.solve_seconds.items():
         print(f"  {c}: {s:.1f} s (compile + solve)", file=sys.stderr)
+    if args.only is None or "wrinkling" in args.only:
+        print("  wrinkling map: taut and relaxed solves of a 9 x 7 grid...", file=sys.stderr)
+        data.wrinkling = _plot.wrinkling_data()
+        print(f"  wrinkling map: {data.wrinkling['seconds']:.1f} s (compile + solve)", file=sys.stderr)
+    t_solve = time.perf_counter() - t0
     paths = _plot.make_figures(data, out, args.only)
     metrics = _plot.paper_metrics(data)
+    if data.wrinkling is not None:
+        w = data.wrinkling
+        d = w["diff"][np.isfinite(w["diff"])]
+        metrics["wrinkling"] = {
+            "contact": w["contact"], "cases": int(w["diff"].size), "both_solved": int(d.size),
+            "taut_compressive": int(np.sum(w["compressive"])),
+            **{f"diff_above_{p}": int(np.sum(d > float(p) / 100)) for p in ("0.1", "1", "10")},
+            "max_diff": float(np.max(d)) if d.size else None,
+        }
     metrics["timing_s"] = {"solve": t_solve, "total": time.perf_counter() - t0,
                            **{f"solve_{c}": s for c, s in data.solve_seconds.items()}}  # fmt: skip
     summary = os.path.join(out, "measured_claims.json")

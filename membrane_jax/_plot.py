@@ -38,6 +38,7 @@ FIGURE_FILES: dict[str, str] = {
     "gravity": "gravity_on_vs_off_profiles_and_stretches.png",
     "force_depth": "force_vs_depth.png",
     "prestretch": "force_vs_depth_prestretched.png",
+    "wrinkling": "wrinkling_map.png",
 }
 
 
@@ -77,6 +78,7 @@ class PaperData:
     params: dict[str, float]
     contacts: dict[str, ContactData]
     solve_seconds: dict[str, float]
+    wrinkling: dict[str, np.ndarray] | None = None
 
 
 def paper_data(
@@ -153,6 +155,37 @@ def paper_data(
             "success": np.asarray(sol.success)[s].reshape(nP, nD),
         }
     return PaperData(E_values, depths_, force_depths, p, out, seconds)
+
+
+WRINKLING_E = np.logspace(3, 7, 9)  # 1 kPa .. 10 MPa
+WRINKLING_DEPTHS = np.logspace(-4, np.log10(15e-3), 7)  # 0.1 .. 15 mm
+
+
+def wrinkling_data(E_values=WRINKLING_E, depths=WRINKLING_DEPTHS, contact: str = "stick",
+                   **params: float) -> dict[str, np.ndarray]:
+    """Taut against relaxed force on an E x depth grid (the paper's geometry, gravity
+    on): `E` (Pa), `depth` (m), and `(n_E, n_depth)` arrays `diff` (`|F_relaxed/F_taut -
+    1|`, NaN where either failed), `compressive` (the taut `T_phi < 0` somewhere),
+    `zones` (wrinkled zones of the relaxed solution), `seconds`."""
+    import time
+
+    from ._solve import solve
+
+    p = dict(PAPER)
+    p.update({k: float(v) for k, v in params.items()})
+    E_values, depths = np.asarray(E_values, float), np.asarray(depths, float)
+    E_all, d_all = (v.reshape(-1) for v in np.meshgrid(E_values, depths, indexing="ij"))
+    kw = dict(contact=contact, a=p["a"], Re=p["Re"], rho=p["rho"], g=p["g"], throw=False)
+    t0 = time.perf_counter()
+    taut = solve(E_all, p["h0"], d_all, **kw)
+    relaxed = solve(E_all, p["h0"], d_all, wrinkling="relaxed", **kw)
+    shape = (E_values.size, depths.size)
+    ok = np.asarray(taut.success) & np.asarray(relaxed.success)
+    diff = np.where(ok, np.abs(np.asarray(relaxed.force) / np.asarray(taut.force) - 1.0), np.nan)
+    return dict(E=E_values, depth=depths, diff=diff.reshape(shape),
+                compressive=(np.asarray(taut.success) & (np.asarray(taut.min_hoop_tension) < 0)).reshape(shape),
+                zones=np.asarray(relaxed.n_wrinkled_zones).reshape(shape), contact=contact,
+                seconds=time.perf_counter() - t0)
 
 
 def _collect(contact, sol, E_all, d_all, h0, bounds, nE, nd) -> ContactData:
@@ -574,6 +607,33 @@ def fig_prestretch(data: PaperData):
     return fig
 
 
+def fig_wrinkling(data: PaperData):
+    """Where wrinkling matters: the relative force difference between the relaxed
+    (tension-field) and the taut membrane over modulus and depth, with the 0.1 %, 1 %
+    and 10 % contours; crosses mark cases whose taut solution is compressive."""
+    plt = _pyplot()
+    w = data.wrinkling
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), layout="constrained")
+    D, E = np.meshgrid(w["depth"] * 1e3, w["E"])
+    level = np.log10(np.maximum(w["diff"], 1e-16))
+    mesh = ax.pcolormesh(D, E, level, shading="nearest", cmap="magma_r", vmin=-6, vmax=0)
+    fig.colorbar(mesh, ax=ax, label="log10 |F_relaxed / F_taut - 1|")
+    finite = np.isfinite(w["diff"])
+    if finite.sum() > 3 and w["diff"].shape[0] > 1 and w["diff"].shape[1] > 1:
+        cs = ax.contour(D, E, np.where(finite, level, -16), levels=[-3, -2, -1], colors="k", linewidths=1)
+        ax.clabel(cs, fmt={-3: "0.1 %", -2: "1 %", -1: "10 %"}, fontsize=8)
+    c = w["compressive"]
+    ax.plot(D[c], E[c], "x", color="tab:blue", ms=5, label="taut solution compressive (T_phi < 0)")
+    ax.plot(D[~finite], E[~finite], "s", mfc="none", color="0.5", ms=6, label="not solved (fold or limit)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("indentation depth d [mm]")
+    ax.set_ylabel("Young's modulus E [Pa]")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title(f"Wrinkling: relaxed vs taut force ({w['contact']}, h0 = {data.params['h0'] * 1e3:g} mm, water)")
+    return fig
+
+
 _DRAW = {
     "fig3": fig_stretches,
     "fig4": fig_tensions,
@@ -585,6 +645,7 @@ _DRAW = {
     "gravity": fig_gravity,
     "force_depth": fig_force_depth,
     "prestretch": fig_prestretch,
+    "wrinkling": fig_wrinkling,
 }
 
 
@@ -601,6 +662,10 @@ def make_figures(data: PaperData, out_dir: str, names: Sequence[str] | None = No
     """
     paths = []
     for name in names if names is not None else FIGURE_FILES:
+        if name == "wrinkling" and data.wrinkling is None:
+            if names is not None:
+                raise ValueError("the wrinkling figure needs data.wrinkling (from wrinkling_data)")
+            continue
         fig = _DRAW[name](data)
         path = os.path.join(out_dir, FIGURE_FILES[name])
         _save(fig, path)

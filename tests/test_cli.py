@@ -26,6 +26,7 @@ RESULT_KEYS = [
     "edge_tension",
     "min_hoop_tension",
     "wrinkled",
+    "wrinkled_zones",
     "success",
     "message",
 ]
@@ -42,6 +43,7 @@ class FakeSolver:
 
     def __init__(self):
         self.calls: list[dict] = []
+        self.zones: list[list[float]] = []
 
     def __call__(self, *, E, h0, depth, contact, a, Re, rho, g, throw=True, **kwargs):
         self.calls.append(
@@ -76,6 +78,10 @@ class FakeSolver:
             success=success,
             message=np.where(success, "converged", "no convergence: fake failure"),
         )
+        zones = np.full(E.shape + (4, 2), np.nan)
+        for k, zone in enumerate(self.zones):
+            zones[..., k, :] = zone
+        sol.wrinkled_zones = zones
         if kwargs.get("profiles"):
             R = np.linspace(0.0, float(Re), 5)
             sol.profiles = {k: R * (i + 1) for i, k in enumerate(PROFILE_KEYS)}
@@ -153,6 +159,23 @@ def test_options_are_passed_through(fake, capsys):
     assert record["prestretch"] == 1.05
     assert record["contact"] == "slip" and record["R0"] == pytest.approx(0.9 * 4e-3)
     assert record["wrinkled"] is True
+
+
+def test_wrinkling_is_passed_through_and_zones_reported(fake, capsys, tmp_path):
+    code, _, err = run(capsys, "solve", "--json")
+    assert code == 0, err and fake.calls[-1]["wrinkling"] == "taut"
+    fake.zones = [[6e-3, 2.9e-2]]
+    code, out, err = run(capsys, "solve", "--wrinkling", "relaxed", "--json")
+    assert code == 0, err
+    assert fake.calls[-1]["wrinkling"] == "relaxed"
+    assert json.loads(out)["wrinkled_zones"] == [[6e-3, 2.9e-2]]
+    code, out, _ = run(capsys, "solve", "--wrinkling", "relaxed")
+    assert "wrinkled zone 1" in out and "2.900000e-02" in out
+    cases = write_csv(tmp_path, "E,depth\n1e3,1e-3\n1e6,6e-3\n")
+    code, _, _ = run(capsys, "solve", "--cases", str(cases), "--wrinkling", "relaxed")
+    assert fake.calls[-1]["wrinkling"] == "relaxed"
+    code, _, err = run(capsys, "solve", "--wrinkling", "wrinkly")
+    assert code == 2 and "wrinkling" in err
 
 
 def test_summary_is_readable(fake, capsys):

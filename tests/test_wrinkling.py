@@ -134,17 +134,38 @@ def test_relaxed_solutions_are_tension_field_solutions(stick):
     assert relaxed.force[-1] < taut.force[-1]  # the soft pre-stretched case wrinkles too
 
 
-def test_relaxed_other_contact_laws():
-    """Slip and rounded edges on the specification's case: each wrinkles, loses force
-    against its taut solution, and meets the checks."""
+@pytest.fixture(scope="module")
+def other_laws():
+    """Slip and rounded edges on the specification's case, taut and relaxed."""
     x = _batch(STICK[:1])
-    for contact in ("slip", "rounded"):
-        taut = _np(mj.solve(**x, contact=contact, throw=False), 1)
-        relaxed = _np(mj.solve(**x, contact=contact, wrinkling="relaxed", throw=False), 1)
+    return {contact: tuple(_np(mj.solve(**x, contact=contact, wrinkling=w, throw=False), 1) for w in ("taut", "relaxed"))
+            for contact in ("slip", "rounded")}
+
+
+def test_relaxed_other_contact_laws(other_laws):
+    """Each wrinkles, loses force against its taut solution, and meets the checks."""
+    for taut, relaxed in other_laws.values():
         assert relaxed.success[0] and taut.min_hoop_tension[0] < 0.0
         assert relaxed.n_wrinkled_zones[0] >= 1 and relaxed.min_hoop_tension[0] >= 0.0
         assert 0.9 * taut.force[0] < relaxed.force[0] < taut.force[0]
         assert relaxed.first_integral_error[0] < 1e-8
+
+
+def test_relaxed_matches_solve_bvp(stick, other_laws):
+    """Against SciPy `solve_bvp` with the relaxed law built in (tests/reference_scipy.py:
+    collocation on the domain split at the switch points, tol 1e-8, whose own error is
+    ~3e-13 on these cases): force and the switch radii."""
+    from reference_scipy import reference_solve
+
+    E, d, rho, lp = STICK[I_SPEC]
+    solved = {"stick": stick[1], **{c: relaxed for c, (_, relaxed) in other_laws.items()}}
+    for contact, sol in solved.items():
+        i = I_SPEC if contact == "stick" else 0
+        ref = reference_solve(E, H0, d, contact, a=A, Re=RE, rho=rho, tol=1e-8, prestretch=lp, wrinkling="relaxed")
+        assert ref["success"], contact
+        np.testing.assert_allclose(sol.force[i], ref["force"], rtol=1e-9, err_msg=contact)
+        zone = sol.wrinkled_zones[i, 0]
+        np.testing.assert_allclose(zone, np.sort(ref["switch_R"])[:2], rtol=1e-7, err_msg=contact)
 
 
 def test_relaxed_gradient_matches_central_differences():
@@ -166,3 +187,22 @@ def test_relaxed_gradient_matches_central_differences():
 def test_bad_wrinkling_is_rejected():
     with pytest.raises(ValueError, match="wrinkling"):
         mj.solve(1e6, 1e-3, 1e-3, wrinkling="wrinkly")
+
+
+def test_wrinkling_figure_is_drawn(tmp_path):
+    """The map of `membrane-jax figures` from given numbers (the solves are the tests'
+    above): a PNG, and a clear error when its data are missing."""
+    from membrane_jax import _plot
+
+    E, depth = np.logspace(3, 7, 3), np.logspace(-4, -2, 4)
+    diff = np.outer(1.0 / E, depth) * 1e4
+    diff[0, 0] = np.nan
+    data = _plot.PaperData(E_values=E, depths=depth, force_depths=depth, params=dict(_plot.PAPER), contacts={},
+                           solve_seconds={})
+    with pytest.raises(ValueError, match="wrinkling"):
+        _plot.make_figures(data, str(tmp_path), ["wrinkling"])
+    data.wrinkling = dict(E=E, depth=depth, diff=diff, compressive=diff > 1e-3, zones=(diff > 1e-3).astype(int),
+                          contact="stick", seconds=0.0)
+    (path,) = _plot.make_figures(data, str(tmp_path), ["wrinkling"])
+    with open(path, "rb") as fh:
+        assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
