@@ -59,8 +59,8 @@ import numpy as np
 import optimistix as optx
 
 from . import _validate
-from ._solution import RESULTS
 from ._curves import CURVES, _any, curve_batch, curve_check, make_config, segments_for
+from ._solution import RESULTS
 
 __all__ = [
     "FitResult",

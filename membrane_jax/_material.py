@@ -24,7 +24,6 @@ import jax.numpy as jnp
 
 from ._custom_types import Scalar
 
-
 # Nodes and weights of the 3-point Gauss-Legendre rule on [0, 1].
 _GAUSS_LEGENDRE_3 = (
     (0.5 - 0.5 * 0.6**0.5, 5.0 / 18.0),

@@ -7,7 +7,6 @@ import numpy as np
 
 from ._custom_types import Array
 
-
 # The result codes, in order: (name, message). Names and messages are one table, so
 # they cannot drift apart; `RESULTS.<name>` is the integer code.
 _RESULT_TABLE = (

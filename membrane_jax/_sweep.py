@@ -67,6 +67,7 @@ CSV_COLUMNS: tuple[str, ...] = (
     "lam_phi0",
     "min_hoop_tension",
     "wrinkled",
+    "n_wrinkled_zones",
     "first_integral_error",
     "success",
     "message",
@@ -87,7 +88,8 @@ class SweepResult:
       (m), `edge_angle` (rad), `edge_tension` (`T_s(R0+)`, N/m), `lam_s0`,
       `lam_phi0` (-), `min_hoop_tension` (N/m), `first_integral_error` (-): as in
       `Solution`, NaN where a case failed.
-    - `wrinkled`, `success` (bool), `result` (int codes, see `RESULTS`).
+    - `wrinkled`, `success` (bool), `result` (int codes, see `RESULTS`),
+      `n_wrinkled_zones` (int; with `wrinkling="relaxed"`, the wrinkled zones' count).
     - `elapsed`: wall time of the sweep (s), compilation included.
 
     **Properties:** `shape`, `size`, `force_pressure_ratio` (`Fp/F`), `message`,
@@ -111,6 +113,7 @@ class SweepResult:
     success: np.ndarray
     result: np.ndarray
     elapsed: float
+    n_wrinkled_zones: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -164,6 +167,8 @@ class SweepResult:
                     row.append("true" if v else "false")
                 elif isinstance(v, (str, np.str_)):
                     row.append(str(v))
+                elif isinstance(v, (int, np.integer)):
+                    row.append(str(int(v)))
                 else:
                     x = float(v)
                     row.append(repr(x) if math.isfinite(x) else "")
@@ -262,7 +267,7 @@ def sweep(
     - `progress`: print a text progress bar to `stream` (stderr); `None` (default)
       prints it when the sweep takes more than one chunk.
     - `stream`: where the progress bar goes (default `sys.stderr`).
-    - `solve_kwargs`: passed on to `solve` (e.g. `rtol`, `material`, `n_segments`);
+    - `solve_kwargs`: passed on to `solve` (e.g. `rtol`, `material`, `n_segments`, `wrinkling`);
       `throw` and `profiles` are not accepted.
 
     **Returns:** a `SweepResult`.
@@ -336,6 +341,7 @@ def sweep(
     outputs = {name: np.full((len(laws), n_grid), np.nan) for name in _OUTPUTS}
     result = np.full((len(laws), n_grid), RESULTS.no_convergence, dtype=np.int64)
     wrinkled = np.zeros((len(laws), n_grid), dtype=bool)
+    zones = np.zeros((len(laws), n_grid), dtype=np.int64)
 
     groups = [[(N, np.nonzero(seg == N)[0]) for N in np.unique(seg)] for seg in segs]
     n_chunks = sum(math.ceil(len(idx) / min(chunk_size, len(idx))) for law in groups for _, idx in law)
@@ -363,6 +369,7 @@ def sweep(
                     outputs[name][j, part] = np.asarray(getattr(sol, attr))[keep]
                 result[j, part] = np.asarray(sol.result)[keep]
                 wrinkled[j, part] = np.asarray(sol.wrinkled)[keep]
+                zones[j, part] = np.asarray(sol.n_wrinkled_zones)[keep]
                 done += len(part)
                 if bar is not None:
                     bar.update(done, int(np.sum(result != RESULTS.successful)) - (n_total - done))
@@ -392,4 +399,5 @@ def sweep(
         success=shaped(success),
         result=shaped(result),
         elapsed=elapsed,
+        n_wrinkled_zones=shaped(np.where(success, zones, 0)),
     )

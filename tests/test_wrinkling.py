@@ -20,8 +20,9 @@ import jax.numpy as jnp
 import membrane_jax as mj
 import numpy as np
 import pytest
-from helpers import BATCH
 from membrane_jax._material import AbstractMaterial, MooneyRivlin, NeoHookean, Prestretched, Relaxed
+
+from helpers import BATCH
 
 A, RE, H0 = 5.5e-3, 0.05, 1e-3
 
@@ -206,3 +207,20 @@ def test_wrinkling_figure_is_drawn(tmp_path):
     (path,) = _plot.make_figures(data, str(tmp_path), ["wrinkling"])
     with open(path, "rb") as fh:
         assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_sweep_and_fit_with_the_relaxed_law():
+    """`sweep` passes the law to `solve` (same numbers); `fit(wrinkling="relaxed")`
+    recovers the modulus of a relaxed curve that the taut law misreads."""
+    d = np.linspace(0.5e-3, 5e-3, 10)
+    sol = mj.solve(2e3, H0, d, "stick", wrinkling="relaxed")
+    assert np.all(np.asarray(sol.n_wrinkled_zones) > 0)
+    study = mj.sweep(E=2e3, h0=H0, depth=d, wrinkling="relaxed")
+    np.testing.assert_array_equal(study.force, np.asarray(sol.force))
+    F = np.asarray(sol.force)
+    relaxed = mj.fit(d, F, H0, wrinkling="relaxed", noise="absolute")
+    assert relaxed.success and relaxed.wrinkling == "relaxed"
+    np.testing.assert_allclose(relaxed.E, 2e3, rtol=1e-6)
+    taut = mj.fit(d, F, H0, noise="relative")
+    assert taut.success and abs(taut.E / 2e3 - 1.0) > 0.05
