@@ -31,6 +31,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
 import membrane_jax as mj  # noqa: E402
+from membrane_jax._process import release_if_crowded  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 SPEC = dict(E=1e3, h0=1e-3, depth=1e-3, a=5.5e-3, Re=0.05, rho=1000.0, g=9.81)
@@ -123,6 +124,7 @@ def grid_map(points: int, minor: int) -> None:
                       throw=False)
             taut = mj.solve(**kw)
             relaxed = mj.solve(**kw, wrinkling="relaxed")
+            release_if_crowded()
             Ft, Fr = np.asarray(taut.force), np.asarray(relaxed.force)
             both = np.asarray(taut.success) & np.asarray(relaxed.success)
             diff = np.abs(Fr / Ft - 1.0)
@@ -168,6 +170,7 @@ def fit_bias() -> None:
                 continue
             F = np.asarray(s.force)
             r = mj.fit(d, F, 1e-3, noise="relative")
+            release_if_crowded()  # many programs: stay below the mapping limit
             bias = r.E / E - 1.0 if r.success else float("nan")
             lines.append(f"| {E:g} | {name} | {int(np.sum(np.asarray(s.n_wrinkled_zones) > 0))}/{d.size} | "
                          f"{r.E:.5g} | {100 * bias:+.2f} % | {r.rms / F.max():.1e} |")

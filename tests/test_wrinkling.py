@@ -224,3 +224,13 @@ def test_sweep_and_fit_with_the_relaxed_law():
     np.testing.assert_allclose(relaxed.E, 2e3, rtol=1e-6)
     taut = mj.fit(d, F, H0, noise="relative")
     assert taut.success and abs(taut.E / 2e3 - 1.0) > 0.05
+
+
+@pytest.mark.slow
+def test_relaxed_under_jit_matches_the_concrete_call():
+    """Traced inputs run the relaxed law on one mesh directly (no taut pass first)."""
+    kw = dict(h0=H0, depth=1e-3, contact="stick", wrinkling="relaxed", n_segments=64, throw=False)
+    concrete = mj.solve(E=1e3, **kw)
+    traced = jax.jit(lambda E: mj.solve(E=E, **kw).force)(1e3)
+    assert bool(concrete.success)
+    np.testing.assert_allclose(float(traced), float(concrete.force), rtol=1e-10)
