@@ -76,7 +76,10 @@ def run_figures(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     print("membrane-jax figures: solving (one batch per contact law; each compiles once)...",
           file=sys.stderr)  # fmt: skip
-    data = _plot.paper_data(E_values=np.logspace(4, 7, args.n_E))
+    if args.only == ["wrinkling"]:  # the map alone needs none of the paper's cases
+        data = _plot.PaperData(np.zeros(0), np.zeros(0), np.zeros(0), dict(_plot.PAPER), {}, {})
+    else:
+        data = _plot.paper_data(E_values=np.logspace(4, 7, args.n_E))
     for c, s in data.solve_seconds.items():
         print(f"  {c}: {s:.1f} s (compile + solve)", file=sys.stderr)
     if args.only is None or "wrinkling" in args.only:
@@ -85,7 +88,7 @@ def run_figures(args: argparse.Namespace) -> int:
         print(f"  wrinkling map: {data.wrinkling['seconds']:.1f} s (compile + solve)", file=sys.stderr)
     t_solve = time.perf_counter() - t0
     paths = _plot.make_figures(data, out, args.only)
-    metrics = _plot.paper_metrics(data)
+    metrics = _plot.paper_metrics(data) if data.contacts else {"all_success": True}
     if data.wrinkling is not None:
         w = data.wrinkling
         d = w["diff"][np.isfinite(w["diff"])]

@@ -609,28 +609,34 @@ def fig_prestretch(data: PaperData):
 
 def fig_wrinkling(data: PaperData):
     """Where wrinkling matters: the relative force difference between the relaxed
-    (tension-field) and the taut membrane over modulus and depth, with the 0.1 %, 1 %
-    and 10 % contours; crosses mark cases whose taut solution is compressive."""
+    (tension-field) and the taut membrane over modulus and depth, in classes (identical,
+    below 0.1 %, 0.1-1 %, 1-10 %, above 10 %); crosses mark cases whose taut solution is
+    compressive."""
     plt = _pyplot()
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+
     w = data.wrinkling
-    fig, ax = plt.subplots(figsize=(6.4, 4.8), layout="constrained")
+    fig, ax = plt.subplots(figsize=(6.6, 4.8), layout="constrained")
     D, E = np.meshgrid(w["depth"] * 1e3, w["E"])
-    level = np.log10(np.maximum(w["diff"], 1e-16))
-    mesh = ax.pcolormesh(D, E, level, shading="nearest", cmap="magma_r", vmin=-6, vmax=0)
-    fig.colorbar(mesh, ax=ax, label="log10 |F_relaxed / F_taut - 1|")
-    finite = np.isfinite(w["diff"])
-    if finite.sum() > 3 and w["diff"].shape[0] > 1 and w["diff"].shape[1] > 1:
-        cs = ax.contour(D, E, np.where(finite, level, -16), levels=[-3, -2, -1], colors="k", linewidths=1)
-        ax.clabel(cs, fmt={-3: "0.1 %", -2: "1 %", -1: "10 %"}, fontsize=8)
+    diff = w["diff"]
+    classes = np.where(diff == 0.0, 0, 1 + np.digitize(diff, [1e-3, 1e-2, 1e-1])).astype(float)
+    classes[~np.isfinite(diff)] = np.nan
+    cmap = ListedColormap(["#f2f2f2", "#fde0c5", "#f59e72", "#d1495b", "#6a040f"])
+    cmap.set_bad("white")
+    mesh = ax.pcolormesh(D, E, classes, shading="nearest", cmap=cmap, norm=BoundaryNorm(np.arange(-0.5, 5), 5))
+    bar = fig.colorbar(mesh, ax=ax, ticks=range(5), label="|F_relaxed / F_taut - 1|")
+    bar.ax.set_yticklabels(["identical", "< 0.1 %", "0.1-1 %", "1-10 %", "> 10 %"])
     c = w["compressive"]
-    ax.plot(D[c], E[c], "x", color="tab:blue", ms=5, label="taut solution compressive (T_phi < 0)")
-    ax.plot(D[~finite], E[~finite], "s", mfc="none", color="0.5", ms=6, label="not solved (fold or limit)")
+    ax.plot(D[c], E[c], "x", color="k", ms=5, label="taut solution compressive (T_phi < 0)")
+    bad = ~np.isfinite(diff)
+    ax.plot(D[bad], E[bad], "s", mfc="none", color="0.4", ms=6, label="not solved (fold)")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("indentation depth d [mm]")
     ax.set_ylabel("Young's modulus E [Pa]")
-    ax.legend(fontsize=7, loc="lower right")
-    ax.set_title(f"Wrinkling: relaxed vs taut force ({w['contact']}, h0 = {data.params['h0'] * 1e3:g} mm, water)")
+    ax.legend(fontsize=7, loc="lower left", framealpha=0.9)
+    ax.set_title(f"Wrinkling: relaxed vs taut force ({w['contact']}, h0 = {data.params['h0'] * 1e3:g} mm, water)",
+                 fontsize=10)
     return fig
 
 
