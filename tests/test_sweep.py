@@ -37,7 +37,7 @@ class FakeSolve:
             force=F, force_membrane=0.9 * F, force_pressure=0.1 * F, pressure=F * 10,
             R0=np.asarray(a) * nan, edge_angle=0.1 * nan, edge_tension=E * nan,
             lam_s0=1.01 * nan, lam_phi0=0.99 * nan, min_hoop_tension=-E * nan,
-            first_integral_error=1e-12 * nan, wrinkled=ok,
+            first_integral_error=1e-12 * nan, wrinkled=ok, n_wrinkled_zones=ok.astype(int),
             result=np.where(ok, RESULTS.successful, RESULTS.no_convergence),
         )  # fmt: skip
 
