@@ -10,8 +10,9 @@ Parts (`--part`, default all; each writes `benchmarks/results/wrinkling_<part>.m
   observed order; then `solve`'s own mesh choice at rtol 1e-6 to 1e-11.
 - `map`: taut against relaxed force on a grid over the stability map's box (E 1 kPa -
   1 GPa, depth 1 um - 20 mm, h0 0.1 - 3 mm, a/Re 0.02 - 0.5, stick and slip, gravity on
-  and off; `--points`, `--minor-points` set its size): where they differ by more than
-  0.1 %, 1 % and 10 %.
+  and off; `--points`, `--minor-points` set its size; with one minor point, h0 = 1 mm
+  and a/Re = 0.11, written to `wrinkling_map.md`, else `wrinkling_map_box.md`): where
+  they differ by more than 0.1 %, 1 % and 10 %.
 - `fit`: synthetic relaxed force-depth curves (no noise) fitted with the taut law: the
   bias of E by modulus and depth range.
 
@@ -150,7 +151,7 @@ def grid_map(points: int, minor: int) -> None:
                                    + (f"{100 * diff[k]:.3g} % | {g[k, 1]:.3g} |" if k is not None else "n/a | |"))
                 by_E = lines_E
     lines += by_E + (["", "Cases the taut law solves and the relaxed does not:", ""] + detail if detail else [])
-    _write("map", lines)
+    _write("map" if minor == 1 else "map_box", lines)
 
 
 def fit_bias() -> None:

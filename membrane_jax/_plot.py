@@ -621,8 +621,7 @@ def fig_wrinkling(data: PaperData):
     diff = w["diff"]
     classes = np.where(diff == 0.0, 0, 1 + np.digitize(diff, [1e-3, 1e-2, 1e-1])).astype(float)
     classes[~np.isfinite(diff)] = np.nan
-    cmap = ListedColormap(["#f2f2f2", "#fde0c5", "#f59e72", "#d1495b", "#6a040f"])
-    cmap.set_bad("white")
+    cmap = ListedColormap(["#f2f2f2", "#fde0c5", "#f59e72", "#d1495b", "#6a040f"]).with_extremes(bad="white")
     mesh = ax.pcolormesh(D, E, classes, shading="nearest", cmap=cmap, norm=BoundaryNorm(np.arange(-0.5, 5), 5))
     bar = fig.colorbar(mesh, ax=ax, ticks=range(5), label="|F_relaxed / F_taut - 1|")
     bar.ax.set_yticklabels(["identical", "< 0.1 %", "0.1-1 %", "1-10 %", "> 10 %"])
