@@ -114,13 +114,7 @@ class AbstractMaterial(eqx.Module):
         `lam_s^(-1/2)` (the neo-Hookean root), differentiated through them."""
 
         def natural(ls):
-            def T_phi(lp):
-                return self.tensions(ls, lp)[1]
-
-            lp = ls**-0.5
-            for _ in range(8):
-                lp = lp - T_phi(lp) / jax.grad(T_phi)(lp)
-            return self.tensions(ls, lp)[0]
+            return self.tensions(ls, natural_hoop_stretch(self, ls))[0]
 
         return jnp.vectorize(jax.value_and_grad(natural))(1.0 + e_s)
 
@@ -300,7 +294,9 @@ class Switched(AbstractMaterial):
     wrinkled: Scalar
 
     def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
-        raise NotImplementedError("Switched is evaluated through its tensions")
+        # Wrinkled: the energy of uniaxial tension, at the natural hoop stretch.
+        natural = self.base.strain_energy(lam_s, natural_hoop_stretch(self.base, lam_s))
+        return jnp.where(self.wrinkled, natural, self.base.strain_energy(lam_s, lam_phi))
 
     def tensions(self, lam_s: Scalar, lam_phi: Scalar) -> tuple[Scalar, Scalar]:
         return self.tensions_from_strains(lam_s - 1.0, lam_phi - 1.0)
@@ -348,7 +344,7 @@ class Relaxed(AbstractMaterial):
         return Switched(self.base, self.wrinkled(e_s, e_phi))
 
     def strain_energy(self, lam_s: Scalar, lam_phi: Scalar) -> Scalar:
-        raise NotImplementedError("Relaxed is evaluated through its tensions")
+        return self._law(lam_s - 1.0, lam_phi - 1.0).strain_energy(lam_s, lam_phi)
 
     def tensions(self, lam_s: Scalar, lam_phi: Scalar) -> tuple[Scalar, Scalar]:
         return self.tensions_from_strains(lam_s - 1.0, lam_phi - 1.0)

@@ -86,6 +86,13 @@ def test_relaxed_law_is_continuous_and_never_compressive():
         grid_s, grid_p = jnp.meshgrid(jnp.linspace(0.0, 0.5, 11), jnp.linspace(-0.4, 0.3, 15))
         _, T_phi = law.tensions_from_strains(grid_s, grid_p)
         assert float(jnp.min(T_phi)) >= 0.0
+        # The relaxed energy: the base law's where taut, uniaxial tension's where wrinkled
+        # (independent of the hoop stretch there), continuous across the switch.
+        ls, ln = 1.2, float(mj._material.natural_hoop_stretch(base, jnp.asarray(1.2)))
+        W_taut = float(base.strain_energy(ls, 1.1))
+        np.testing.assert_allclose(float(law.strain_energy(ls, 1.1)), W_taut, rtol=1e-14)
+        wrinkled = [float(law.strain_energy(ls, ln - dp)) for dp in (1e-9, 0.05, 0.2)]
+        np.testing.assert_allclose(wrinkled, float(base.strain_energy(ls, ln)), rtol=1e-12)
 
 
 # ------------------------------------------------------------------------- solves
