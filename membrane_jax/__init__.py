@@ -35,6 +35,8 @@ _LAZY = {
     "sweep": "_sweep", "SweepResult": "_sweep",
     "fit": "_fit", "fit_batch": "_fit", "fit_contacts": "_fit", "fit_stiffness": "_fit",
     "compare_contacts": "_fit",
+    "run_study": "_study", "merge_study": "_study", "read_study": "_study", "load_grid": "_study",
+    "StudyReport": "_study", "StudyError": "_study",
     "plot_fit": "_fit", "FitResult": "_fit", "FitBatch": "_fit", "IdentifiabilityError": "_fit",
 }  # fmt: skip
 __all__ = sorted(

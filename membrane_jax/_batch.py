@@ -115,22 +115,72 @@ def _refined_x(mesh, x, mid):
 _refined_x_jit = jax.jit(_refined_x, static_argnums=0)
 
 
-def _chunks(n: int, N: int):
-    width = 1 if N > SINGLE_LANE_ABOVE else CHUNK
+def _chunks(n: int, N: int, n_devices: int = 1):
+    """`(start, stop, size)` of each chunk: at most `CHUNK` lanes per device (one above
+    `SINGLE_LANE_ABOVE` segments), padded to a power of two per device."""
+    per_device = 1 if N > SINGLE_LANE_ABOVE else CHUNK
+    width = per_device * n_devices
     for start in range(0, n, width):
         stop = min(n, start + width)
-        yield start, stop, (1 << max(0, math.ceil(math.log2(stop - start))))
+        lanes = -(-(stop - start) // n_devices)
+        yield start, stop, n_devices * (1 << max(0, math.ceil(math.log2(lanes))))
 
 
-def _run_chunked(fn, n_lanes: int, N: int, arrays):
-    """Call `fn(*chunk)` over chunks of the lanes (padded by repeating the last lane)."""
+def local_devices(devices=None) -> tuple:
+    """The devices a batch is spread over: `None` every local accelerator JAX sees (one
+    device on a CPU, whose devices would only take turns, see `_run_chunked`; the one of
+    an enclosing `jax.default_device`), an integer the first that many, or a sequence
+    of devices."""
+    every = jax.local_devices()
+    if devices is None:
+        from jax._src.config import default_device
+
+        chosen = default_device.value
+        if isinstance(chosen, jax.Device):
+            return (chosen,)
+        return tuple(every[:1]) if every[0].platform == "cpu" else tuple(every)
+    if isinstance(devices, (int, np.integer)) and not isinstance(devices, bool):
+        if not 1 <= int(devices) <= len(every):
+            raise ValueError(f"devices: between 1 and {len(every)} (the local devices), got {int(devices)}")
+        return tuple(every[: int(devices)])
+    chosen = tuple(devices)
+    if not chosen:
+        raise ValueError("devices: an empty sequence of devices")
+    return chosen
+
+
+def _run_chunked(batch, mesh, budget, tol, n_lanes: int, N: int, arrays, devices: tuple = ()):
+    """`batch(mesh, budget, tol, *chunk)` over chunks of the lanes (padded by repeating
+    the last lane), on one device or spread over `devices`: each device gets its share
+    of a chunk as a program of its own, all dispatched before any result is awaited
+    (JAX's asynchronous dispatch), so accelerators run at once and a hard lane holds
+    back only the lanes of its device. Host (CPU) devices take turns instead: XLA:CPU
+    deadlocks when two host devices run these programs at once (seen with 2 forced
+    host devices on 2 cores, with threads, async dispatch or `shard_map` alike); on a
+    CPU, processes (`run_study`'s shards) are what runs cases in parallel."""
+    fn = functools.partial(batch, mesh, budget)
+    n_dev = max(1, len(devices))
+
+    def on(device, arrays):
+        return fn(jax.device_put(tol, device), *(jax.device_put(v, device) for v in arrays))
+
     parts = []
-    for start, stop, size in _chunks(n_lanes, N):
+    for start, stop, size in _chunks(n_lanes, N, n_dev):
         def pad(v, start=start, stop=stop, size=size):
             v = np.asarray(v)[start:stop]
             return np.concatenate([v, np.repeat(v[-1:], size - (stop - start), axis=0)])
 
-        out = jax.device_get(fn(*(pad(v) for v in arrays)))
+        padded = [pad(v) for v in arrays]
+        if n_dev == 1:
+            outs = [jax.device_get(fn(tol, *padded))]
+        else:
+            share = size // n_dev
+            shares = [[v[k * share : (k + 1) * share] for v in padded] for k in range(n_dev)]
+            if devices[0].platform == "cpu":
+                outs = [jax.device_get(on(d, arrays)) for d, arrays in zip(devices, shares, strict=True)]
+            else:
+                outs = jax.device_get([on(d, arrays) for d, arrays in zip(devices, shares, strict=True)])
+        out = jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *outs)
         parts.append(jax.tree_util.tree_map(lambda leaf, k=stop - start: leaf[:k], out))
     return jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *parts)
 
@@ -171,11 +221,11 @@ def result_codes(out: _core.Outputs, converged, rtol, xp=jnp):
 def solve_lanes(
     a, delta, G, contact: int, rtol: float, n_segments: int | None = None,
     material: AbstractMaterial = NeoHookean(), budget: _core.Budget = _core.Budget(),
-    keep_roots: bool = False, prestretch=1.0, wrinkling: str = "taut",
+    keep_roots: bool = False, prestretch=1.0, wrinkling: str = "taut", devices: tuple = (),
 ) -> HostResult:
     """Solve the lanes `(a, delta, G, prestretch)` (nondimensional, concrete, 1-D) with
     one contact law code, choosing and refining each lane's mesh (see the module
-    docstring)."""
+    docstring); with several `devices`, each chunk is split over them."""
     a, delta, G, prestretch = (
         np.asarray(v, dtype=np.float64).reshape(-1) for v in np.broadcast_arrays(a, delta, G, prestretch)
     )
@@ -209,14 +259,13 @@ def solve_lanes(
             N, idx, warm = queue.pop(0)
             mesh = _core.Mesh(N, material=material, wrinkling=wrinkling)
             if warm is None:
-                fn = functools.partial(cold_batch, mesh, budget, tol)
-                out = _run_chunked(fn, idx.size, N, (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx]))
+                arrays = (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx])
+                out = _run_chunked(cold_batch, mesh, budget, tol, idx.size, N, arrays, devices)
             else:
                 coarse = _core.Mesh(N // 2, material=material, wrinkling=wrinkling)
                 x0 = np.asarray(_refined_x_jit(coarse, warm.x, warm.midpoints))
-                fn = functools.partial(warm_batch, mesh, budget, tol)
                 arrays = (a[idx], delta[idx], G[idx], prestretch[idx], codes[idx], warm.scale, warm.pressure_scale, x0)
-                out = _run_chunked(fn, idx.size, N, arrays)
+                out = _run_chunked(warm_batch, mesh, budget, tol, idx.size, N, arrays, devices)
             out_np = jax.tree_util.tree_map(np.asarray, out.outputs)
             result = result_codes(out_np, np.asarray(out.status) == 1, rtol, xp=np)
             res.iterations[idx] += np.asarray(out.evaluations)

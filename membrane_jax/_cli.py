@@ -46,6 +46,7 @@ _EXTRA_COMMANDS: list[str] = [
     "membrane_jax._figures_cli:add_figures_command",
     "membrane_jax._fit_cli:add_fit_command",
     "membrane_jax._warmup_cli:add_warmup_command",
+    "membrane_jax._study_cli:add_study_commands",
 ]
 
 INPUT_KEYS: tuple[str, ...] = CSV_COLUMNS

@@ -1855,6 +1855,7 @@ def fit_batch(
     *,
     sigmas: Sequence[Any] | None = None,
     vectorize: bool | None = None,
+    devices: Any = None,
     **kwargs: Any,
 ) -> FitBatch:
     """Fit many curves (e.g. one per patient), each with its own success flag.
@@ -1875,6 +1876,11 @@ def fit_batch(
     cores, 100 gravity curves: 0.45 s per curve vectorized, 0.35 s one by one). A
     curve with bad data gets `success=False` and the error as its message instead of
     stopping the batch.
+
+    `devices` (as in `solve`: by default every local accelerator): on accelerators, curves
+    fitted one by one are shared out over the devices, one thread per device fitting
+    its curves there (`jax.default_device`); `1` fits them all on one device. Host
+    (CPU) devices are not run at once (see `solve`); the results do not depend on it.
     """
     if vectorize is None:
         vectorize = jax.default_backend() != "cpu"
@@ -1944,7 +1950,22 @@ def fit_batch(
             else:
                 results[i] = _finish(raw, q["d"], q["F"], q["w"], q["w"], h0=q["h0"],
                                      noise="absolute" if q["sigma"] is None else "sigma", **fin)
-    for i in prepared:
+    left = [i for i in prepared if results[i] is None]
+    from ._batch import local_devices
+
+    spread = local_devices(devices)
+    if len(spread) > 1 and len(left) > 1 and spread[0].platform != "cpu":
+        from concurrent.futures import ThreadPoolExecutor
+
+        def share(k):
+            with jax.default_device(spread[k]):
+                return {i: alone(i, E0) for i in left[k :: len(spread)]}
+
+        with ThreadPoolExecutor(len(spread)) as pool:
+            for part in pool.map(share, range(len(spread))):
+                for i, r in part.items():
+                    results[i] = r
+    for i in left:
         if results[i] is None:
             results[i] = alone(i, E0)
     return FitBatch(

@@ -51,8 +51,9 @@ class _Config:
     """Static options of one call (hashable, for `custom_jvp`'s nondiff argument)."""
 
     def __init__(self, contact: str, rtol: float, n_segments: int | None, material: AbstractMaterial,
-                 wrinkling: str = "taut"):
+                 wrinkling: str = "taut", devices: tuple = ()):
         self.contact = contact
+        self.devices = devices
         self.code = _core.CONTACT_CODES[contact]
         self.rtol = float(rtol)
         self.n_segments = n_segments
@@ -63,7 +64,7 @@ class _Config:
         return _core.Mesh(int(n_segments), material=self.material, wrinkling=self.wrinkling)
 
     def _key(self):
-        return (self.contact, self.rtol, self.n_segments, self.material, self.wrinkling)
+        return (self.contact, self.rtol, self.n_segments, self.material, self.wrinkling, self.devices)
 
     def __hash__(self):
         return hash(self._key())
@@ -80,7 +81,7 @@ def _forward(a, delta, G, lp, config: _Config):
         res = _batch.solve_lanes(
             np.asarray(a), np.asarray(delta), np.asarray(G), config.code, config.rtol,
             config.n_segments, config.material, keep_roots=True, prestretch=np.asarray(lp),
-            wrinkling=config.wrinkling,
+            wrinkling=config.wrinkling, devices=config.devices,
         )
         ok = res.result == RESULTS.successful
         out = [np.where(ok | (name == "first_integral_error"), res.fields[name], np.nan) for name in _EDGE + _CHECKS[:2]]
@@ -332,6 +333,7 @@ def solve(
     material: AbstractMaterial = NeoHookean(),
     sequential: bool = False,
     wrinkling: str = "taut",
+    devices: Any = None,
 ) -> Solution:
     """Solve the indentation of a membrane on an incompressible liquid.
 
@@ -384,7 +386,13 @@ def solve(
       "relaxed" (Pipkin's tension-field membrane: wrinkled, with no hoop tension, where
       it would be compressive; docs/model.md, "Wrinkling"). `wrinkled_zones` reports
       the zones; a membrane that goes slack fails with `membrane_slack`.
-
+    - `devices`: where a batch of concrete inputs is solved: `None` (default) spreads
+      each chunk of cases over every local accelerator JAX sees, one device on a CPU;
+      an integer the first that many, or a sequence of devices. Each device runs its own
+      share (its own Newton loop), accelerators at once; host (CPU) devices (made with
+      `XLA_FLAGS=--xla_force_host_platform_device_count=K`) take turns, since XLA:CPU
+      deadlocks running two at once, so on a CPU processes run cases in parallel
+      (`run_study`'s shards). Results agree with one device's to ~1e-15.
     **Returns:** a `Solution` (SI units; see its docstring).
     """
     _validate.check_options(rtol=rtol, solver=solver, n_segments=n_segments, n_profile_points=n_profile_points)
@@ -392,7 +400,7 @@ def solve(
     numeric = dict(E=E, h0=h0, depth=depth, a=a, Re=Re, rho=rho, g=g, prestretch=prestretch)
     concrete = _is_concrete(*numeric.values())
     config = _Config(_validate.check_contact(contact), rtol, None if n_segments is None else int(n_segments), material,
-                     _validate.check_wrinkling(wrinkling))
+                     _validate.check_wrinkling(wrinkling), _batch.local_devices(devices) if concrete else ())
     if concrete:
         # Concrete inputs: NumPy on the host around the batched core (no JAX
         # dispatch per field).

@@ -215,6 +215,18 @@ class _ProgressBar:
         self.stream.flush()
 
 
+def starting_meshes(params: dict[str, np.ndarray], law: str, n_segments: int | None = None) -> np.ndarray:
+    """The mesh `solve` starts each case on (SI inputs, 1-D each): chunks of one mesh
+    share one compiled program. `n_segments` given: that, for every case."""
+    if n_segments is not None:
+        return np.full(np.shape(params["E"]), int(n_segments))
+    from ._solve import segments_for
+
+    C = params["E"] * params["h0"] / 3.0
+    Re = params["Re"]
+    return segments_for(params["a"] / Re, params["depth"] / Re, params["rho"] * params["g"] * Re**2 / C, law)
+
+
 def _contacts(contact: str | Sequence[str]) -> tuple[list[str], bool]:
     if isinstance(contact, str):
         return [_validate.check_contact(contact)], False
@@ -238,6 +250,7 @@ def sweep(
     chunk_size: int = 128,
     progress: bool | None = None,
     stream: TextIO | None = None,
+    devices: Any = None,
     **solve_kwargs: Any,
 ) -> SweepResult:
     """Solve the indentation problem on the outer-product grid of the given values.
@@ -252,7 +265,9 @@ def sweep(
     Each chunk is one call of `solve` on its cases, so a case gets exactly the outcome
     `solve` gives it (a case beyond what the solver resolves is reported, not raised).
     Cases are grouped by the mesh `solve` will start them on, so that a chunk holds
-    alike cases; compiled programs are shared between chunks and with `solve`.
+    alike cases; compiled programs are shared between chunks and with `solve`. A study
+    too large for one call (checkpointed, resumable, split over processes or hosts)
+    is `run_study` (CLI `membrane-jax sweep GRID.toml`).
 
     **Arguments:**
 
@@ -267,6 +282,7 @@ def sweep(
     - `progress`: print a text progress bar to `stream` (stderr); `None` (default)
       prints it when the sweep takes more than one chunk.
     - `stream`: where the progress bar goes (default `sys.stderr`).
+    - `devices`: as in `solve` (by default every local accelerator, one CPU device).
     - `solve_kwargs`: passed on to `solve` (e.g. `rtol`, `material`, `n_segments`, `wrinkling`);
       `throw` and `profiles` are not accepted.
 
@@ -320,21 +336,7 @@ def sweep(
 
     # Shooting segments per case, so chunks of one configuration share one program.
     # (The count depends on the contact law: one array per law.)
-    if "n_segments" in solve_kwargs and solve_kwargs["n_segments"] is not None:
-        segs = [np.full(n_grid, int(solve_kwargs["n_segments"])) for _ in laws]
-    else:
-        from ._solve import segments_for
-
-        C = flat["E"] * flat["h0"] / 3.0
-        segs = [
-            segments_for(
-                flat["a"] / flat["Re"],
-                flat["depth"] / flat["Re"],
-                flat["rho"] * flat["g"] * flat["Re"] ** 2 / C,
-                law,
-            )
-            for law in laws
-        ]
+    segs = [starting_meshes(flat, law, solve_kwargs.get("n_segments")) for law in laws]
     kwargs = {k: v for k, v in solve_kwargs.items() if k != "n_segments"}
     user_segments = solve_kwargs.get("n_segments")
 
@@ -361,6 +363,7 @@ def sweep(
                     contact=law,
                     throw=False,
                     n_segments=user_segments,
+                    devices=devices,
                     **{n: flat[n][part] for n in AXIS_ORDER},
                     **kwargs,
                 )

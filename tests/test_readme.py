@@ -58,6 +58,7 @@ def test_the_readme_is_short_and_has_code_to_run():
     assert "pip install . && membrane-jax solve" in lines
     assert 'pip install ".[test]" && python -m pytest' in lines
     assert any(c[:1] == ["fit"] for c in _commands())
+    assert any(c[:1] == ["sweep"] for c in _commands())
 
 
 @pytest.mark.slow
@@ -86,9 +87,16 @@ def _write_curve(directory) -> None:
         os.chdir(here)
 
 
+def _file_writers() -> list[str]:
+    """The bash blocks' `printf ... > FILE` lines (inputs of the commands after them)."""
+    return [line for block in _blocks("bash") for line in block.splitlines() if line.startswith("printf ")]
+
+
 def test_the_commands_run(tmp_path):
     _write_curve(tmp_path)
     assert (tmp_path / "curve.csv").read_text().startswith("depth,force")
+    for line in _file_writers():
+        subprocess.run(["bash", "-c", line], cwd=tmp_path, check=True)
     for args in _commands():
         run = subprocess.run(
             CLI + args, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=900
