@@ -47,7 +47,6 @@ from ._cli import write_bytes_atomic
 
 AXIS_ORDER: tuple[str, ...] = _validate.NUMERIC_PARAMETERS
 OPTIONS: dict[str, Any] = {"rtol": 1e-10, "wrinkling": "taut", "n_segments": None, "chunk_size": 512}
-# Solution fields stored per case (the wrinkled zones as 1-D start/end columns).
 # Solution fields stored per case (`sweep`'s), the wrinkled zones as 1-D start/end columns.
 FLOAT_OUTPUTS: tuple[str, ...] = tuple(_sweep._OUTPUTS)
 N_ZONES = 4
@@ -543,24 +542,5 @@ def read_study(out: str | os.PathLike[str], columns: Any = None, mmap: bool = Tr
 
 def csv_text(table: Mapping[str, np.ndarray]) -> str:
     """A study's table (`read_study`) as CSV: a header, then one row per case; failed
-    values are empty cells."""
-    import csv
-
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    names = list(table)
-    writer.writerow(names)
-    cols = [np.asarray(table[c]) for c in names]
-    for i in range(cols[0].shape[0]):
-        row = []
-        for v in (c[i] for c in cols):
-            if isinstance(v, np.bool_):
-                row.append("true" if v else "false")
-            elif isinstance(v, np.str_):
-                row.append(str(v))
-            elif isinstance(v, np.integer):
-                row.append(str(int(v)))
-            else:
-                row.append(repr(float(v)) if math.isfinite(v) else "")
-        writer.writerow(row)
-    return buf.getvalue()
+    values are empty cells (the format of `SweepResult.csv_text`)."""
+    return _sweep.table_csv(dict(table))

@@ -74,6 +74,30 @@ CSV_COLUMNS: tuple[str, ...] = (
 )
 
 
+def table_csv(columns: dict[str, np.ndarray]) -> str:
+    """Columns of equal length as CSV text: a header (the keys), then one row per
+    index. Booleans are `true`/`false`, floats are written with full precision
+    (`repr`), and non-finite floats (failed values) are empty cells."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(list(columns))
+    cols = [np.asarray(c).reshape(-1) for c in columns.values()]
+    for i in range(cols[0].shape[0] if cols else 0):
+        row = []
+        for v in (c[i] for c in cols):
+            if isinstance(v, (bool, np.bool_)):
+                row.append("true" if v else "false")
+            elif isinstance(v, (str, np.str_)):
+                row.append(str(v))
+            elif isinstance(v, (int, np.integer)):
+                row.append(str(int(v)))
+            else:
+                x = float(v)
+                row.append(repr(x) if math.isfinite(x) else "")
+        writer.writerow(row)
+    return buffer.getvalue()
+
+
 @dataclasses.dataclass(frozen=True)
 class SweepResult:
     """The solutions of a sweep, as NumPy arrays of the grid's shape.
@@ -148,9 +172,6 @@ class SweepResult:
         """The sweep as CSV text: a header (`CSV_COLUMNS`), then one row per case in
         C order of the grid. Floats are written with full precision; failed values
         are empty cells."""
-        buffer = io.StringIO()
-        writer = csv.writer(buffer, lineterminator="\n")
-        writer.writerow(CSV_COLUMNS)
         columns: dict[str, np.ndarray] = {}
         for name in CSV_COLUMNS:
             if name in self.parameters:
@@ -159,21 +180,7 @@ class SweepResult:
                 columns[name] = self.message.reshape(-1)
             else:
                 columns[name] = np.asarray(getattr(self, name)).reshape(-1)
-        for i in range(self.size):
-            row = []
-            for name in CSV_COLUMNS:
-                v = columns[name][i]
-                if isinstance(v, (bool, np.bool_)):
-                    row.append("true" if v else "false")
-                elif isinstance(v, (str, np.str_)):
-                    row.append(str(v))
-                elif isinstance(v, (int, np.integer)):
-                    row.append(str(int(v)))
-                else:
-                    x = float(v)
-                    row.append(repr(x) if math.isfinite(x) else "")
-            writer.writerow(row)
-        return buffer.getvalue()
+        return table_csv(columns)
 
     def to_csv(self, path: Any) -> None:
         """Write `csv_text()` to `path` atomically (all or nothing).

@@ -60,6 +60,11 @@ def whole(grid_file, tmp_path_factory):
     return report, mj.read_study(out, mmap=False)
 
 
+def manifest_units(out):
+    with open(os.path.join(out, "study.json")) as f:
+        return json.load(f)["units"]
+
+
 def _same(a, b, rtol=0.0):
     assert np.array_equal(a["case"], b["case"])
     assert np.array_equal(a["result"], b["result"])
@@ -95,6 +100,15 @@ def test_a_study_is_the_sweep_of_its_grid(whole):
     assert table["success"].sum() >= 8
     for name in FLOATS:
         np.testing.assert_allclose(table[name], getattr(ref, name).reshape(-1), rtol=1e-13, equal_nan=True)
+    # Taut law: `wrinkled` flags a compressive hoop tension, and no zone is located, so
+    # every zone column is empty (NaN), in metres.
+    np.testing.assert_array_equal(table["n_wrinkled_zones"], ref.n_wrinkled_zones.reshape(-1))
+    ok = table["success"]
+    assert table["wrinkled"][ok].any()
+    np.testing.assert_array_equal(table["wrinkled"][ok], table["min_hoop_tension"][ok] < 0.0)
+    for name in [f"zone{i}_{end}" for i in range(1, 5) for end in ("start", "end")]:
+        assert np.all(np.isnan(table[name])), name
+    assert manifest_units(report.out)["zone1_start"] == "m"
     # The columns memory-map and go into a data frame as they are (1-D each).
     mapped = mj.read_study(report.out, columns=["force", "result"])
     assert isinstance(mapped["force"], np.memmap) and mapped["force"].shape == (12,)
