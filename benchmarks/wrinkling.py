@@ -10,9 +10,11 @@ Parts (`--part`, default all; each writes `benchmarks/results/wrinkling_<part>.m
   observed order; then `solve`'s own mesh choice at rtol 1e-6 to 1e-11.
 - `map`: taut against relaxed force on a grid over the stability map's box (E 1 kPa -
   1 GPa, depth 1 um - 20 mm, h0 0.1 - 3 mm, a/Re 0.02 - 0.5, stick and slip, gravity on
-  and off; `--points`, `--minor-points` set its size; with one minor point, h0 = 1 mm
-  and a/Re = 0.11, written to `wrinkling_map.md`, else `wrinkling_map_box.md`): where
-  they differ by more than 0.1 %, 1 % and 10 %.
+  and off): where they differ by more than 0.1 %, 1 % and 10 %. `--points` sets the E and
+  depth values; with one `--minor-points` (default) h0 = 1 mm and a/Re = 0.11, written to
+  `wrinkling_map.md`; with more, a/Re takes that many values and, since E and h0 enter
+  only as E h0, E spans the box's E h0 range at h0 = 1 mm (100 Pa - 3 GPa), written to
+  `wrinkling_map_box.md`.
 - `fit`: synthetic relaxed force-depth curves (no noise) fitted with the taut law: the
   bias of E by modulus and depth range.
 
@@ -104,15 +106,19 @@ def convergence(contact: str = "stick") -> None:
 
 
 def grid_map(points: int, minor: int) -> None:
-    E = np.logspace(3, 9, points)
+    # E and h0 enter only through C = E h0 / 3 (docs/model.md), so the box's h0 axis is its
+    # E axis again: with minor points, h0 stays 1 mm and E spans the box's E h0 = 0.1 N/m
+    # (1 kPa x 0.1 mm) to 3e6 N/m (1 GPa x 3 mm), and a/Re is the one further axis.
+    E = np.logspace(3, 9, points) if minor == 1 else np.logspace(2, np.log10(3e9), points)
     depth = np.logspace(np.log10(1e-6), np.log10(20e-3), points)
-    h0 = np.logspace(np.log10(1e-4), np.log10(3e-3), minor) if minor > 1 else np.array([1e-3])
+    h0 = np.array([1e-3])
     ratio = np.logspace(np.log10(0.02), np.log10(0.5), minor) if minor > 1 else np.array([0.11])
     Re = 0.05
     g = np.stack(np.meshgrid(E, depth, h0, ratio, indexing="ij"), -1).reshape(-1, 4)
     lines = ["# Wrinkling: taut against relaxed force over the stability map's box", "",
              f"E {E[0]:g}-{E[-1]:g} Pa ({points}) x depth {depth[0]:g}-{depth[-1]:g} m ({points}) x "
-             f"h0 {h0[0]:g}-{h0[-1]:g} m ({h0.size}) x a/Re {ratio[0]:g}-{ratio[-1]:g} ({ratio.size}), "
+             f"h0 {h0[0]:g}-{h0[-1]:g} m ({h0.size}; E h0 {E[0] * h0[0]:g}-{E[-1] * h0[-1]:g} N/m) x "
+             f"a/Re {ratio[0]:g}-{ratio[-1]:g} ({ratio.size}), "
              "Re = 50 mm, water or no gravity. `diff` = |F_relaxed / F_taut - 1| over the cases both "
              "solve; `compressive` = the taut solution has T_phi < 0 somewhere.", "",
              "| contact | gravity | cases | both solved | compressive | > 0.1 % | > 1 % | > 10 % | max diff | "
@@ -149,6 +155,17 @@ def grid_map(points: int, minor: int) -> None:
                     k = np.flatnonzero(sel)[np.argmax(diff[sel])] if sel.any() else None
                     lines_E.append(f"| {e:.3g} | {int(np.sum(comp & (g[:, 0] == e)))} | "
                                    + (f"{100 * diff[k]:.3g} % | {g[k, 1]:.3g} |" if k is not None else "n/a | |"))
+                if ratio.size > 1:
+                    lines_E += ["", f"Largest difference by indenter size ({contact}, gravity on):", "",
+                                "| a/Re | compressive cases | cases > 1 % | max diff | at E (Pa), depth (m) |",
+                                "|---|---|---|---|---|"]
+                    for q in ratio:
+                        sel = both & (g[:, 3] == q)
+                        k = np.flatnonzero(sel)[np.argmax(diff[sel])] if sel.any() else None
+                        lines_E.append(f"| {q:.3g} | {int(np.sum(comp & (g[:, 3] == q)))} | "
+                                       f"{int(np.sum(sel & (diff > 1e-2)))} | "
+                                       + (f"{100 * diff[k]:.3g} % | {g[k, 0]:.3g}, {g[k, 1]:.3g} |"
+                                          if k is not None else "n/a | |"))
                 by_E = lines_E
     lines += by_E + (["", "Cases the taut law solves and the relaxed does not:", ""] + detail if detail else [])
     _write("map" if minor == 1 else "map_box", lines)
