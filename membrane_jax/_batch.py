@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _core
+from . import _core, _programs
 from ._guess import decay_number
 from ._material import AbstractMaterial, NeoHookean, Prestretched
 from ._solution import RESULTS
@@ -95,14 +95,12 @@ def _lane_warm(mesh, budget, tol, a, delta, G, prestretch, contact, scale, press
     return LaneResult(out, x, scale, pressure_scale, status, evals, mid)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def cold_batch(mesh, budget, tol, a, delta, G, prestretch, contact) -> LaneResult:
+def _cold_batch(mesh, budget, tol, a, delta, G, prestretch, contact) -> LaneResult:
     """Cold starts of a batch of lanes on `mesh` (the continuation driver)."""
     return jax.vmap(functools.partial(_lane_cold, mesh, budget, tol))(a, delta, G, prestretch, contact)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def warm_batch(mesh, budget, tol, a, delta, G, prestretch, contact, scale, pressure_scale, x0) -> LaneResult:
+def _warm_batch(mesh, budget, tol, a, delta, G, prestretch, contact, scale, pressure_scale, x0) -> LaneResult:
     """Newton from given unknowns on `mesh` (the refinement step)."""
     lane = functools.partial(_lane_warm, mesh, budget, tol)
     return jax.vmap(lane)(a, delta, G, prestretch, contact, scale, pressure_scale, x0)
@@ -112,7 +110,10 @@ def _refined_x(mesh, x, mid):
     return jax.vmap(lambda xx, mm: _core.refine_root(mesh, xx, mm))(x, mid)
 
 
-_refined_x_jit = jax.jit(_refined_x, static_argnums=0)
+# Kept between processes as exported programs (`_programs`): no tracing in a warm start.
+cold_batch = _programs.persistent(jax.jit(_cold_batch, static_argnums=(0, 1)), static_argnums=(0, 1))
+warm_batch = _programs.persistent(jax.jit(_warm_batch, static_argnums=(0, 1)), static_argnums=(0, 1))
+_refined_x_jit = _programs.persistent(jax.jit(_refined_x, static_argnums=0), static_argnums=(0,))
 
 
 def _chunks(n: int, N: int, n_devices: int = 1):

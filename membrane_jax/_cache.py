@@ -22,6 +22,9 @@ business: it warns, compiles the program again and runs normally (tested in
 (`membrane-jax warmup` runs it). A program with a host callback (e.g. an
 `equinox.error_if` check compiled as a callback, the default of `EQX_ON_ERROR`) is
 never written to the cache (JAX's rule: the callback's address is part of it).
+
+The cache skips compilation only; `_programs` keeps the large programs' traced form
+(exported StableHLO) in the same directory's `programs/`, which skips tracing too.
 """
 
 from __future__ import annotations

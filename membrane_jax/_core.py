@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import functools
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -134,11 +133,14 @@ def material_of(mesh: Mesh, problem: Problem) -> AbstractMaterial:
 # ---------------------------------------------------------------------------------
 # Discretisation.
 
-_TABLEAU = diffrax.Dopri8.tableau
-
-
+@functools.cache
 def _rk_coefficients():
-    t = _TABLEAU
+    """Dormand-Prince 8's Butcher tableau (diffrax's), as `(A, c, b)` NumPy arrays;
+    diffrax is imported on first tracing only (a warm start that loads its programs
+    never needs it)."""
+    import diffrax
+
+    t = diffrax.Dopri8.tableau
     n = len(t.b_sol)
     if t.fsal and float(t.b_sol[-1]) == 0.0:
         n -= 1  # the FSAL stage has zero weight
@@ -150,7 +152,6 @@ def _rk_coefficients():
     return a, c, b
 
 
-_RK_A, _RK_C, _RK_B = _rk_coefficients()
 
 
 def rk_step(f, t0, h, y0):
@@ -159,8 +160,9 @@ def rk_step(f, t0, h, y0):
     stages run in a `fori_loop` (the vector field is traced once) and combine by
     products and sums over the leading stage axis, so that each stage is a few fused
     elementwise kernels over contiguous rows."""
-    n = _RK_B.shape[0]
-    a, c, b = (jnp.asarray(v, jnp.result_type(y0)) for v in (_RK_A, _RK_C, _RK_B))
+    rk = _rk_coefficients()
+    n = rk[2].shape[0]
+    a, c, b = (jnp.asarray(v, jnp.result_type(y0)) for v in rk)
     expand = (slice(None),) + (None,) * y0.ndim
 
     def stage(i, ks):

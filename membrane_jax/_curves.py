@@ -17,7 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _core
+from . import _core, _programs
 from ._batch import result_codes, segments_for
 from ._solution import RESULTS
 
@@ -131,13 +131,16 @@ def curve_batch(cfg: CurveConfig, verify: bool, sequential: bool, a, delta, G, w
     return _curve_batch(cfg, bool(verify), a, delta, G, prestretch, warm)
 
 
-@functools.partial(jax.jit, static_argnums=(1,))
-def _curve_batch(cfg, verify, a, delta, G, lp, warm):
+def _curve_batch_traced(cfg, verify, a, delta, G, lp, warm):
     x_w, (scale_w, pressure_w), _, use = warm
     out = jax.vmap(functools.partial(_point, cfg))(a, delta, G, lp, x_w, scale_w, pressure_w, use)
     if verify:
         out = eqx.tree_at(lambda o: o.result, out, curve_check(cfg, a, delta, G, out, lp))
     return out
+
+
+# Kept between processes as an exported program (`_programs`).
+_curve_batch = _programs.persistent(jax.jit(_curve_batch_traced, static_argnums=(1,)), static_argnums=(1,))
 
 
 def curve_check(cfg: CurveConfig, a, delta, G, out: CurveOutput, prestretch=None):

@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from . import _validate
+from . import _programs, _validate
 from ._curves import CURVES, _any, curve_batch, curve_check, make_config, segments_for
 from ._solution import RESULTS
 
@@ -671,11 +671,11 @@ def _lm_core(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, r
 
 
 _STATIC = ("use_offset", "max_steps", "tol", "use_lp")
-_lm_program = jax.jit(_lm_core, static_argnames=_STATIC)
+# Kept between processes as an exported program (`_programs`).
+_lm_program = _programs.persistent(jax.jit(_lm_core, static_argnames=_STATIC), static_argnames=_STATIC)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
-def _lm_program_batch(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
+def _lm_program_batch_traced(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
                       cfg, use_offset, max_steps, tol, use_lp=False):
     """`_lm_program` for many curves at once (leading axis of every argument but
     `a, Re, rho, g`): a `vmap` over curves whose solver branches are taken for all
@@ -687,8 +687,7 @@ def _lm_program_batch(theta0, theta_a, free, logE, anchor, depth, force, sw, h0,
                                                           h0, a, Re, rho, g, dscale, lp0)
 
 
-@functools.partial(jax.jit, static_argnums=(1,))
-def _sequences_batch(cfg, verify, a, delta, G):
+def _sequences_batch_traced(cfg, verify, a, delta, G):
     """Cold-start sequences of many curves at once (`a` scalar, `delta` (K, L) sorted
     per row, `G` (K,)): `curve_batch(..., sequential=True)` under a `vmap` over curves."""
     def one(delta, G):
@@ -696,6 +695,11 @@ def _sequences_batch(cfg, verify, a, delta, G):
         return curve_batch(cfg, verify, True, a * ones, delta, G * ones, outer_axis=CURVES)
 
     return jax.vmap(one, axis_name=CURVES)(delta, G)
+
+
+_lm_program_batch = _programs.persistent(jax.jit(_lm_program_batch_traced, static_argnames=_STATIC),
+                                        static_argnames=_STATIC)
+_sequences_batch = _programs.persistent(jax.jit(_sequences_batch_traced, static_argnums=(1,)), static_argnums=(1,))
 
 
 def _curve_config(contact: str, n_segments: int, rtol: float, wrinkling: str = "taut"):

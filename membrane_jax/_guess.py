@@ -28,6 +28,8 @@ import jax
 import jax.numpy as np
 import numpy as onp
 
+from . import _programs
+
 # Abramowitz & Stegun 9.8.1–9.8.8 (relative error < 2e-7): good enough for a guess.
 _I0_SMALL = (1.0, 3.5156229, 3.0899424, 1.2067492, 0.2659732, 0.0360768, 0.0045813)
 _I1_SMALL = (0.5, 0.87890594, 0.51498869, 0.15084934, 0.02658733, 0.00301532, 0.00032411)
@@ -197,7 +199,7 @@ def traced_decay_number(a, delta, G, T0):
     return np.sqrt(G / T) * (1.0 - a)
 
 
-_decay_number = jax.jit(traced_decay_number)
+_decay_number = _programs.persistent(jax.jit(traced_decay_number))
 
 
 def decay_number(a, delta, G, T0=0.0) -> onp.ndarray:

@@ -352,3 +352,139 @@ def test_solve_command_in_a_second_process_reads_the_cache(tmp_path):
     assert cold["code"] == warm["code"] == 0
     assert cold["record"]["success"] is True and cold["record"] == warm["record"]
     assert cold["hits"] == 0 and warm["hits"] >= 1
+
+
+# --------------------------------------------------------------- exported programs
+
+# A child process: a small jitted function with a pytree argument, a static argument
+# (not first) and a keyword, kept as an exported program (`_programs.persistent`); the
+# body counts how often it is traced. argv[1]: the shape of `x`; argv[2]: "callback" to
+# put a host callback in the program.
+PROGRAM_CHILD = r"""
+import json, os, sys, time
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import membrane_jax
+from membrane_jax import _programs
+
+traced = []
+
+
+class Pair(eqx.Module):
+    p: jax.Array
+    q: jax.Array
+    label: str = eqx.field(static=True)
+
+
+def body(pair, power, x, *, scale):
+    traced.append(1)
+    if sys.argv[2] == "callback":
+        jax.debug.callback(lambda v: None, x)
+    y = jnp.sin(x) ** power * pair.p + pair.q
+    return {"y": y * scale, "pair": Pair(jnp.sum(y), scale * 2.0, pair.label + "!")}
+
+
+f = _programs.persistent(jax.jit(body, static_argnums=(1,)), static_argnums=(1,))
+barrier = os.environ.get("TEST_BARRIER")
+if barrier:
+    open(barrier + ".ready-" + str(os.getpid()), "w").close()
+    while not os.path.exists(barrier):
+        time.sleep(0.005)
+n = int(sys.argv[1])
+x = np.linspace(0.0, 1.0, n)
+out = f(Pair(np.float64(2.0), np.arange(n) * 0.5, "a"), 3, x, scale=np.float64(1.5))
+# Traced inputs take the plain path (and still work).
+g = jax.grad(lambda s: f(Pair(np.float64(2.0), np.zeros(n), "a"), 3, x, scale=s)["pair"].q)(1.0)
+print(json.dumps({
+    "traced": len(traced),
+    "y": np.asarray(out["y"]).tolist(),
+    "sum": float(out["pair"].p), "q": float(out["pair"].q), "label": out["pair"].label,
+    "type": type(out["pair"]).__name__, "grad": float(g),
+    "dir": _programs.program_dir(),
+}))
+"""
+
+
+def run_program(env, n=16, mode="plain", timeout=120) -> dict:
+    proc = start_program(env, n, mode)
+    return finish_program(proc, timeout)
+
+
+def start_program(env, n=16, mode="plain") -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-c", PROGRAM_CHILD, str(n), mode], env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+def finish_program(proc, timeout=120) -> dict:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err
+    report = json.loads(out.strip().splitlines()[-1])
+    n = len(report["y"])
+    x = np.linspace(0.0, 1.0, n)
+    y = np.sin(x) ** 3 * 2.0 + np.arange(n) * 0.5
+    np.testing.assert_allclose(report["y"], 1.5 * y, rtol=1e-14)
+    assert report["sum"] == pytest.approx(np.sum(y), rel=1e-14)
+    assert report["q"] == 3.0 and report["label"] == "a!" and report["type"] == "Pair"
+    assert report["grad"] == 2.0
+    report["stderr"] = err
+    return report
+
+
+def program_files(path) -> list[Path]:
+    return sorted(Path(path).glob("*.jaxexport")) if path else []
+
+
+def test_exported_program_is_traced_once_across_processes(tmp_path):
+    """The first process traces the function and writes its exported program; a
+    second, with the same shapes, loads it (no tracing) and gets the same answer bit
+    for bit; another shape is a new program."""
+    env = child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR=str(tmp_path / "cache"))
+    first = run_program(env)
+    assert first["traced"] >= 1 and first["dir"] == str(tmp_path / "cache" / "programs")
+    assert len(program_files(first["dir"])) == 1
+    second = run_program(env)
+    # The gradient's call is traced (traced inputs run the plain jit); the concrete
+    # call is not.
+    assert second["traced"] == first["traced"] - 1
+    assert second["y"] == first["y"] and second["sum"] == first["sum"]
+    other = run_program(env, n=8)
+    assert other["traced"] == first["traced"] and len(program_files(first["dir"])) == 2
+
+
+def test_damaged_program_file_is_exported_again(tmp_path):
+    env = child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR=str(tmp_path / "cache"))
+    first = run_program(env)
+    (path,) = program_files(first["dir"])
+    path.write_bytes(path.read_bytes()[: 100])
+    again = run_program(env)
+    assert again["traced"] == first["traced"] and "Traceback" not in again["stderr"]
+    assert run_program(env)["traced"] == first["traced"] - 1  # replaced by a whole one
+
+
+def test_programs_off_with_the_cache_and_callbacks_never_exported(tmp_path):
+    off = run_program(child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR="off"))
+    assert off["dir"] is None
+    env = child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR=str(tmp_path / "cache"))
+    first = run_program(env, mode="callback")
+    assert program_files(first["dir"]) == []
+    assert run_program(env, mode="callback")["traced"] == first["traced"]
+
+
+def test_two_processes_export_one_program_at_once(tmp_path):
+    barrier = str(tmp_path / "go")
+    env = child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR=str(tmp_path / "cache"), TEST_BARRIER=barrier)
+    procs = [start_program(env), start_program(env)]
+    deadline = time.monotonic() + 120
+    while len([p for p in os.listdir(tmp_path) if p.startswith("go.ready-")]) < 2:
+        assert time.monotonic() < deadline and all(p.poll() is None for p in procs)
+        time.sleep(0.01)
+    Path(barrier).touch()
+    writers = [finish_program(p) for p in procs]
+    directory = writers[0]["dir"]
+    assert len(program_files(directory)) == 1 and not list(Path(directory).glob(".tmp-*"))
+    reader = run_program(child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR=str(tmp_path / "cache")))
+    assert reader["traced"] == writers[0]["traced"] - 1
