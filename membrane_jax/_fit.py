@@ -821,8 +821,10 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
                 pick = idx[np.unique(np.round(np.linspace(0, idx.size - 1, min(idx.size, _GUESS_POINTS))).astype(int))]
             else:
                 pick = np.arange(n)
-            # (Padded to _GUESS_POINTS lanes, not the bucket: padded lanes cost ~0.6 ms each.)
-            d_ref = _pad(d[pick], _GUESS_POINTS if gravity else nb, float(np.max(d[pick])))
+            # Padded to the bucket, as the anchor's sequence is: where their meshes agree
+            # they are one program (one compilation fewer, ~25 s on 2 cores, for
+            # ~0.6 ms per padded lane).
+            d_ref = _pad(d[pick], nb, float(np.max(d[pick])))
             starts = _PRESTRETCH_STARTS if (fit_prestretch and prestretch is None) else (lp_cur,)
             refs = {}
             for lp_try in starts:
