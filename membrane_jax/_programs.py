@@ -139,6 +139,7 @@ def _export(fn, static, in_def, leaves, platform: str):
         out_leaves, out_def = jax.tree_util.tree_flatten(out)
         return out_leaves
 
+    flat.__name__ = flat.__qualname__ = getattr(fn, "__name__", "program")
     specs = [jax.ShapeDtypeStruct(np.shape(v), np.result_type(v)) for v in leaves]
     # JAX's serialization guards custom calls (LAPACK's, here) for programs read by
     # other versions; the key holds the exact jaxlib version, so none is; host
@@ -155,7 +156,8 @@ def _callable(exported, name: str) -> Callable:
     def program(*leaves):
         return exported.call(*leaves)
 
-    program.__name__ = program.__qualname__ = name
+    # Its tracing is a call of the exported module (milliseconds), named apart.
+    program.__name__ = program.__qualname__ = name + "__exported"
     return jax.jit(program)
 
 

@@ -316,9 +316,13 @@ SOLVE_TWICE = r"""
 import json, sys
 import jax.monitoring
 
-hits = []
+hits, traces = [], []
 jax.monitoring.register_event_listener(
     lambda event, **kw: hits.append(1) if event == "/jax/compilation_cache/cache_hits" else None
+)
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, **kw: traces.append(kw.get("fun_name", "?"))
+    if event == "/jax/core/compile/jaxpr_trace_duration" else None
 )
 import contextlib, io
 from membrane_jax._cli import main
@@ -326,7 +330,7 @@ from membrane_jax._cli import main
 out = io.StringIO()
 with contextlib.redirect_stdout(out):
     code = main(["solve", "--json"])
-print(json.dumps({"code": code, "record": json.loads(out.getvalue()), "hits": len(hits)}))
+print(json.dumps({"code": code, "record": json.loads(out.getvalue()), "hits": len(hits), "traced": traces}))
 """
 
 
@@ -352,6 +356,10 @@ def test_solve_command_in_a_second_process_reads_the_cache(tmp_path):
     assert cold["code"] == warm["code"] == 0
     assert cold["record"]["success"] is True and cold["record"] == warm["record"]
     assert cold["hits"] == 0 and warm["hits"] >= 1
+    # The batch driver's program was loaded, not traced, in the second process (what
+    # it traces is the call of the exported program).
+    assert "_cold_batch" in cold["traced"], cold["traced"]
+    assert "_cold_batch" not in warm["traced"] and "_cold_batch__exported" in warm["traced"], warm["traced"]
 
 
 # --------------------------------------------------------------- exported programs
