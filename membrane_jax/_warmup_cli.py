@@ -1,7 +1,8 @@
 """The `membrane-jax warmup` subcommand: compile the common programs into the cache.
 
 Run once after installing: every later process finds these programs in the persistent
-compilation cache (`_cache`) instead of compiling them. Refused (exit code 2) when the
+compilation cache (`_cache`) instead of compiling them, and their traced form in its
+`programs/` (`_programs`) instead of tracing them. Refused (exit code 2) when the
 cache is off, since the programs would be compiled only to be thrown away.
 """
 
