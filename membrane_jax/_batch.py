@@ -134,9 +134,7 @@ def local_devices(devices=None) -> tuple:
     of devices."""
     every = jax.local_devices()
     if devices is None:
-        from jax._src.config import default_device
-
-        chosen = default_device.value
+        chosen = jax.config.jax_default_device  # an enclosing `jax.default_device`'s
         if isinstance(chosen, jax.Device):
             return (chosen,)
         return tuple(every[:1]) if every[0].platform == "cpu" else tuple(every)

@@ -152,8 +152,6 @@ def _rk_coefficients():
     return a, c, b
 
 
-
-
 def rk_step(f, t0, h, y0):
     """One explicit Runge-Kutta step (order 8) of `dy/dt = f(t, y)`, with the state
     on the leading axis of `y0` (`(5, ...)`: every segment of a mesh at once). The

@@ -44,6 +44,9 @@ from . import _cache
 SUBDIR = "programs"
 _SUFFIX = ".jaxexport"
 _LIBRARIES = ("jax", "jaxlib", "equinox", "lineax", "optimistix", "diffrax", "numpy")
+# Settings read while tracing, which change the traced program: equinox's error mode,
+# the fit's verbose solver.
+_TRACE_ENVIRONMENT = ("EQX_ON_ERROR", "EQX_ON_ERROR_BREAKPOINT_FRAMES", "MEMBRANE_JAX_FIT_VERBOSE")
 
 # In this process: key -> (callable on flat leaves, output structure), or None where
 # the program could not be exported.
@@ -52,7 +55,8 @@ _loaded: dict[str, tuple[Callable, jax.tree_util.PyTreeDef] | None] = {}
 
 @functools.cache
 def _environment_tag() -> bytes:
-    """The package's source and the libraries' versions, as bytes for the key."""
+    """The package's source, the libraries' versions and the settings that change a
+    traced program (`_TRACE_ENVIRONMENT`, float64), as bytes for the key."""
     h = hashlib.sha256()
     for path in sorted(Path(__file__).parent.glob("*.py")):
         h.update(path.name.encode())
@@ -62,6 +66,9 @@ def _environment_tag() -> bytes:
             h.update(f"{name}={importlib.metadata.version(name)};".encode())
         except importlib.metadata.PackageNotFoundError:
             h.update(f"{name}=?;".encode())
+    for name in _TRACE_ENVIRONMENT:
+        h.update(f"{name}={os.environ.get(name, '')};".encode())
+    h.update(f"x64={jax.config.jax_enable_x64};".encode())
     return h.digest()
 
 
@@ -97,15 +104,15 @@ def _key(fn, static, in_def, leaves, platform: str) -> str:
     return h.hexdigest()[:40]
 
 
-def _load(path: str):
+def _load(path: str, name: str):
     with open(path, "rb") as f:
         record = pickle.load(f)
     exported = jax.export.deserialize(bytearray(record["exported"]))
-    return _callable(exported, record["name"]), jax.tree_util.tree_structure(record["out"])
+    return _callable(exported, name), jax.tree_util.tree_structure(record["out"])
 
 
-def _store(path: str, exported, out_def, name: str) -> None:
-    record = {"exported": bytes(exported.serialize()), "out": _dummy(out_def), "name": name}
+def _store(path: str, exported, out_def) -> None:
+    record = {"exported": bytes(exported.serialize()), "out": _dummy(out_def)}
     os.makedirs(os.path.dirname(path), exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=_SUFFIX, dir=os.path.dirname(path))
     try:
@@ -220,18 +227,18 @@ def persistent(fn: Callable, static_argnums: Sequence[int] = (), static_argnames
 def _obtain(fn, static, in_def, leaves, platform: str, path: str):
     """The program at `path`, or a fresh export written there; None if it cannot be
     exported."""
+    name = getattr(fn, "__name__", "program")
     if os.path.exists(path):
         try:
-            return _load(path)
+            return _load(path, name)
         except Exception:  # damaged or from an incompatible writer: export it again
             pass
     try:
         exported, out_def = _export(fn, static, in_def, leaves, platform)
     except Exception:  # e.g. a host callback, which cannot be exported: a plain call
         return None
-    name = getattr(fn, "__name__", "program")
     try:
-        _store(path, exported, out_def, name)
+        _store(path, exported, out_def)
     except Exception:  # unwritable or full: the export still serves this process
         pass
     return _callable(exported, name), out_def

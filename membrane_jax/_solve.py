@@ -393,6 +393,7 @@ def solve(
       `XLA_FLAGS=--xla_force_host_platform_device_count=K`) take turns, since XLA:CPU
       deadlocks running two at once, so on a CPU processes run cases in parallel
       (`run_study`'s shards). Results agree with one device's to ~1e-15.
+
     **Returns:** a `Solution` (SI units; see its docstring).
     """
     _validate.check_options(rtol=rtol, solver=solver, n_segments=n_segments, n_profile_points=n_profile_points)

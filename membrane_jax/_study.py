@@ -258,14 +258,16 @@ def _splits(out: str) -> set[int]:
     return {int(m.group(2)) for d in os.listdir(out) if (m := _PART_DIR.match(d))}
 
 
-def _read_chunk(path: str) -> dict[str, np.ndarray] | None:
-    """A chunk's columns, or None where the file cannot be read whole."""
+def _read_chunk(path: str, names: tuple[str, ...] = COLUMNS) -> dict[str, np.ndarray] | None:
+    """A chunk's columns `names` (an `.npz` reads each on demand), or None where the
+    file cannot be read or lacks a column of the study."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            cols = {k: z[k] for k in z.files}
+            if not set(COLUMNS) <= set(z.files):
+                return None
+            return {k: z[k] for k in names}
     except Exception:  # noqa: BLE001 - any unreadable chunk is solved again
         return None
-    return cols if set(COLUMNS) <= set(cols) else None
 
 
 def _solve_chunk(plan: _Plan, cases: np.ndarray, devices: Any) -> dict[str, np.ndarray]:
@@ -385,7 +387,7 @@ def run_study(
     total = int(sum(c.size for c in chunks))
     todo, resumed, failed = [], 0, 0
     for i, cases in enumerate(chunks):
-        cols = _read_chunk(os.path.join(part, f"chunk-{i:06d}.npz"))
+        cols = _read_chunk(os.path.join(part, f"chunk-{i:06d}.npz"), ("case", "success"))
         if cols is not None and np.array_equal(cols["case"], cases):
             resumed += cases.size
             failed += int(np.sum(~cols["success"]))
@@ -401,7 +403,6 @@ def run_study(
     done, solved = resumed, 0
     for i in todo:
         cols = _solve_chunk(plan, chunks[i], devices)
-
         buffer = io.BytesIO()
         np.savez(buffer, **cols)
         write_bytes_atomic(os.path.join(part, f"chunk-{i:06d}.npz"), buffer.getvalue())
@@ -436,7 +437,7 @@ def _check_complete(out: str, manifest: Mapping[str, Any]) -> list[tuple[str, np
     seen = np.zeros(n, dtype=np.int64)
     where: list[tuple[str, np.ndarray]] = []
     for path in _all_chunks(out):
-        cols = _read_chunk(path)
+        cols = _read_chunk(path, ("case",))
         if cols is None:
             raise StudyError(f"{path}: not a readable chunk; delete it and run the study again")
         cases = cols["case"]
@@ -536,7 +537,7 @@ def read_study(out: str | os.PathLike[str], columns: Any = None, mmap: bool = Tr
                 return {c: np.load(os.path.join(final, f"{c}.npy"), mmap_mode="r" if mmap else None) for c in names}
     where = _check_complete(out, manifest)
     order = np.argsort(np.concatenate([cases for _, cases in where]), kind="stable")
-    parts = [_read_chunk(path) for path, _ in where]
+    parts = [_read_chunk(path, tuple(names)) for path, _ in where]
     return {c: np.concatenate([p[c] for p in parts])[order] for c in names}
 
 

@@ -116,6 +116,17 @@ def run(env: dict[str, str], programs=(0,), config=None) -> dict:
     return finish(start(env, programs, config))
 
 
+def release_together(procs: list[subprocess.Popen], barrier: str, timeout: float = 120) -> None:
+    """Wait until every child is ready at the barrier (its `<barrier>.ready-<pid>`
+    file), then let them all go at once."""
+    folder, stem = os.path.split(barrier)
+    deadline = time.monotonic() + timeout
+    while len([p for p in os.listdir(folder) if p.startswith(stem + ".ready-")]) < len(procs):
+        assert time.monotonic() < deadline and all(p.poll() is None for p in procs)
+        time.sleep(0.01)
+    Path(barrier).touch()
+
+
 def entries(path: Path) -> list[str]:
     return _cache.cache_entries(str(path))
 
@@ -291,11 +302,7 @@ def test_two_processes_fill_one_cache_at_once(tmp_path):
     env = child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR=str(target), TEST_BARRIER=barrier)
     shared = list(range(12))
     procs = [start(env, shared + [100, 101, 102]), start(env, shared + [200, 201, 202])]
-    deadline = time.monotonic() + 120
-    while len([p for p in os.listdir(tmp_path) if p.startswith("go.ready-")]) < 2:
-        assert time.monotonic() < deadline and all(p.poll() is None for p in procs)
-        time.sleep(0.01)
-    Path(barrier).touch()
+    release_together(procs, barrier)
     writers = [finish(p) for p in procs]
     for w in writers:
         assert not [m for m in w["warnings"] if "Error" in m], w["warnings"]
@@ -461,6 +468,9 @@ def test_exported_program_is_traced_once_across_processes(tmp_path):
     assert second["y"] == first["y"] and second["sum"] == first["sum"]
     other = run_program(env, n=8)
     assert other["traced"] == first["traced"] and len(program_files(first["dir"])) == 2
+    # A setting read while tracing (equinox's error mode) is a new program too.
+    moded = run_program({**env, "EQX_ON_ERROR": "nan"})
+    assert moded["traced"] == first["traced"] and len(program_files(first["dir"])) == 3
 
 
 def test_damaged_program_file_is_exported_again(tmp_path):
@@ -486,11 +496,7 @@ def test_two_processes_export_one_program_at_once(tmp_path):
     barrier = str(tmp_path / "go")
     env = child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR=str(tmp_path / "cache"), TEST_BARRIER=barrier)
     procs = [start_program(env), start_program(env)]
-    deadline = time.monotonic() + 120
-    while len([p for p in os.listdir(tmp_path) if p.startswith("go.ready-")]) < 2:
-        assert time.monotonic() < deadline and all(p.poll() is None for p in procs)
-        time.sleep(0.01)
-    Path(barrier).touch()
+    release_together(procs, barrier)
     writers = [finish_program(p) for p in procs]
     directory = writers[0]["dir"]
     assert len(program_files(directory)) == 1 and not list(Path(directory).glob(".tmp-*"))
