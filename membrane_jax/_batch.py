@@ -5,8 +5,9 @@ its concrete inputs (`segments_for`), cases are solved in `vmap`-ed chunks of a 
 fixed sizes (so few programs are compiled), and a case whose discretisation error is
 above the tolerance is solved again on the mesh twice as fine, warm-started from its
 coarse root, whose nodes are a subset of the fine ones (discretisation continuation).
-A case whose continuation fails on a mesh below the ladder's top is tried once more,
-cold, on the next mesh (thin gravity layers need the resolution to converge at all).
+A case whose continuation fails on a mesh below the ladder's top is tried again, cold,
+on the next mesh, up to `COLD_RETRIES` times (thin gravity layers need the resolution to
+converge at all).
 """
 
 from __future__ import annotations
@@ -45,6 +46,12 @@ CHUNK = 64
 # Above this many segments, chunks have one lane each (one hard lane would hold the
 # others in lockstep, and such cases are few).
 SINGLE_LANE_ABOVE = 1024
+# Cold retries of a failed continuation, each on the mesh twice as fine. The mesh is
+# chosen from the guess's decay length, which does not see hoop compression: a thin
+# gravity layer whose taut solution has `T_phi ~ -400 T_s` (a/Re = 0.02, d/Re ~ 1e-4)
+# stalls where the path's first-integral error reaches ~5e-8, on 2048 and on 4096
+# segments, and converges on 8192 (4x the chosen mesh).
+COLD_RETRIES = 2
 
 
 def segments_for(a, delta, G, contact: str = "stick", T0=0.0) -> np.ndarray:  # noqa: ARG001
@@ -252,7 +259,7 @@ def solve_lanes(
             # that need long continuations share chunks.
             idx = lanes[seg[lanes] == N]
             queue.append((int(N), idx[np.argsort(delta[idx] / a[idx], kind="stable")], None))
-        cold_retried = np.zeros(n, dtype=bool)
+        cold_retried = np.zeros(n, dtype=np.int64)
         while queue:
             queue.sort(key=lambda item: item[0])
             N, idx, warm = queue.pop(0)
@@ -273,11 +280,10 @@ def solve_lanes(
             refine = np.isin(result, (RESULTS.mesh_too_coarse, RESULTS.verification_failed)) & ~(
                 out_np.discretisation_error <= disc_tol
             ) & auto
-            # Not converged (or a wrong root) on a mesh that resolves the case: once more,
-            # cold, on the mesh twice as fine.
+            # Not converged (or a wrong root): again, cold, on the mesh twice as fine.
             retry = (
                 np.isin(result, (RESULTS.no_convergence, RESULTS.no_convergence_steep, RESULTS.verification_failed))
-                & ~refine & auto & ~cold_retried[idx]
+                & ~refine & auto & (cold_retried[idx] < COLD_RETRIES)
             )
             final = ~refine & ~retry
             fi = idx[final]
@@ -291,7 +297,7 @@ def solve_lanes(
                 sub = jax.tree_util.tree_map(lambda v: v[refine], out)
                 queue.append((2 * N, idx[refine], sub))
             if retry.any():
-                cold_retried[idx[retry]] = True
+                cold_retried[idx[retry]] += 1
                 queue.append((2 * N, idx[retry], None))
 
     everything = np.arange(n)

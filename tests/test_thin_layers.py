@@ -27,12 +27,12 @@ def test_small_depth_gravity_layer_matches_reference(contact):
     _matches_reference(contact, CASE)
 
 
-def _matches_reference(contact, case):
-    """The cold start succeeds and agrees with solve_bvp (tol 1e-10) to 1e-8 in F and P0."""
+def _matches_reference(contact, case, ref_tol=1e-10):
+    """The cold start succeeds and agrees with solve_bvp (tol `ref_tol`) to 1e-8 in F and P0."""
     sol = membrane_jax.solve(contact=contact, throw=False, **case)
     assert bool(sol.success), membrane_jax.RESULTS.message(int(sol.result))
     ref = reference_solve(case["E"], case["h0"], case["depth"], contact, case["a"], case["Re"],
-                          case["rho"], case["g"], tol=1e-10)
+                          case["rho"], case["g"], tol=ref_tol)
     assert ref["success"], ref["tol_met"]
     assert abs(float(sol.force) / ref["force"] - 1.0) < 1e-8
     assert abs(float(sol.pressure) / ref["pressure"] - 1.0) < 1e-8
@@ -46,6 +46,17 @@ def test_soft_wide_punch_layer_matches_reference(contact):
     _matches_reference(contact, WIDE_PUNCH)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("contact", ["stick", "slip"])
+def test_hoop_compressed_layer_under_a_small_punch_matches_reference(contact):
+    # a/Re = 0.02, 5.2 um deep, E h0 = 1 N/m: the taut solution has T_phi down to
+    # ~-400 times the smallest T_s, and the mesh the decay length asks for (2048
+    # segments) and twice it do not resolve the path; the second cold retry (8192) does.
+    # solve_bvp meets tol 1e-9 here, not 1e-10.
+    _matches_reference(contact, HOOP_COMPRESSED, ref_tol=1e-9)
+
+
+HOOP_COMPRESSED = dict(E=1e4, h0=1e-4, depth=5.210007309586914e-06, a=1e-3, Re=0.05, rho=1000.0, g=9.81)
 WIDE_PUNCH = dict(E=3e3, h0=2e-4, depth=1e-4, a=0.015, Re=0.05, rho=1000.0, g=9.81)
 
 
