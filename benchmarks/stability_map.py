@@ -783,9 +783,9 @@ def case_str(g, i) -> str:
 def _ladder_limit() -> str:
     """The solver's limit on the decay number, read from its private constants (text only)."""
     try:
-        from membrane_jax._solve import MAX_DECAY_NUMBER, SEGMENT_LADDER
+        from membrane_jax._batch import MAX_DECAY_NUMBER, MAX_FIRST_SEGMENTS
 
-        return f"{MAX_DECAY_NUMBER:.0f}, beyond {SEGMENT_LADDER[-1]} segments"
+        return f"{MAX_DECAY_NUMBER:.0f}, beyond {MAX_FIRST_SEGMENTS} segments"
     except ImportError:
         return "the solver's limit"
 

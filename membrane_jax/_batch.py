@@ -25,7 +25,9 @@ from ._guess import decay_number
 from ._material import AbstractMaterial, NeoHookean, Prestretched
 from ._solution import RESULTS
 
-SEGMENT_LADDER = (32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384)
+SEGMENT_LADDER = (32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768)
+# The finest first mesh; the finer rungs are reached by refinement and retries only.
+MAX_FIRST_SEGMENTS = 8192
 # Segments per unit of `k (Re - a)`, `k = sqrt(rho g / T)` the guess's inverse
 # boundary-layer width: one order-8 step per segment resolves `k h` up to ~0.8.
 _SEGMENTS_PER_DECAY = 1.3
@@ -33,7 +35,7 @@ _SEGMENTS_PER_DECAY = 1.3
 # where the profile varies like log R.
 _SEGMENTS_PER_INVERSE_RADIUS = 1.35
 # Cases with more decay lengths than the ladder's top resolves are reported, not tried.
-MAX_DECAY_NUMBER = SEGMENT_LADDER[-2] / _SEGMENTS_PER_DECAY
+MAX_DECAY_NUMBER = MAX_FIRST_SEGMENTS / _SEGMENTS_PER_DECAY
 # A root is verified when the global vertical balance holds to this (a wrong root
 # misses it by O(1); a right one meets it to about the integration accuracy).
 FIRST_INTEGRAL_TOL = 1e-6
@@ -50,7 +52,8 @@ SINGLE_LANE_ABOVE = 1024
 # chosen from the guess's decay length, which does not see hoop compression: a thin
 # gravity layer whose taut solution has `T_phi ~ -400 T_s` (a/Re = 0.02, d/Re ~ 1e-4)
 # stalls where the path's first-integral error reaches ~5e-8, on 2048 and on 4096
-# segments, and converges on 8192 (4x the chosen mesh).
+# segments, and converges on 8192 (4x the chosen mesh); at d/Re = 2e-5 one chosen at
+# 8192 converges on 32768.
 COLD_RETRIES = 2
 
 
@@ -63,7 +66,7 @@ def segments_for(a, delta, G, contact: str = "stick", T0=0.0) -> np.ndarray:  # 
     thin = np.isfinite(k) & (k > MAX_DECAY_NUMBER)
     need = _SEGMENTS_PER_DECAY * np.where(np.isfinite(k), k, 0.0)
     need = np.maximum(need, _SEGMENTS_PER_INVERSE_RADIUS * (1.0 - a) / a)
-    ladder = np.asarray(SEGMENT_LADDER[:-1])
+    ladder = np.asarray([n for n in SEGMENT_LADDER if n <= MAX_FIRST_SEGMENTS])
     seg = ladder[np.minimum(np.searchsorted(ladder, need), len(ladder) - 1)]
     return np.where(thin, 0, seg)
 

@@ -373,7 +373,8 @@ def solve(
     - `throw`: raise `SolverError` if any case fails (use False for batches).
     - `n_segments`: shooting segments (fixed: no refinement); default chosen per case
       from the expected boundary-layer width and refined until the discretisation
-      error meets `rtol` (16 to 16384; cases beyond are reported, not tried).
+      error meets `rtol` (32 to 8192 at first, up to 32768 by refinement and retries;
+      cases beyond 8192 at first are reported, not tried).
     - `rtol`: relative accuracy asked of the force; the Newton and discretisation
       tolerances follow it.
     - `solver`: accepted for compatibility; the core integrates every segment with
