@@ -7,7 +7,7 @@ error, and the force of a random sample of successes against SciPy `solve_bvp`. 
 shooting segments (the thin gravity boundary layers) and compares each with `solve_bvp`.
 
 How long: the whole grid (`--budget 0 --workers 2`) takes 30-85 min on the 2-core CPU
-machine with nothing else running (34 min for the latest map's 1764 cases); the default
+machine with nothing else running (22 min for the latest map's 1764 cases); the default
 run stops after `--budget` (12 min); a pre-stretch map (`--prestretch`) has the grid's
 cases times the number of values, and its time scales with its distinct cases (about half
 of them), but costs less per case: the flat tension of a pre-stretch thickens the gravity

@@ -34,7 +34,7 @@ _SEGMENTS_PER_DECAY = 1.3
 # Small punches: the first segment must not be much longer than the punch radius,
 # where the profile varies like log R.
 _SEGMENTS_PER_INVERSE_RADIUS = 1.35
-# Cases with more decay lengths than the ladder's top resolves are reported, not tried.
+# Cases with more decay lengths than the finest first mesh resolves are reported, not tried.
 MAX_DECAY_NUMBER = MAX_FIRST_SEGMENTS / _SEGMENTS_PER_DECAY
 # A root is verified when the global vertical balance holds to this (a wrong root
 # misses it by O(1); a right one meets it to about the integration accuracy).
