@@ -17,12 +17,14 @@ same program serves a concrete call, `jit`, `vmap`, `grad` and `jacfwd`.
   the mesh, which is stable across the exponentially growing and decaying modes of
   thin gravity layers where condensing into single shooting overflows. The transposed
   solve (for reverse-mode derivatives) reuses the same factors.
-- **Newton** (`DampedNewton`, an `optimistix.AbstractRootFinder`): Newton steps damped
-  by Deuflhard's natural monotonicity test (the simplified correction must shrink).
+- **Newton** (`damped_step`; as an `optimistix.AbstractRootFinder`, `_rootfind.DampedNewton`):
+  Newton steps damped by Deuflhard's natural monotonicity test (the simplified correction
+  must shrink).
 - **Continuation** (`continue_to_target`): a predictor-corrector along a path in the
   parameters, from an easy problem to the target; the path is data (`Path`).
-- **Derivative**: `optx.root_find` with `ImplicitAdjoint(linear_solver=BlockSolver())`
-  at the returned root; the continuation is not differentiated.
+- **Derivative**: the implicit one at the returned root (`root_at`), the same as
+  `optx.root_find` with `ImplicitAdjoint(linear_solver=_rootfind.BlockSolver())`; the
+  continuation is not differentiated.
 """
 
 from __future__ import annotations
@@ -33,9 +35,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 from ._custom_types import Array
 from ._material import AbstractMaterial, NeoHookean, Prestretched, Relaxed, Switched
@@ -490,57 +490,12 @@ def solve_factored_transpose(f: Factors, b: Array) -> Array:
     return jnp.concatenate([w_left, w_cont.reshape(-1), gN[N_LEFT:]])
 
 
-class BlockSolver(lx.AbstractLinearSolver):
-    """A lineax solver for the shooting Jacobian (square; rows and unknowns in the
-    layout of `residual`): blocks from 7 Jacobian-vector products, the
-    orthogonal sweep `factor`, and its transpose for reverse-mode derivatives."""
-
-    n_segments: int = eqx.field(static=True)
-
-    def init(self, operator, options):
-        del options
-        return factor(*blocks_from_jvp(self.n_segments, operator.mv)), False
-
-    def compute(self, state, vector, options):
-        del options
-        factors, transposed = state
-        solve = solve_factored_transpose if transposed else solve_factored
-        x = solve(factors, vector)
-        ok = jnp.all(jnp.isfinite(x))
-        return x, lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.singular), {}
-
-    def transpose(self, state, options):
-        factors, transposed = state
-        return (factors, not transposed), {}
-
-    def conj(self, state, options):
-        return state, {}
-
-    def assume_full_rank(self):
-        return True
-
-    # Older lineax versions ask these instead of `assume_full_rank`.
-    def allow_dependent_columns(self, operator):
-        return False
-
-    def allow_dependent_rows(self, operator):
-        return False
-
-
 # ---------------------------------------------------------------------------------
 # Damped Newton.
 
 
 def _rms(v: Array) -> Array:
     return jnp.sqrt(jnp.mean(v**2))
-
-
-class _NewtonState(eqx.Module):
-    step_size: Array  # rms of the last full correction
-    damping: Array  # the last accepted damping factor
-    evaluations: Array  # residual evaluations
-    converged: Array
-    failed: Array
 
 
 class Step(eqx.Module):
@@ -596,52 +551,6 @@ def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 /
     )
 
 
-class DampedNewton(optx.AbstractRootFinder):
-    """Newton's method damped by the natural monotonicity test (Deuflhard): a trial
-    point `y - lam dy` is accepted when its simplified correction `J^-1 F(trial)`
-    (same factors) is smaller than `(1 - lam/4) |dy|`; otherwise `lam` is quartered
-    (down to `min_damping`, then the solve fails). Converged when a full step's
-    simplified correction is below `atol` (rms of the scaled unknowns)."""
-
-    rtol: float
-    atol: float
-    norm: object = eqx.field(static=True, default=_rms)
-    n_segments: int = eqx.field(static=True, default=16)
-    min_damping: float = eqx.field(static=True, default=1.0 / 256.0)
-    trials: int = eqx.field(static=True, default=5)
-
-    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-        dtype = y.dtype
-        return _NewtonState(
-            step_size=jnp.array(jnp.inf, dtype),
-            damping=jnp.array(1.0, dtype),
-            evaluations=jnp.array(0, jnp.int32),
-            converged=jnp.array(False),
-            failed=jnp.array(False),
-        )
-
-    def step(self, fn, y, args, options, state, tags):
-        new_y, step = damped_step(
-            lambda v: fn(v, args)[0], y, state.damping, self.atol, self.n_segments, self.min_damping, self.trials
-        )
-        new_state = _NewtonState(
-            step_size=step.size,
-            damping=step.damping,
-            evaluations=state.evaluations + step.evaluations,
-            converged=step.converged,
-            failed=step.failed,
-        )
-        return new_y, new_state, None
-
-    def terminate(self, fn, y, args, options, state, tags):
-        done = state.converged | state.failed
-        result = optx.RESULTS.where(state.failed, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful)
-        return done, result
-
-    def postprocess(self, fn, y, aux, args, options, state, tags, result):
-        return y, aux, {"evaluations": state.evaluations}
-
-
 def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differentiable: bool = False):
     """Damped Newton on `residual` from `x0`: `(root, converged, evaluations)`.
 
@@ -649,13 +558,9 @@ def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differe
     root carries the implicit derivative with respect to `problem` (`ImplicitAdjoint`
     with `BlockSolver`, at the root); otherwise the same steps in a plain loop."""
     if differentiable:
-        solver = DampedNewton(rtol=0.0, atol=tol, n_segments=mesh.n_segments)
-        adjoint = optx.ImplicitAdjoint(linear_solver=BlockSolver(mesh.n_segments))
-        sol = optx.root_find(
-            residual, solver, x0, args=(mesh, problem), max_steps=max_steps, throw=False, adjoint=adjoint
-        )
-        ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-        return sol.value, ok, sol.state.evaluations
+        from ._rootfind import root_find
+
+        return root_find(mesh, problem, x0, tol, max_steps)
 
     def f(v):
         return residual(v, (mesh, problem))

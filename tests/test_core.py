@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import pytest
-from membrane_jax import _core
+from membrane_jax import _core, _rootfind
 
 MESH = _core.Mesh(16)
 # The paper's case (a/Re, d/Re, G) and a soft one with gravity.
@@ -55,7 +55,7 @@ def test_block_solver_through_lineax(root):
     operator = lx.JacobianLinearOperator(lambda v, _: _core.residual(v, (MESH, target)), x)
     J = operator.as_matrix()
     b = jnp.asarray(np.random.default_rng(1).standard_normal(J.shape[0]))
-    solver = _core.BlockSolver(MESH.n_segments)
+    solver = _rootfind.BlockSolver(MESH.n_segments)
     sol = lx.linear_solve(operator, b, solver)
     np.testing.assert_allclose(sol.value, np.linalg.solve(J, b), rtol=1e-9, atol=1e-9)
     # The gradient of <c, J^-1 b> with respect to b is J^-T c (lineax transposes the solve).
