@@ -11,8 +11,8 @@ same program serves a concrete call, `jit`, `vmap`, `grad` and `jacfwd`.
   the residuals are 4 rows at the punch edge (depth, volume origin, `R0`, the contact
   law), 5 continuity rows per segment and 3 at the clamp. The contact law changes one
   row only, so every law runs the same program.
-- **Linear algebra** (`BlockSolver`): the Jacobian is block bidiagonal with two
-  dense global columns. It is recovered from 7 Jacobian-vector products (one per
+- **Linear algebra** (`factor`, `solve_factored`; as a lineax solver,
+  `_rootfind.BlockSolver`): the Jacobian is block bidiagonal with two dense global columns. It is recovered from 7 Jacobian-vector products (one per
   state component at every node, and the two globals) and factored by a structured orthogonal (Householder) sweep along
   the mesh, which is stable across the exponentially growing and decaying modes of
   thin gravity layers where condensing into single shooting overflows. The transposed
@@ -554,7 +554,7 @@ def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 /
 def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differentiable: bool = False):
     """Damped Newton on `residual` from `x0`: `(root, converged, evaluations)`.
 
-    With `differentiable`, through `optx.root_find` with `DampedNewton`, so that the
+    With `differentiable`, through `optx.root_find` with `_rootfind.DampedNewton`, so that the
     root carries the implicit derivative with respect to `problem` (`ImplicitAdjoint`
     with `BlockSolver`, at the root); otherwise the same steps in a plain loop."""
     if differentiable:
