@@ -15,9 +15,9 @@ same program serves a concrete call, `jit`, `vmap`, `grad` and `jacfwd`.
   `_rootfind.BlockSolver`): the Jacobian is block bidiagonal with two dense global
   columns. It is recovered from 7 Jacobian-vector products (one per state component at
   every node, and the two globals) and factored by a structured orthogonal
-  (Householder) sweep along the mesh, which is stable across the exponentially growing and decaying modes of
-  thin gravity layers where condensing into single shooting overflows. The transposed
-  solve (for reverse-mode derivatives) reuses the same factors.
+  (Householder) sweep along the mesh, which is stable across the exponentially growing
+  and decaying modes of thin gravity layers where condensing into single shooting
+  overflows. The transposed solve (for reverse-mode derivatives) reuses the same factors.
 - **Newton** (`damped_step`; as an `optimistix.AbstractRootFinder`, `_rootfind.DampedNewton`):
   Newton steps damped by Deuflhard's natural monotonicity test (the simplified correction
   must shrink).
