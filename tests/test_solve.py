@@ -425,6 +425,30 @@ def test_small_punch_segment_rule():
         assert seg[-1] == SEGMENT_LADDER[0]
 
 
+def test_the_too_thin_limit_is_stated_as_the_ladder_sets_it():
+    """The limit `boundary_layer_too_thin` states (its message, the README) is the one
+    the mesh choice applies: the finest first mesh's decay number, and segments_for
+    gives 0 just beyond it and that mesh just below it."""
+    from membrane_jax import _batch
+    from membrane_jax._guess import decay_number
+
+    limit = f"{_batch.MAX_DECAY_NUMBER:.0f}"
+    message = RESULTS.message(RESULTS.boundary_layer_too_thin)
+    assert f"> {limit}, beyond {_batch.MAX_FIRST_SEGMENTS} shooting" in message
+    readme = open(os.path.join(os.path.dirname(__file__), "..", "README.md"), encoding="utf-8").read()
+    assert f"k (Re - a)/Re > {limit}`" in readme
+    # Around the limit (a/Re = 0.02, d/Re = 1e-4): bisect G for the decay number.
+    a, delta = np.array([0.02]), np.array([1e-4])
+    lo, hi = 1e-2, 1e8
+    for _ in range(80):
+        mid = math.sqrt(lo * hi)
+        k = float(decay_number(a, delta, np.array([mid])).reshape(-1)[0])
+        lo, hi = (mid, hi) if k < _batch.MAX_DECAY_NUMBER else (lo, mid)
+    below = _batch.segments_for(a, delta, np.array([lo * 0.999]))
+    beyond = _batch.segments_for(a, delta, np.array([hi * 1.001]))
+    assert below[0] == _batch.MAX_FIRST_SEGMENTS and beyond[0] == 0
+
+
 @pytest.mark.slow
 def test_small_punch_stick_matches_reference():
     """a/Re = 0.02 (1 mm punch on Re = 50 mm), stick, with and without gravity: the
