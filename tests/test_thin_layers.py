@@ -56,6 +56,14 @@ def test_hoop_compressed_layer_under_a_small_punch_matches_reference(contact):
     _matches_reference(contact, HOOP_COMPRESSED, ref_tol=1e-9)
 
 
+@pytest.mark.slow
+def test_finest_rung_case_matches_reference():
+    # 1 um under a 1 mm punch on a 1 kPa membrane (h0 0.1 mm): the first mesh is 8192
+    # segments, the continuation stalls there and on 16384, and the root comes from the
+    # ladder's top rung, 32768. solve_bvp meets tol 1e-8 here, not 1e-9.
+    _matches_reference("stick", dict(HOOP_COMPRESSED, E=1e3, depth=1e-6), ref_tol=1e-8)
+
+
 HOOP_COMPRESSED = dict(E=1e4, h0=1e-4, depth=5.210007309586914e-06, a=1e-3, Re=0.05, rho=1000.0, g=9.81)
 WIDE_PUNCH = dict(E=3e3, h0=2e-4, depth=1e-4, a=0.015, Re=0.05, rho=1000.0, g=9.81)
 
