@@ -435,7 +435,8 @@ def test_the_too_thin_limit_is_stated_as_the_ladder_sets_it():
     limit = f"{_batch.MAX_DECAY_NUMBER:.0f}"
     message = RESULTS.message(RESULTS.boundary_layer_too_thin)
     assert f"> {limit}, beyond {_batch.MAX_FIRST_SEGMENTS} shooting" in message
-    readme = open(os.path.join(os.path.dirname(__file__), "..", "README.md"), encoding="utf-8").read()
+    with open(os.path.join(os.path.dirname(__file__), "..", "README.md"), encoding="utf-8") as f:
+        readme = f.read()
     assert f"k (Re - a)/Re > {limit}`" in readme
     # Around the limit (a/Re = 0.02, d/Re = 1e-4): bisect G for the decay number.
     a, delta = np.array([0.02]), np.array([1e-4])

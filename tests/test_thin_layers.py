@@ -64,7 +64,8 @@ def test_finest_rung_case_matches_reference():
     _matches_reference("stick", dict(HOOP_COMPRESSED, E=1e3, depth=1e-6), ref_tol=1e-8)
 
 
-HOOP_COMPRESSED = dict(E=1e4, h0=1e-4, depth=5.210007309586914e-06, a=1e-3, Re=0.05, rho=1000.0, g=9.81)
+HOOP_COMPRESSED = dict(E=1e4, h0=1e-4, depth=5.210007309586914e-06, a=1e-3, Re=0.05, rho=1000.0,
+                       g=9.81)
 WIDE_PUNCH = dict(E=3e3, h0=2e-4, depth=1e-4, a=0.015, Re=0.05, rho=1000.0, g=9.81)
 
 
