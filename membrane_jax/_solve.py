@@ -15,6 +15,7 @@ g and the pre-stretch follow by the chain rule of the nondimensionalisation.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from typing import Any
@@ -167,16 +168,16 @@ def _outputs(a, delta, G, lp, config: _Config):
 
 @_outputs.defjvp
 def _outputs_jvp(config, primals, tangents):
-    out, groups = _forward(*primals, config)
-    out = tuple(jnp.asarray(v) for v in out)
+    # Concrete primals are solved outside the transformation (`jax.grad` runs this rule
+    # under partial evaluation, which hands each program inside it a copy stripped of
+    # its argument and result names: a different program to JAX's caches, so every
+    # solver program was compiled again, measured 20-40 s each): the same compiled
+    # programs as a plain `solve`.
+    context = jax.core.eval_context() if _is_concrete(*primals) else contextlib.nullcontext()
+    with context:
+        out, groups, parts = _forward_and_sensitivities(config, *primals)
     ok = out[len(_EDGE) + 2] == RESULTS.successful
-    groups = [(idx, mesh, lanes) for idx, mesh, lanes in groups if len(idx)]
-    a, delta, G, lp = primals
-    parts = tuple(
-        _padded(_edge_sensitivities, len(idx), mesh, a[idx], delta[idx], G[idx], lp[idx],
-                jnp.full((len(idx),), config.code), lanes.scale, lanes.pressure_scale, lanes.x)
-        for idx, mesh, lanes in groups
-    )
+    a = primals[0]
     if not parts:  # no lane reached a root
         nan = jnp.full_like(a, jnp.nan)
         return out, tuple(nan for _ in _EDGE) + _zero_tangents(a.shape[0])
@@ -184,6 +185,20 @@ def _outputs_jvp(config, primals, tangents):
     rest = np.setdiff1d(np.arange(a.shape[0]), solved)
     order = np.argsort(np.concatenate([solved, rest]))
     return out, _apply_sensitivities(parts, jnp.asarray(order), ok, tangents)
+
+
+def _forward_and_sensitivities(config: _Config, a, delta, G, lp):
+    """`_forward`'s outputs and groups, and `d(edge outputs)/d(a, delta, G, prestretch)`
+    of each group's lanes at their roots."""
+    out, groups = _forward(a, delta, G, lp, config)
+    out = tuple(jnp.asarray(v) for v in out)
+    groups = [(idx, mesh, lanes) for idx, mesh, lanes in groups if len(idx)]
+    parts = tuple(
+        _padded(_edge_sensitivities, len(idx), mesh, a[idx], delta[idx], G[idx], lp[idx],
+                jnp.full((len(idx),), config.code), lanes.scale, lanes.pressure_scale, lanes.x)
+        for idx, mesh, lanes in groups
+    )
+    return out, groups, parts
 
 
 def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, lp, R0_nd, e_phi0, ok, Re, C, n_under=16):

@@ -83,3 +83,31 @@ def test_jacfwd_of_a_batch_is_diagonal():
     off = J - np.diag(np.diag(J))
     assert np.all(off == 0.0)
     assert np.all(np.diag(J) > 0.0)
+
+
+def test_grad_runs_the_programs_solve_compiled():
+    """`jax.grad` of a case that `solve` has just solved compiles only the derivative's
+    programs: none of the forward solver's programs is compiled (or loaded) again. (Under
+    `grad` JAX hands the programs inside a `custom_jvp` rule renamed copies, which missed
+    every cache and cost 20-40 s a program.)"""
+    import jax.monitoring
+
+    names = {"solve": [], "grad": []}
+    phase = ["solve"]
+
+    def record(event, duration, fun_name="", **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            names[phase[0]].append(fun_name)
+
+    kw = dict(h0=1e-3, depth=6e-3, a=5.5e-3, Re=0.05, rho=1000.0)
+    jax.clear_caches()  # so that the plain solve reports every program it runs
+    jax.monitoring.register_event_duration_secs_listener(record)
+    try:
+        assert bool(mj.solve(E=1e6, **kw).success)
+        phase[0] = "grad"
+        assert np.isfinite(float(jax.grad(lambda E: mj.solve(E=E, **kw).force)(1e6)))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(record)
+    forward = {n for n in names["solve"] if "batch" in n}  # the batch driver's programs
+    assert forward, names["solve"]
+    assert not forward & set(names["grad"]), names["grad"]
