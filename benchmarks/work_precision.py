@@ -72,14 +72,12 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), 
 sys.path.insert(0, ROOT)
 
 
-def _padded_size(n: int) -> int:
-    """The lanes a batch of `n` cases is padded to (a power of two, at most one chunk):
-    one compiled program per padded size. Read for the plan's estimate only."""
-    try:
-        from membrane_jax._batch import CHUNK as chunk  # private: the solver's chunk width
-    except ImportError:
-        chunk = 64
-    return min(chunk, 1 << max(0, math.ceil(math.log2(max(n, 1)))))
+def _padded_sizes(n: int) -> set[int]:
+    """The chunk widths a batch of `n` cases runs in (the solver's few widths): one
+    compiled program per width. Read for the plan's estimate only."""
+    from membrane_jax._programs import chunk_plan  # private: the solver's chunk widths
+
+    return {w for _, _, w in chunk_plan(n)}
 
 
 H0 = 1e-3
@@ -753,8 +751,9 @@ def main(argv=None) -> int:
     shared_sizes = (len(cases),) + ((1,) if DEFAULT_SOLVER in args.solvers else ())
     per_exp = len(CONTACTS) + single_shape
     per_imp = len(args.implicit_contacts) + (single_shape if args.implicit_single else 0)
-    # batches are padded to a power of two (chunks of `CHUNK` lanes): one program per shape
-    shapes = {_padded_size(n) for n in args.batch_sizes} - {_padded_size(n) for n in shared_sizes}
+    # batches run in chunks of a few widths (`chunk_plan`): one program per width
+    shapes = set().union(*map(_padded_sizes, args.batch_sizes))
+    shapes -= set().union(*map(_padded_sizes, shared_sizes))
     n_scaling = len(shapes) + len([N for N in args.segments if N != 16])
     # the references' programs (default solver, both contact laws) serve its ladder
     shared = len(CONTACTS) if any(s == DEFAULT_SOLVER for s, _ in configs) else 0

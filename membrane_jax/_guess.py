@@ -206,19 +206,21 @@ def decay_number(a, delta, G, T0=0.0) -> onp.ndarray:
     """`k (1 - a)` of the guess: how many boundary-layer widths fit in `Re - a`
     (`T0`: the flat membrane's tension / C, a pre-stretch's).
 
-    Concrete (NumPy) inputs of one shape, flattened; computed jitted, padded to a
-    power-of-two length so that few shapes are compiled.
+    Concrete (NumPy) inputs of one shape, flattened; computed jitted, in chunks of
+    the batched programs' widths (`_programs.chunk_plan`), so that few shapes are
+    compiled.
     """
     a, delta, G, T0 = (
         onp.asarray(v, dtype=onp.float64).reshape(-1) for v in onp.broadcast_arrays(a, delta, G, T0)
     )
-    n = a.size
-    size = 1 << max(0, (n - 1).bit_length())
+    parts = []
+    for start, stop, width in _programs.chunk_plan(a.size):
+        def pad(v, start=start, stop=stop, width=width):
+            return onp.concatenate([v[start:stop], onp.full(width - (stop - start), v[stop - 1])])
 
-    def pad(v):
-        return onp.concatenate([v, onp.full(size - n, v[-1] if n else 0.5)])
-
-    return onp.asarray(_decay_number(pad(a), pad(delta), pad(G), pad(T0)))[:n]
+        k = _decay_number(pad(a), pad(delta), pad(G), pad(T0))
+        parts.append(onp.asarray(k)[: stop - start])
+    return onp.concatenate(parts) if parts else onp.zeros(0)
 
 
 # ---------------------------------------------------------------------------------

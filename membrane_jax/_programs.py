@@ -48,6 +48,37 @@ _LIBRARIES = ("jax", "jaxlib", "equinox", "lineax", "optimistix", "diffrax", "nu
 # the fit's verbose solver.
 _TRACE_ENVIRONMENT = ("EQX_ON_ERROR", "EQX_ON_ERROR_BREAKPOINT_FRAMES", "MEMBRANE_JAX_FIT_VERBOSE")
 
+# The lane widths of the batched programs (the solver's chunks, the guess's decay
+# number, the derivative): a batch runs in chunks of these widths only (`chunk_plan`),
+# so that every batch size runs one of three programs per configuration. Each width is
+# a program of its own (a solver chunk: 15-25 s to compile here); padding to a power of
+# two instead, batches of 1 to 64 lanes needed seven.
+WIDTHS = (1, 16, 64)
+
+
+def width_for(lanes: int, widths: tuple[int, ...] = WIDTHS) -> int:
+    """The smallest of `widths` that holds `lanes` (the largest if none does)."""
+    return next((w for w in widths if w >= lanes), widths[-1])
+
+
+def chunk_plan(n: int, widths: tuple[int, ...] = WIDTHS):
+    """`(start, stop, width)` of the chunks that cover `n` lanes, each `width` one of
+    `widths` (`stop - start <= width`, the rest padded): full chunks of the largest
+    width; a remainder that fills more than three quarters of it in one more; any
+    other in chunks of the middle width (or in one lane)."""
+    top = widths[-1]
+    start = 0
+    while start < n:
+        rest = n - start
+        if rest >= top or 4 * rest > 3 * top:
+            width = top
+        else:
+            width = width_for(rest, widths[:-1]) if len(widths) > 1 else top
+        stop = min(n, start + width)
+        yield start, stop, width
+        start = stop
+
+
 # In this process: key -> (callable on flat leaves, output structure), or None where
 # the program could not be exported.
 _loaded: dict[str, tuple[Callable, jax.tree_util.PyTreeDef] | None] = {}

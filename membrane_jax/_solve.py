@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _batch, _core, _validate
+from . import _batch, _core, _programs, _validate
 from ._material import AbstractMaterial, NeoHookean, Prestretched, Relaxed, natural_hoop_stretch
 from ._solution import RESULTS, Profiles, Solution
 
@@ -135,11 +135,17 @@ def _edge_sensitivities(mesh, a, delta, G, lp, contact, scale, pressure_scale, x
 
 
 def _padded(fn, n, mesh, *arrays):
-    """`fn(mesh, *arrays)` on the lanes padded to a power of two (repeating the last),
-    so that batches of nearby sizes share one program; the padding is cut off."""
-    size = 1 << max(0, math.ceil(math.log2(max(n, 1))))
-    padded = [jnp.concatenate([v, jnp.repeat(v[-1:], size - n, axis=0)]) for v in map(jnp.asarray, arrays)]
-    return jax.tree_util.tree_map(lambda v: v[:n], fn(mesh, *padded))
+    """`fn(mesh, *arrays)` on the lanes in chunks of the batched programs' widths
+    (`_programs.chunk_plan`, each padded by repeating its last lane), so that batches
+    of any size share a few programs; the padding is cut off."""
+    arrays = [jnp.asarray(v) for v in arrays]
+    parts = []
+    for start, stop, width in _programs.chunk_plan(n):
+        pad = width - (stop - start)
+        chunk = [jnp.concatenate([v[start:stop], jnp.repeat(v[stop - 1 : stop], pad, axis=0)])
+                 for v in arrays]
+        parts.append(jax.tree_util.tree_map(lambda v, k=stop - start: v[:k], fn(mesh, *chunk)))
+    return jax.tree_util.tree_map(lambda *v: jnp.concatenate(v), *parts)
 
 
 @jax.jit
@@ -210,8 +216,10 @@ def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, lp, R0_n
         if len(idx) == 0:
             continue
         per_segment = max(1, math.ceil(n_profile / mesh.n_segments))
-        R, y = _dense_batch(mesh, per_segment, a_nd[idx], delta[idx], G[idx], lp[idx], jnp.full((len(idx),), config.code),
-                            lanes.scale, lanes.pressure_scale, jnp.where(jnp.isfinite(lanes.x), lanes.x, 0.0))
+        dense = functools.partial(_dense_states, per_segment=per_segment)
+        R, y = _padded(dense, len(idx), mesh, a_nd[idx], delta[idx], G[idx], lp[idx],
+                       jnp.full((len(idx),), config.code), lanes.scale, lanes.pressure_scale,
+                       jnp.where(jnp.isfinite(lanes.x), lanes.x, 0.0))
         parts.append((idx, R, y, lp[idx]))
     width = max((R.shape[1] for _, R, _, _ in parts), default=1) + n_under
     fields = {name: jnp.full((n, width), jnp.nan) for name in Profiles.__dataclass_fields__}
@@ -254,6 +262,10 @@ def _profiles_si(config: _Config, groups, n, n_profile, a_nd, delta, G, lp, R0_n
             v = jnp.where(ok[idx][:, None], v, jnp.nan)
             fields[name] = fields[name].at[idx, :k].set(v)
     return Profiles(**fields)
+
+
+def _dense_states(mesh, *arrays, per_segment):
+    return _dense_batch(mesh, per_segment, *arrays)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))

@@ -26,6 +26,39 @@ def _newton(problem, x0):
     return _core.newton(MESH, problem, x0, 1e-11, 32)
 
 
+@jax.jit
+def _jacobian(target, x):
+    return jax.jacfwd(_core.residual)(x, (MESH, target))
+
+
+@jax.jit
+def _block_solves(J, r):
+    """`J^-1 r` and `J^-T r` by the orthogonal block sweep."""
+    factors = _core.factor(*_core.blocks_from_jvp(MESH.n_segments, lambda v: J @ v))
+    return _core.solve_factored(factors, r), _core.solve_factored_transpose(factors, r)
+
+
+# The force at a converged root on `MESH`, by the core's Newton from `x` (`root_at`
+# carrying the implicit derivative) and by optimistix's `ImplicitAdjoint`; `target`
+# and `x` are arguments, so that every case runs the same compiled programs.
+def _force(q, target, x):
+    problem = target.at(delta=q[0], G=q[1])
+    root, _, _ = _core.newton(MESH, problem, jax.lax.stop_gradient(x), 1e-12, 16)
+    return _core.edge_outputs(MESH, problem, _core.root_at(MESH, problem, root))[0]
+
+
+def _force_optimistix(q, target, x):
+    problem = target.at(delta=q[0], G=q[1])
+    x0 = jax.lax.stop_gradient(x)
+    root, _, _ = _core.newton(MESH, problem, x0, 1e-12, 16, differentiable=True)
+    return _core.edge_outputs(MESH, problem, root)[0]
+
+
+_force_jit = jax.jit(_force)
+_grad_force = jax.jit(jax.grad(_force))
+_grad_force_optimistix = jax.jit(jax.grad(_force_optimistix))
+
+
 @pytest.fixture(scope="module", params=list(CASES))
 def root(request):
     a, delta, G = CASES[request.param]
@@ -38,30 +71,33 @@ def root(request):
 def test_block_solve_matches_dense(root):
     """J^-1 r and J^-T b from the orthogonal sweep equal a dense LU solve."""
     target, x = root
-    J = jax.jacfwd(_core.residual)(x, (MESH, target))
-    blocks = _core.blocks_from_jvp(MESH.n_segments, lambda v: J @ v)
-    factors = _core.factor(*blocks)
+    J = _jacobian(target, x)
     rng = np.random.default_rng(0)
     r = rng.standard_normal(J.shape[0])
-    np.testing.assert_allclose(_core.solve_factored(factors, r), np.linalg.solve(J, r), rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(
-        _core.solve_factored_transpose(factors, r), np.linalg.solve(J.T, r), rtol=1e-9, atol=1e-9
-    )
+    forward, transposed = _block_solves(J, r)
+    np.testing.assert_allclose(forward, np.linalg.solve(J, r), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(transposed, np.linalg.solve(J.T, r), rtol=1e-9, atol=1e-9)
 
 
 def test_block_solver_through_lineax(root):
     """`BlockSolver` inside `lx.linear_solve`, forward and transposed (reverse mode)."""
     target, x = root
-    operator = lx.JacobianLinearOperator(lambda v, _: _core.residual(v, (MESH, target)), x)
-    J = operator.as_matrix()
-    b = jnp.asarray(np.random.default_rng(1).standard_normal(J.shape[0]))
-    solver = _rootfind.BlockSolver(MESH.n_segments)
-    sol = lx.linear_solve(operator, b, solver)
-    np.testing.assert_allclose(sol.value, np.linalg.solve(J, b), rtol=1e-9, atol=1e-9)
+    J = np.asarray(_jacobian(target, x))
+    b = np.random.default_rng(1).standard_normal(J.shape[0])
+    c = np.random.default_rng(2).standard_normal(J.shape[0])
+    value, grad = _lineax_solve_and_gradient(target, x, b, c)
+    np.testing.assert_allclose(value, np.linalg.solve(J, b), rtol=1e-9, atol=1e-9)
     # The gradient of <c, J^-1 b> with respect to b is J^-T c (lineax transposes the solve).
-    c = jnp.asarray(np.random.default_rng(2).standard_normal(J.shape[0]))
-    grad = jax.grad(lambda bb: c @ lx.linear_solve(operator, bb, solver).value)(b)
     np.testing.assert_allclose(grad, np.linalg.solve(J.T, c), rtol=1e-9, atol=1e-9)
+
+
+@jax.jit
+def _lineax_solve_and_gradient(target, x, b, c):
+    operator = lx.JacobianLinearOperator(lambda v, _: _core.residual(v, (MESH, target)), x)
+    solver = _rootfind.BlockSolver(MESH.n_segments)
+    value = lx.linear_solve(operator, b, solver).value
+    grad = jax.grad(lambda bb: c @ lx.linear_solve(operator, bb, solver).value)(b)
+    return value, grad
 
 
 def test_newton_converges_quadratically_to_a_root(root):
@@ -77,26 +113,14 @@ def test_implicit_derivative_matches_central_differences(name):
     a, delta, G = CASES[name]
     target, x_direct, _, _ = _target(a, delta, G, _core.STICK)
     x, ok, _ = _newton(target, x_direct)
-
-    def force(q):
-        problem = target.at(delta=q[0], G=q[1])
-        root, _, _ = _core.newton(MESH, problem, jax.lax.stop_gradient(x), 1e-12, 16)
-        return _core.edge_outputs(MESH, problem, _core.root_at(MESH, problem, root))[0]
-
-    def force_optimistix(q):
-        problem = target.at(delta=q[0], G=q[1])
-        root, _, _ = _core.newton(MESH, problem, jax.lax.stop_gradient(x), 1e-12, 16, differentiable=True)
-        return _core.edge_outputs(MESH, problem, root)[0]
-
     q = jnp.array([delta, G])
-    grad = np.asarray(jax.jit(jax.grad(force))(q))
+    grad = np.asarray(_grad_force(q, target, x))
     # The same derivative as optimistix's ImplicitAdjoint with the block solver.
-    np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(force_optimistix))(q)), grad, rtol=1e-10)
-    f = jax.jit(force)
+    np.testing.assert_allclose(np.asarray(_grad_force_optimistix(q, target, x)), grad, rtol=1e-10)
     for i, h in enumerate((1e-6 * delta, 1e-6 * max(G, 1.0))):
         e = np.zeros(2)
         e[i] = h
-        fd = (float(f(q + e)) - float(f(q - e))) / (2 * h)
+        fd = (float(_force_jit(q + e, target, x)) - float(_force_jit(q - e, target, x))) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-6, abs=1e-12)
 
 

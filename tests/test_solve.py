@@ -464,3 +464,16 @@ def test_small_punch_stick_matches_reference():
         assert ref["success"]
         assert h.rel(np.asarray(sol.force)[i], ref["force"]) < h.REL_TOL_REFERENCE
         assert h.rel(np.asarray(sol.pressure)[i], ref["pressure"]) < h.REL_TOL_REFERENCE
+
+
+def test_batches_run_in_chunks_of_the_few_compiled_widths():
+    """Every batch size is cut into chunks of the batched programs' widths only (so that
+    few programs are compiled), covering each lane once, with fewer than 16 lanes of padding."""
+    from membrane_jax import _programs
+
+    for n in list(range(0, 140)) + [1764, 10_000]:
+        plan = list(_programs.chunk_plan(n))
+        bounds = [0] + [stop for _, stop, _ in plan]
+        assert [start for start, _, _ in plan] == bounds[:-1] and bounds[-1] == n
+        assert all(w in _programs.WIDTHS and 0 < stop - start <= w for start, stop, w in plan)
+        assert sum(w for _, _, w in plan) <= n + 15, n  # at most one chunk's padding
