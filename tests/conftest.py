@@ -50,3 +50,16 @@ def _release_compiled_programs_when_crowded():
     from membrane_jax._process import release_if_crowded
 
     release_if_crowded()
+
+
+# With `--dist loadfile` (pyproject.toml) each test file runs whole on one worker, and the
+# files are handed out in collection order. The files that take longest (compiling
+# programs no other file uses) go first, so that the workers finish together: in
+# alphabetical order test_wrinkling.py (4-5 min) ran last, alone, while the other
+# worker sat idle (measured).
+LONGEST_FIRST = ("test_wrinkling.py", "test_study.py", "test_fit_noise.py", "test_prestretch.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file

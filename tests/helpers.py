@@ -34,6 +34,24 @@ REL_TOL_REFERENCE = 1e-8
 BATCH = 16  # fixed lane count of every batched default-run solve (one program per law)
 SEGMENTS = None  # the solver chooses and refines the mesh, as for a user
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The suite's compilation cache (tests/conftest.py): "" switches it off.
+TEST_CACHE = os.environ.get(
+    "MEMBRANE_JAX_TEST_CACHE", os.path.join(ROOT, ".pytest_cache", "jax_compilation_cache")
+)
+
+
+def subprocess_env(**extra) -> dict[str, str]:
+    """The environment of a test's child process (the README's commands, an example, a
+    study's workers): the package importable from the checkout, and the suite's
+    compilation cache as the package's cache, so that a child loads the programs the
+    test workers compiled (and they its own) instead of compiling them again."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    env["MEMBRANE_JAX_CACHE_DIR"] = TEST_CACHE or "off"
+    env.update(extra)
+    return env
+
 
 def case(E, depth, h0=H0, a=A, Re=RE, rho=RHO, g=G):
     return dict(E=float(E), h0=float(h0), depth=float(depth), a=float(a), Re=float(Re),

@@ -15,6 +15,8 @@ import sys
 import numpy as np
 import pytest
 
+from helpers import subprocess_env
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXAMPLES = os.path.join(ROOT, "examples")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -23,8 +25,7 @@ pytestmark = pytest.mark.integration
 
 
 def _run(script: str, out_dir, timeout: float = 900.0) -> str:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    env = subprocess_env()
     done = subprocess.run(
         [sys.executable, os.path.join(EXAMPLES, script), str(out_dir)],
         cwd=str(out_dir), env=env, capture_output=True, text=True, timeout=timeout,

@@ -16,6 +16,8 @@ import sys
 
 import pytest
 
+from helpers import subprocess_env
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = os.path.join(ROOT, "README.md")
 # The console script `membrane-jax`, run through the interpreter under test.
@@ -44,10 +46,7 @@ def _commands() -> list[list[str]]:
     return commands
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
-    return env
+_env = subprocess_env
 
 
 def test_the_readme_is_short_and_has_code_to_run():

@@ -14,8 +14,9 @@ import membrane_jax as mj
 import numpy as np
 import pytest
 
+from helpers import subprocess_env
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CACHE = os.environ.get("MEMBRANE_JAX_TEST_CACHE", os.path.join(ROOT, ".pytest_cache", "jax_compilation_cache"))
 
 # A small grid: 12 cases of two laws on a fixed mesh (one program), stiff to soft.
 GRID = textwrap.dedent(
@@ -32,12 +33,7 @@ GRID = textwrap.dedent(
 FLOATS = ("force", "pressure", "R0", "edge_angle", "edge_tension", "min_hoop_tension")
 
 
-def _env(**extra):
-    env = dict(os.environ)
-    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
-    env["MEMBRANE_JAX_CACHE_DIR"] = CACHE or "off"
-    env.update(extra)
-    return env
+_env = subprocess_env
 
 
 def _cli(*args, cwd, env=None, **kw):

@@ -178,8 +178,10 @@ def test_relaxed_matches_solve_bvp(stick, other_laws):
 
 def test_relaxed_gradient_matches_central_differences():
     """`jax.grad` of the relaxed force with respect to `E` (the implicit derivative at
-    the root), on the module's batch (the same compiled programs)."""
-    x = _batch(STICK)
+    the root), on a batch of the module's cases that share one mesh (the specification's
+    case and the pre-stretched one: the fixture's compiled programs, and one program for
+    the derivative)."""
+    x = _batch([STICK[I_SPEC], STICK[-1]])
     E = x.pop("E")
 
     def force(E):
