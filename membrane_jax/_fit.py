@@ -13,7 +13,7 @@ Data flow:
    point comes from a gravity-free reference at `_GUESS_POINTS` depths and its
    derivative in `G`: to first order `F = E A + B` with `B` independent of `E`, a
    linear least-squares guess (measured 0.7 % from the optimum on the paper's case).
-   A cold-start sequence at the start point (`curve_batch`, sequential) is the
+   The roots of every point at the start point, each from the cold start, are the
    *anchor*: every later evaluation solves all points as one batch, each Newton solve
    started from the anchor's root moved along its tangent `dx/d(delta, G)` and using
    the anchor's Jacobian factors (one to three residual evaluations, no Jacobian), the
@@ -22,7 +22,11 @@ Data flow:
    equations, within 1e-8 of the exact ones), never from unrolled iterations. The
    point where the fit stops is re-verified with `solve`'s dense checks. The number
    of shooting segments is chosen once from concrete values and re-checked after
-   convergence (a softer fitted modulus may need more).
+   convergence (a softer fitted modulus may need more). The reference and the anchor
+   are computed by the LM program itself with no parameter free (one evaluation, from
+   an anchor marked failed: `cold_anchor`), and which parameters are fitted, the
+   tolerance and the pre-stretch are data: a fit compiles one large program per mesh,
+   shared by every fit, profile and sequence on that mesh and number of points.
 4. Noise model and loss (`_reweighted`): with relative or mixed noise, or the Huber
    loss, the fit is repeated with weights from the model's forces at the last estimate
    (and Huber's weights of the standardized residuals), each refit started from the
@@ -59,7 +63,7 @@ import numpy as np
 import optimistix as optx
 
 from . import _programs, _validate
-from ._curves import CURVES, _any, curve_batch, curve_check, make_config, segments_for
+from ._curves import CURVES, CurveOutput, _any, curve_batch, curve_check, make_config, segments_for
 from ._solution import RESULTS
 
 __all__ = [
@@ -560,13 +564,14 @@ def _all(flag, axis_name):
     return ~_any(~flag, axis_name)
 
 
-def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, use_offset, use_lp=False,
-           theta_a=None, outer_axis=None):
-    """Forces (N) at `theta = (log(E/E_a), [delta/dscale], [log((lp - 1)/(lp0 - 1))])`
-    and their Jacobian (n, p), every point's Newton solve warm-started from the anchor's
-    root by its tangent. `lp0`: the pre-stretch (fixed, or the start of the fitted one
-    with `use_lp`). At `theta == theta_a`, the anchor's own point, its values are
-    returned as they are.
+def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, theta_a=None, outer_axis=None):
+    """Forces (N) at `theta = (log(E/E_a), delta/dscale, log((lp - 1)/(lp0 - 1)))` and
+    their Jacobian (n, 3), every point's Newton solve warm-started from the anchor's
+    root by its tangent (cold where the anchor is far, or failed: `cold_anchor`).
+    `lp0`: the pre-stretch (the start of a fitted one). A component the fit does not
+    fit is held at 0 (`_free`): the depth offset is then 0 and the pre-stretch `lp0`,
+    so every fit is the same program whichever parameters it fits. At
+    `theta == theta_a`, the anchor's own point, its values are returned as they are.
 
     **Returns:** `(F, J, (CurveOutput, delta, G, prestretch))`; the last is the anchor
     of a later evaluation (unverified: `curve_check` verifies it).
@@ -575,10 +580,10 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, u
     (anchor values, warm batch or sequence) are then taken for all curves together."""
     out_a, delta_a, G_a, lp_a = anchor
     E = jnp.exp(logE + theta[0])
-    lp = 1.0 + (lp0 - 1.0) * jnp.exp(theta[-1]) if use_lp else lp0 + 0.0 * theta[0]
+    lp = 1.0 + (lp0 - 1.0) * jnp.exp(theta[2])
     C = E * h0 / 3.0
     G = rho * g * Re**2 / C
-    d = depth + theta[1] * dscale if use_offset else depth
+    d = depth + theta[1] * dscale
     delta = d / Re
     ones = jnp.ones_like(delta)
 
@@ -606,12 +611,32 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, u
     scale = C * Re
     F = scale * out.F
     # F = C Re f(delta, G) with C ~ E, G ~ 1/E: dF/dlog E = F - C Re G df/dG.
-    cols = [F - scale * G * out.dF[:, 1]]
-    if use_offset:
-        cols.append(scale * out.dF[:, 0] * dscale / Re)
-    if use_lp:
-        cols.append(scale * out.dF[:, 2] * (lp - 1.0))
-    return F, jnp.stack(cols, axis=-1), (out, delta, G, lp)
+    J = jnp.stack([F - scale * G * out.dF[:, 1], scale * out.dF[:, 0] * dscale / Re,
+                   scale * out.dF[:, 2] * (lp - 1.0)], axis=-1)
+    return F, J, (out, delta, G, lp)
+
+
+def _free(depth_offset: bool, fit_prestretch: bool) -> np.ndarray:
+    """Which components of `theta` a fit fits (1) or holds at 0: `log E` always, the
+    depth offset and the pre-stretch on request."""
+    return np.array([1.0, float(bool(depth_offset)), float(bool(fit_prestretch))])
+
+
+def _columns(depth_offset: bool, fit_prestretch: bool) -> list[int]:
+    """The columns of the model's Jacobian that a fit's parameters are."""
+    return [0] + ([1] if depth_offset else []) + ([2] if fit_prestretch else [])
+
+
+def cold_anchor(n: int, n_unknowns: int):
+    """An anchor that starts every point of the LM program's first evaluation cold (its
+    roots marked failed), with the structure, shapes and dtypes of a real one: the
+    cold-start sequences of the fit run through the LM program (with no parameter
+    free), so a fit compiles one large program, not that and a sequence program."""
+    z = np.zeros
+    out = CurveOutput(F=z(n), dF=z((n, 3)), x=z((n, n_unknowns)), dx=z((n, n_unknowns, 3)),
+                      scales=(np.ones((n, 5)), np.ones(n)), factors=z(n),
+                      result=np.full(n, RESULTS.no_convergence, np.int64), evals=z(n, np.int32))
+    return out, z(n), np.float64(0.0), np.float64(1.0)
 
 
 class _LevenbergMarquardt(optx.LevenbergMarquardt):
@@ -637,13 +662,15 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
         return done | ((state.num_steps > 0) & small), result
 
 
-def _lm_core(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
-             cfg, use_offset, max_steps, tol, use_lp=False, outer_axis=None):
-    """Levenberg-Marquardt on `theta = (log(E/E_a), [delta/dscale], [lp])` from `theta0`;
-    one XLA program. `theta_a` is the anchor's point (where its first evaluation is
-    free; elsewhere every point starts from the anchor's tangent). `free` (p,) is 1 for
-    a fitted component and 0 for one held at its start (a profile of the others): as
-    data, so every such fit is the same program."""
+def _lm_core(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, tol, *,
+             cfg, max_steps, outer_axis=None):
+    """Levenberg-Marquardt on `theta = (log(E/E_a), delta/dscale, lp)` (`_model`) from
+    `theta0`; one XLA program. `theta_a` is the anchor's point (where its first
+    evaluation is free; elsewhere every point starts from the anchor's tangent; NaN: no
+    point is the anchor's). `free` (3,) is 1 for a fitted component and 0 for one held
+    at its start (the offset or pre-stretch of a fit that does not fit them; `E` in a
+    profile; everything in a cold-start sequence): as data, as is the tolerance `tol`
+    on `theta`, so every such fit is the same program."""
 
     def fn(y, _):
         theta = y["theta"]
@@ -652,8 +679,7 @@ def _lm_core(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, r
         # components), and the roots come back as aux (the anchor of the next call,
         # the point to verify).
         F, J, aux = _model(logE, jax.lax.stop_gradient(theta), anchor, depth, h0, a, Re, rho, g, dscale, lp0,
-                           cfg=cfg, use_offset=use_offset, use_lp=use_lp, theta_a=theta_a,
-                           outer_axis=outer_axis)
+                           cfg=cfg, theta_a=theta_a, outer_axis=outer_axis)
         F_lin = F + (J * free) @ (theta - jax.lax.stop_gradient(theta))
         return sw * (F_lin - force), (F, J, aux, jax.lax.stop_gradient(theta))
 
@@ -670,51 +696,61 @@ def _lm_core(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, r
             out.stats["num_steps"])
 
 
-_STATIC = ("use_offset", "max_steps", "tol", "use_lp")
+_STATIC = ("max_steps",)
 # Kept between processes as an exported program (`_programs`).
 _lm_program = _programs.persistent(jax.jit(_lm_core, static_argnames=_STATIC), static_argnames=_STATIC)
 
 
-def _lm_program_batch_traced(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, *,
-                      cfg, use_offset, max_steps, tol, use_lp=False):
+def _lm_program_batch_traced(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0,
+                             tol, *, cfg, max_steps):
     """`_lm_program` for many curves at once (leading axis of every argument but
-    `a, Re, rho, g`): a `vmap` over curves whose solver branches are taken for all
-    curves together; each curve converges (or not) on its own."""
-    core = functools.partial(_lm_core, cfg=cfg, use_offset=use_offset, max_steps=max_steps, tol=tol,
-                             use_lp=use_lp, outer_axis=CURVES)
-    axes = (0, 0, None, 0, 0, 0, 0, 0, 0, None, None, None, None, 0, None)
+    `free, a, Re, rho, g, lp0, tol`): a `vmap` over curves whose solver branches are
+    taken for all curves together; each curve converges (or not) on its own."""
+    core = functools.partial(_lm_core, cfg=cfg, max_steps=max_steps, outer_axis=CURVES)
+    axes = (0, 0, None, 0, 0, 0, 0, 0, 0, None, None, None, None, 0, None, None)
     return jax.vmap(core, in_axes=axes, axis_name=CURVES)(theta0, theta_a, free, logE, anchor, depth, force, sw,
-                                                          h0, a, Re, rho, g, dscale, lp0)
-
-
-def _sequences_batch_traced(cfg, verify, a, delta, G):
-    """Cold-start sequences of many curves at once (`a` scalar, `delta` (K, L) sorted
-    per row, `G` (K,)): `curve_batch(..., sequential=True)` under a `vmap` over curves."""
-    def one(delta, G):
-        ones = jnp.ones_like(delta)
-        return curve_batch(cfg, verify, True, a * ones, delta, G * ones, outer_axis=CURVES)
-
-    return jax.vmap(one, axis_name=CURVES)(delta, G)
+                                                          h0, a, Re, rho, g, dscale, lp0, tol)
 
 
 _lm_program_batch = _programs.persistent(jax.jit(_lm_program_batch_traced, static_argnames=_STATIC),
                                         static_argnames=_STATIC)
-_sequences_batch = _programs.persistent(jax.jit(_sequences_batch_traced, static_argnums=(1,)), static_argnums=(1,))
 
 
 def _curve_config(contact: str, n_segments: int, rtol: float, wrinkling: str = "taut"):
     return make_config(contact, int(n_segments), rtol, wrinkling)
 
 
-def _sequential_curve(cfg, d, E, h0, a, Re, rho, g, *, verify, lp=1.0):
-    """Cold-start sequence (`d` sorted ascending) at modulus `E` and pre-stretch `lp`:
-    the anchor `(CurveOutput, delta, G, prestretch)` of the warm-started evaluations."""
-    C = E * h0 / 3.0
-    G = rho * g * Re**2 / C
-    delta = d / Re
-    ones = np.ones_like(delta)
-    out = curve_batch(cfg, verify, True, a / Re * ones, delta, G * ones, prestretch=lp * ones)
-    return out, jnp.asarray(delta), jnp.asarray(G), jnp.asarray(float(lp))
+def _sequential_curve(cfg, d, E, h0, a, Re, rho, g, *, verify=True, lp=1.0):
+    """The roots of every point (`d`, m) at modulus `E` (Pa) and pre-stretch `lp`, each
+    from the cold start, verified with `solve`'s checks: the anchor
+    `(CurveOutput, delta, G, prestretch)` of the warm-started evaluations. Run by the LM
+    program with no parameter free (its first evaluation, from a `cold_anchor`), so
+    that it is the program the fit runs next (`verify` is kept for the callers: the
+    roots are always verified)."""
+    del verify
+    n = np.size(d)
+    nan = np.full(3, np.nan)
+    _, _, _, anchor, _, _ = _lm_program(
+        np.zeros(3), nan, np.zeros(3), np.float64(math.log(E)), cold_anchor(n, cfg.mesh.n_unknowns),
+        np.asarray(d, np.float64), np.zeros(n), np.ones(n), np.float64(h0), np.float64(a), np.float64(Re),
+        np.float64(rho), np.float64(g), np.float64(np.max(d)), np.float64(lp), np.float64(1e-8), cfg=cfg,
+        max_steps=_STEPS_PER_ANCHOR)
+    return anchor
+
+
+def _sequences(cfg, d, E, h0, a, Re, rho, g):
+    """`_sequential_curve` of many curves at once (`d` (K, m), `E`, `h0` (K,)), by the
+    vectorized LM program."""
+    k, n = np.shape(d)
+    rows = lambda v: np.broadcast_to(np.asarray(v, np.float64), (k, *np.shape(v)))  # noqa: E731
+    nan = np.full((k, 3), np.nan)
+    _, _, _, anchor, _, _ = _lm_program_batch(
+        np.zeros((k, 3)), nan, np.zeros(3), np.log(np.asarray(E, np.float64)),
+        jax.tree_util.tree_map(rows, cold_anchor(n, cfg.mesh.n_unknowns)), np.asarray(d, np.float64),
+        np.zeros((k, n)), np.ones((k, n)), np.asarray(h0, np.float64), np.float64(a), np.float64(Re),
+        np.float64(rho), np.float64(g), np.max(d, axis=1).astype(np.float64), np.float64(1.0), np.float64(1e-8),
+        cfg=cfg, max_steps=_STEPS_PER_ANCHOR)
+    return anchor
 
 
 def _failure_text(codes: np.ndarray, depth: np.ndarray) -> str:
@@ -794,7 +830,8 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     inverse = np.argsort(order)
     d, F, w = d[order], F[order], w[order]
     nb = d_pad.size
-    p = 1 + bool(depth_offset) + bool(fit_prestretch)
+    cols = _columns(depth_offset, fit_prestretch)
+    free = _free(depth_offset, fit_prestretch)
     used = w > 0
     gravity = rho * g > 0
 
@@ -880,17 +917,16 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
         # sequence differ in weak types, which recompiled the LM program (~60 s, seen
         # once in 100 fits).
         anchor = jax.tree_util.tree_map(np.asarray, anchor)
-        theta0 = jnp.asarray([0.0] + ([delta / dscale] if depth_offset else []) + ([0.0] if fit_prestretch else []))
+        theta0 = np.array([0.0, delta / dscale, 0.0])
         theta, Fm, J, new_anchor, conv, steps = _lm_program(
-            theta0, theta0, jnp.ones(p), logE, anchor, args[0], jnp.asarray(F_pad), jnp.asarray(sw_pad), *args[1:],
-            jnp.asarray(lp_cur), cfg=cfg, use_offset=bool(depth_offset), use_lp=bool(fit_prestretch),
-            max_steps=min(_STEPS_PER_ANCHOR, max_steps), tol=tol)
+            theta0, theta0, free, logE, anchor, args[0], jnp.asarray(F_pad), jnp.asarray(sw_pad), *args[1:],
+            np.float64(lp_cur), np.float64(tol), cfg=cfg, max_steps=min(_STEPS_PER_ANCHOR, max_steps))
         iterations += int(steps)
         budget -= int(steps)
         theta = np.asarray(theta)
         E_new = E_cur * math.exp(float(theta[0]))
-        delta_new = float(theta[1]) * dscale if depth_offset else 0.0
-        lp_new = 1.0 + (lp_cur - 1.0) * math.exp(float(theta[-1])) if fit_prestretch else lp_cur
+        delta_new = float(theta[1]) * dscale
+        lp_new = 1.0 + (lp_cur - 1.0) * math.exp(float(theta[2]))
         codes = np.asarray(new_anchor[0].result)[:n]
         ok_lanes = bool(np.all(codes[used] == RESULTS.successful))
         finite = np.all(np.isfinite(theta))
@@ -899,14 +935,14 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
                         f"{_validate.MAX_PRESTRETCH:g})", iterations=iterations)
         need = _segments(a, Re, d + delta_new, h0, E_new, rho, g, contact, lp_new) if finite and E_new > 0 else seg
         if ok_lanes and bool(conv) and need <= seg:
-            J = np.asarray(J)[:n, :p]
+            J = np.asarray(J)[:n][:, cols]
             return unsorted(dict(E=E_new, delta=delta_new, F=np.asarray(Fm)[:n], J=J, iterations=iterations,
                                  converged=True, n_segments=seg, note="", ref=ref, lp=lp_new,
                                  warm=dict(anchor=new_anchor, seg=seg, E=E_new, delta=delta_new, lp=lp_new)))
-        if fit_prestretch and ok_lanes and not bool(conv) and not _separable(np.asarray(J)[:n, :p], w):
+        if fit_prestretch and ok_lanes and not bool(conv) and not _separable(np.asarray(J)[:n][:, cols], w):
             # Wandering along a valley that the data do not close: stop here.
             return unsorted(dict(fail=PRESTRETCH_NOT_IDENTIFIED, iterations=iterations, E=math.nan,
-                                 J=np.asarray(J)[:n, :p]))
+                                 J=np.asarray(J)[:n][:, cols]))
         if finite and ok_lanes:
             E_cur, delta, lp_cur = E_new, delta_new, lp_new
             anchor = new_anchor
@@ -920,7 +956,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     if not ok_lanes:
         return dict(fail=_failure_text(np.where(used, codes, 0), d + delta_new), iterations=iterations)
     return unsorted(dict(fail=f"Levenberg-Marquardt did not converge in {max_steps} steps",
-                         iterations=iterations, E=E_new, delta=delta_new, lp=lp_new, J=np.asarray(J)[:n, :p]))
+                         iterations=iterations, E=E_new, delta=delta_new, lp=lp_new, J=np.asarray(J)[:n][:, cols]))
 
 
 def _separable(J: np.ndarray, w: np.ndarray) -> bool:
@@ -1275,23 +1311,20 @@ def _held_fit(d, F, w, warm, E_held, *, h0, contact, a, Re, rho, g, depth_offset
     point and roots `warm`: `(ok, F_model, warm)`, one run of the LM program."""
     order, d_pad, F_pad, sw_pad = _sorted_setup(d, F, w)
     n = d.size
-    p = 1 + bool(depth_offset) + bool(fit_prestretch)
     dscale = float(np.max(d))
-    nuis = ([warm["delta"] / dscale] if depth_offset else []) + ([0.0] if fit_prestretch else [])
-    theta0 = jnp.asarray([0.0] + nuis)
-    theta_a = jnp.asarray([math.log(warm["E"] / E_held)] + nuis)
-    free = jnp.asarray([0.0] + [1.0] * (p - 1))
+    theta0 = np.array([0.0, warm["delta"] / dscale, 0.0])
+    theta_a = np.array([math.log(warm["E"] / E_held), warm["delta"] / dscale, 0.0])
+    free = _free(depth_offset, fit_prestretch) * np.array([0.0, 1.0, 1.0])
     lp_a = float(warm["lp"])
     theta, Fm, _, new_anchor, conv, _ = _lm_program(
-        theta0, theta_a, free, jnp.asarray(math.log(E_held)), jax.tree_util.tree_map(np.asarray, warm["anchor"]),
-        jnp.asarray(d_pad), jnp.asarray(F_pad), jnp.asarray(sw_pad), h0, a, Re, rho, g, dscale, jnp.asarray(lp_a),
-        cfg=_curve_config(contact, warm["seg"], solve_rtol, wrinkling), use_offset=bool(depth_offset),
-        use_lp=bool(fit_prestretch), max_steps=max_steps, tol=tol)
+        theta0, theta_a, free, np.float64(math.log(E_held)), jax.tree_util.tree_map(np.asarray, warm["anchor"]),
+        jnp.asarray(d_pad), jnp.asarray(F_pad), jnp.asarray(sw_pad), h0, a, Re, rho, g, dscale, np.float64(lp_a),
+        np.float64(tol), cfg=_curve_config(contact, warm["seg"], solve_rtol, wrinkling), max_steps=max_steps)
     theta = np.asarray(theta)
     codes = np.asarray(new_anchor[0].result)[:n]
     ok = bool(conv) and bool(np.all(codes[w[order] > 0] == RESULTS.successful)) and bool(np.all(np.isfinite(theta)))
-    delta = float(theta[1]) * dscale if depth_offset else 0.0
-    lp = 1.0 + (lp_a - 1.0) * math.exp(float(theta[-1])) if fit_prestretch else lp_a
+    delta = float(theta[1]) * dscale
+    lp = 1.0 + (lp_a - 1.0) * math.exp(float(theta[2]))
     Fu = np.empty(n)
     Fu[order] = np.asarray(Fm)[:n]
     return ok, Fu, dict(anchor=new_anchor, seg=warm["seg"], E=E_held, delta=delta, lp=lp)
@@ -1363,7 +1396,6 @@ def _bootstrap_interval(res: FitResult, raw: dict, w: np.ndarray, info: dict, kw
     w_noise = info.get("w_noise", w)
     used = w > 0
     J = raw["J"]
-    p = J.shape[1]
     try:
         Ainv = np.linalg.inv(J.T @ (w[:, None] * J))
     except np.linalg.LinAlgError:
@@ -1390,7 +1422,7 @@ def _bootstrap_interval(res: FitResult, raw: dict, w: np.ndarray, info: dict, kw
     anchor = jax.tree_util.tree_map(np.asarray, warm["anchor"])
     dscale = float(np.max(d))
     depth_offset, fit_prestretch = kw["depth_offset"], kw["fit_prestretch"]
-    th = [0.0] + ([warm["delta"] / dscale] if depth_offset else []) + ([0.0] if fit_prestretch else [])
+    th = [0.0, warm["delta"] / dscale, 0.0]
     m = _BOOT_CHUNK
     tile = lambda v: jnp.asarray(np.broadcast_to(np.asarray(v), (m, *np.shape(v))))  # noqa: E731
     anchor_b = jax.tree_util.tree_map(tile, anchor)
@@ -1401,10 +1433,9 @@ def _bootstrap_interval(res: FitResult, raw: dict, w: np.ndarray, info: dict, kw
         rows = np.concatenate([rows, np.repeat(rows[-1:], m - rows.shape[0], axis=0)])
         F_pad = np.stack([_pad(row[order], nb, 0.0) for row in rows])
         theta, _, _, new_anchor, conv, _ = _lm_program_batch(
-            tile(th), tile(th), jnp.ones(p), tile(math.log(warm["E"])), anchor_b, tile(d_pad), jnp.asarray(F_pad),
-            tile(sw_pad), tile(kw["h0"]), kw["a"], kw["Re"], kw["rho"], kw["g"], tile(dscale),
-            jnp.asarray(float(warm["lp"])), cfg=cfg, use_offset=bool(depth_offset), use_lp=bool(fit_prestretch),
-            max_steps=2 * _STEPS_PER_ANCHOR, tol=kw["tol"])
+            tile(th), tile(th), _free(depth_offset, fit_prestretch), tile(math.log(warm["E"])), anchor_b,
+            tile(d_pad), jnp.asarray(F_pad), tile(sw_pad), tile(kw["h0"]), kw["a"], kw["Re"], kw["rho"], kw["g"],
+            tile(dscale), np.float64(warm["lp"]), np.float64(kw["tol"]), cfg=cfg, max_steps=2 * _STEPS_PER_ANCHOR)
         theta, conv = np.asarray(theta), np.asarray(conv)
         codes = np.asarray(new_anchor[0].result)[:, :n]
         ok = conv & np.all((codes == RESULTS.successful) | ~used[order][None, :], axis=1)
@@ -1747,7 +1778,7 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
     converge in that round (the caller fits it alone), with `E_hint` set when it got
     a valid point to start from."""
     gravity = rho * g > 0
-    p = 2 if depth_offset else 1
+    cols = _columns(depth_offset, False)
     prep = {}
     for i, c in curves.items():
         d, F, w = c["d"], c["F"], c["w"]
@@ -1760,7 +1791,8 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
         if gravity:
             idx = np.flatnonzero(used)
             pick = idx[np.unique(np.round(np.linspace(0, idx.size - 1, min(idx.size, _GUESS_POINTS))).astype(int))]
-            d_ref = _pad(d[pick], _GUESS_POINTS, float(np.max(d[pick])))
+            # Padded to the bucket: the anchor sequences' and LM's program (`_sequences`).
+            d_ref = _pad(d[pick], nb, float(np.max(d[pick])))
         else:
             pick = np.arange(n)
             d_ref = _pad(d, nb, float(np.max(d)))
@@ -1786,9 +1818,10 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
     for (L, seg_ref), idx in _group(keys).items():
         cfg = _curve_config(contact, seg_ref, solve_rtol)
         for part, padded in _chunks(idx):
-            delta = np.stack([prep[i]["d_ref"] for i in padded]) / Re
-            out = jax.device_get(_sequences_batch(cfg, not gravity, a / Re, jnp.asarray(delta),
-                                                  jnp.zeros(len(padded))))
+            d_ref = np.stack([prep[i]["d_ref"] for i in padded])
+            h0 = np.array([prep[i]["h0"] for i in padded])
+            out = jax.device_get(_sequences(cfg, d_ref, np.full(len(padded), _E_REF), h0, a, Re, 0.0, 0.0)[0])
+            delta = d_ref / Re
             for k, i in enumerate(part):
                 ref_out[i] = (take(out, k), seg_ref, delta[k])
     # 2. The start point of each curve (closed form without gravity or offset).
@@ -1822,31 +1855,30 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
             h0 = np.array([prep[i]["h0"] for i in padded])
             d_pad = np.stack([prep[i]["d_pad"] for i in padded])
             if need_anchor:
-                G = rho * g * Re**2 / (E * h0 / 3.0)
-                out = _sequences_batch(cfg, False, a / Re, jnp.asarray(d_pad / Re), jnp.asarray(G))
-                anchor = (out, jnp.asarray(d_pad / Re), jnp.asarray(G), jnp.ones(len(padded)))
+                anchor = _sequences(cfg, d_pad, E, h0, a, Re, rho, g)
             else:
                 anchors = [start[i][2] for i in padded]
-                anchor = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *anchors)
-            theta0 = jnp.zeros((len(padded), p))
+                anchor = jax.tree_util.tree_map(lambda *v: np.stack([np.asarray(x) for x in v]), *anchors)
+            anchor = jax.tree_util.tree_map(np.asarray, anchor)
+            theta0 = np.zeros((len(padded), 3))
             theta, Fm, J, new_anchor, conv, steps = _lm_program_batch(
-                theta0, theta0, jnp.ones(p), jnp.log(jnp.asarray(E)), anchor, jnp.asarray(d_pad),
+                theta0, theta0, _free(depth_offset, False), np.log(E), anchor, jnp.asarray(d_pad),
                 jnp.asarray(np.stack([prep[i]["F_pad"] for i in padded])),
                 jnp.asarray(np.stack([prep[i]["sw"] for i in padded])), jnp.asarray(h0), a, Re, rho, g,
-                jnp.asarray([prep[i]["dscale"] for i in padded]), jnp.asarray(1.0),
-                cfg=cfg, use_offset=bool(depth_offset), max_steps=min(_STEPS_PER_ANCHOR, max_steps), tol=tol)
+                np.asarray([prep[i]["dscale"] for i in padded]), np.float64(1.0), np.float64(tol),
+                cfg=cfg, max_steps=min(_STEPS_PER_ANCHOR, max_steps))
             theta, Fm, J, conv, steps = (np.asarray(v) for v in (theta, Fm, J, conv, steps))
             codes_all = np.asarray(new_anchor[0].result)
             for k, i in enumerate(part):
                 q = prep[i]
                 n = q["n"]
                 E_new = float(E[k] * math.exp(float(theta[k, 0])))
-                delta_new = float(theta[k, 1]) * q["dscale"] if depth_offset else 0.0
+                delta_new = float(theta[k, 1]) * q["dscale"]
                 ok_lanes = bool(np.all(codes_all[k, :n][q["used"]] == RESULTS.successful))
                 finite = bool(np.all(np.isfinite(theta[k]))) and E_new > 0
                 need = _segments(a, Re, q["d"] + delta_new, q["h0"], E_new, rho, g, contact) if finite else seg
                 if ok_lanes and bool(conv[k]) and need <= seg:
-                    raws[i] = unsorted(i, dict(E=E_new, delta=delta_new, F=Fm[k, :n], J=J[k, :n, :p],
+                    raws[i] = unsorted(i, dict(E=E_new, delta=delta_new, F=Fm[k, :n], J=J[k, :n][:, cols],
                                                iterations=int(steps[k]), converged=True, n_segments=seg, note=""))
                 else:
                     raws[i] = None if not (finite and ok_lanes) else dict(hint=(E_new, delta_new))

@@ -242,7 +242,10 @@ def persistent(fn: Callable, static_argnums: Sequence[int] = (), static_argnames
         if entry is None:
             return fn(*args, **kwargs)
         program, out_def = entry
-        arrays = [v if isinstance(v, jax.Array) else np.asarray(v, dtype=np.result_type(v)) for v in leaves]
+        # As the exported program's inputs: strong types (a weak-typed array, e.g.
+        # `jnp.asarray(1.0)`, would make `jit` trace and compile the call again).
+        arrays = [(jax.numpy.asarray(v, dtype=v.dtype) if v.weak_type else v) if isinstance(v, jax.Array)
+                  else np.asarray(v, dtype=np.result_type(v)) for v in leaves]
         return jax.tree_util.tree_unflatten(out_def, program(*arrays))
 
     def cache_size() -> int:

@@ -55,7 +55,7 @@ def no_solve(monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("the solver was called on degenerate data")
 
-    for name in ("curve_batch", "_sequential_curve", "_lm_program", "_sequences_batch", "_lm_program_batch"):
+    for name in ("curve_batch", "_sequential_curve", "_lm_program", "_sequences", "_lm_program_batch"):
         monkeypatch.setattr(_fit, name, forbidden)
 
 

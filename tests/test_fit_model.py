@@ -41,8 +41,8 @@ def anchor():
 def test_forces_and_jacobian_match_solve(anchor, theta):
     cfg, anc = anchor
     F, J, (out, _, _, _) = _fit._model(
-        jnp.asarray(math.log(E)), jnp.asarray([theta]), anc, jnp.asarray(DEPTH), H0, A, RE, RHO, G,
-        float(DEPTH.max()), jnp.asarray(1.0), cfg=cfg, use_offset=False,
+        jnp.asarray(math.log(E)), jnp.asarray([theta, 0.0, 0.0]), anc, jnp.asarray(DEPTH), H0, A, RE, RHO, G,
+        float(DEPTH.max()), jnp.asarray(1.0), cfg=cfg,
     )
     assert np.all(np.asarray(out.result) == RESULTS.successful)
     E_t = E * math.exp(theta)
@@ -64,8 +64,8 @@ def test_offset_column_matches_solve():
     dscale = float(DEPTH.max())
     t1 = 0.01
     F, J, _ = _fit._model(
-        jnp.asarray(math.log(E)), jnp.asarray([0.0, t1]), anc, jnp.asarray(DEPTH), H0, A, RE, 0.0, G, dscale,
-        jnp.asarray(1.0), cfg=cfg, use_offset=True,
+        jnp.asarray(math.log(E)), jnp.asarray([0.0, t1, 0.0]), anc, jnp.asarray(DEPTH), H0, A, RE, 0.0, G, dscale,
+        jnp.asarray(1.0), cfg=cfg,
     )
 
     def forces(shift):
@@ -123,7 +123,7 @@ def test_warm_batch_lanes_that_fall_back_to_the_cold_start(anchor):
     # them. Lanes: a good warm start, no warm start (the refined guess), and a garbage
     # warm start that must fail and go on to the cold start's base problems (its
     # evaluations exceed the warm budget). Each must give `solve`'s force.
-    cfg, (out_a, delta_a, G_a) = anchor
+    cfg, (out_a, delta_a, G_a, _) = anchor
     pick = np.array([3, 10, 20])
     x_w = np.asarray(out_a.x)[pick].copy()
     x_w[2] = 5.0 * x_w[2] + 1.0
