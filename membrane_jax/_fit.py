@@ -662,15 +662,17 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
         return done | ((state.num_steps > 0) & small), result
 
 
-def _lm_core(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, tol, *,
-             cfg, max_steps, outer_axis=None):
+def _lm_core(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0, tol,
+             verify, *, cfg, max_steps, outer_axis=None):
     """Levenberg-Marquardt on `theta = (log(E/E_a), delta/dscale, lp)` (`_model`) from
     `theta0`; one XLA program. `theta_a` is the anchor's point (where its first
     evaluation is free; elsewhere every point starts from the anchor's tangent; NaN: no
     point is the anchor's). `free` (3,) is 1 for a fitted component and 0 for one held
     at its start (the offset or pre-stretch of a fit that does not fit them; `E` in a
-    profile; everything in a cold-start sequence): as data, as is the tolerance `tol`
-    on `theta`, so every such fit is the same program."""
+    profile; everything in a cold-start sequence): as data, as are the tolerance `tol`
+    on `theta` and `verify` (whether the final point gets `solve`'s checks, or keeps
+    the unverified codes: an anchor is checked by the evaluations that use it), so
+    every such fit is the same program."""
 
     def fn(y, _):
         theta = y["theta"]
@@ -689,8 +691,12 @@ def _lm_core(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, r
     # that of the accepted point before it (its `step` returns the previous aux), so
     # the forces, Jacobian and anchor would lag one accepted step behind `E`.
     F, J, (curve, delta, G, lp), _ = out.state.aux
-    codes = curve_check(cfg, a / Re * jnp.ones_like(delta), delta, G * jnp.ones_like(delta), curve,
-                        lp * jnp.ones_like(delta))
+    def check():
+        codes = curve_check(cfg, a / Re * jnp.ones_like(delta), delta, G * jnp.ones_like(delta), curve,
+                            lp * jnp.ones_like(delta))
+        return codes.astype(curve.result.dtype)
+
+    codes = jax.lax.cond(verify, check, lambda: curve.result)
     curve = eqx.tree_at(lambda c: c.result, curve, codes)
     return (out.value["theta"], F, J, (curve, delta, G, lp), out.result == optx.RESULTS.successful,
             out.stats["num_steps"])
@@ -702,14 +708,14 @@ _lm_program = _programs.persistent(jax.jit(_lm_core, static_argnames=_STATIC), s
 
 
 def _lm_program_batch_traced(theta0, theta_a, free, logE, anchor, depth, force, sw, h0, a, Re, rho, g, dscale, lp0,
-                             tol, *, cfg, max_steps):
+                             tol, verify, *, cfg, max_steps):
     """`_lm_program` for many curves at once (leading axis of every argument but
-    `free, a, Re, rho, g, lp0, tol`): a `vmap` over curves whose solver branches are
+    `free, a, Re, rho, g, lp0, tol, verify`): a `vmap` over curves whose solver branches are
     taken for all curves together; each curve converges (or not) on its own."""
     core = functools.partial(_lm_core, cfg=cfg, max_steps=max_steps, outer_axis=CURVES)
-    axes = (0, 0, None, 0, 0, 0, 0, 0, 0, None, None, None, None, 0, None, None)
+    axes = (0, 0, None, 0, 0, 0, 0, 0, 0, None, None, None, None, 0, None, None, None)
     return jax.vmap(core, in_axes=axes, axis_name=CURVES)(theta0, theta_a, free, logE, anchor, depth, force, sw,
-                                                          h0, a, Re, rho, g, dscale, lp0, tol)
+                                                          h0, a, Re, rho, g, dscale, lp0, tol, verify)
 
 
 _lm_program_batch = _programs.persistent(jax.jit(_lm_program_batch_traced, static_argnames=_STATIC),
@@ -722,23 +728,21 @@ def _curve_config(contact: str, n_segments: int, rtol: float, wrinkling: str = "
 
 def _sequential_curve(cfg, d, E, h0, a, Re, rho, g, *, verify=True, lp=1.0):
     """The roots of every point (`d`, m) at modulus `E` (Pa) and pre-stretch `lp`, each
-    from the cold start, verified with `solve`'s checks: the anchor
+    from the cold start (with `verify`, checked as `solve` checks its roots): the anchor
     `(CurveOutput, delta, G, prestretch)` of the warm-started evaluations. Run by the LM
     program with no parameter free (its first evaluation, from a `cold_anchor`), so
-    that it is the program the fit runs next (`verify` is kept for the callers: the
-    roots are always verified)."""
-    del verify
+    that it is the program the fit runs next."""
     n = np.size(d)
     nan = np.full(3, np.nan)
     _, _, _, anchor, _, _ = _lm_program(
         np.zeros(3), nan, np.zeros(3), np.float64(math.log(E)), cold_anchor(n, cfg.mesh.n_unknowns),
         np.asarray(d, np.float64), np.zeros(n), np.ones(n), np.float64(h0), np.float64(a), np.float64(Re),
-        np.float64(rho), np.float64(g), np.float64(np.max(d)), np.float64(lp), np.float64(1e-8), cfg=cfg,
-        max_steps=_STEPS_PER_ANCHOR)
+        np.float64(rho), np.float64(g), np.float64(np.max(d)), np.float64(lp), np.float64(1e-8),
+        np.bool_(verify), cfg=cfg, max_steps=_STEPS_PER_ANCHOR)
     return anchor
 
 
-def _sequences(cfg, d, E, h0, a, Re, rho, g):
+def _sequences(cfg, d, E, h0, a, Re, rho, g, verify):
     """`_sequential_curve` of many curves at once (`d` (K, m), `E`, `h0` (K,)), by the
     vectorized LM program."""
     k, n = np.shape(d)
@@ -749,7 +753,7 @@ def _sequences(cfg, d, E, h0, a, Re, rho, g):
         jax.tree_util.tree_map(rows, cold_anchor(n, cfg.mesh.n_unknowns)), np.asarray(d, np.float64),
         np.zeros((k, n)), np.ones((k, n)), np.asarray(h0, np.float64), np.float64(a), np.float64(Re),
         np.float64(rho), np.float64(g), np.max(d, axis=1).astype(np.float64), np.float64(1.0), np.float64(1e-8),
-        cfg=cfg, max_steps=_STEPS_PER_ANCHOR)
+        np.bool_(verify), cfg=cfg, max_steps=_STEPS_PER_ANCHOR)
     return anchor
 
 
@@ -920,7 +924,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
         theta0 = np.array([0.0, delta / dscale, 0.0])
         theta, Fm, J, new_anchor, conv, steps = _lm_program(
             theta0, theta0, free, logE, anchor, args[0], jnp.asarray(F_pad), jnp.asarray(sw_pad), *args[1:],
-            np.float64(lp_cur), np.float64(tol), cfg=cfg, max_steps=min(_STEPS_PER_ANCHOR, max_steps))
+            np.float64(lp_cur), np.float64(tol), np.bool_(True), cfg=cfg, max_steps=min(_STEPS_PER_ANCHOR, max_steps))
         iterations += int(steps)
         budget -= int(steps)
         theta = np.asarray(theta)
@@ -1319,7 +1323,8 @@ def _held_fit(d, F, w, warm, E_held, *, h0, contact, a, Re, rho, g, depth_offset
     theta, Fm, _, new_anchor, conv, _ = _lm_program(
         theta0, theta_a, free, np.float64(math.log(E_held)), jax.tree_util.tree_map(np.asarray, warm["anchor"]),
         jnp.asarray(d_pad), jnp.asarray(F_pad), jnp.asarray(sw_pad), h0, a, Re, rho, g, dscale, np.float64(lp_a),
-        np.float64(tol), cfg=_curve_config(contact, warm["seg"], solve_rtol, wrinkling), max_steps=max_steps)
+        np.float64(tol), np.bool_(True), cfg=_curve_config(contact, warm["seg"], solve_rtol, wrinkling),
+        max_steps=max_steps)
     theta = np.asarray(theta)
     codes = np.asarray(new_anchor[0].result)[:n]
     ok = bool(conv) and bool(np.all(codes[w[order] > 0] == RESULTS.successful)) and bool(np.all(np.isfinite(theta)))
@@ -1435,7 +1440,8 @@ def _bootstrap_interval(res: FitResult, raw: dict, w: np.ndarray, info: dict, kw
         theta, _, _, new_anchor, conv, _ = _lm_program_batch(
             tile(th), tile(th), _free(depth_offset, fit_prestretch), tile(math.log(warm["E"])), anchor_b,
             tile(d_pad), jnp.asarray(F_pad), tile(sw_pad), tile(kw["h0"]), kw["a"], kw["Re"], kw["rho"], kw["g"],
-            tile(dscale), np.float64(warm["lp"]), np.float64(kw["tol"]), cfg=cfg, max_steps=2 * _STEPS_PER_ANCHOR)
+            tile(dscale), np.float64(warm["lp"]), np.float64(kw["tol"]), np.bool_(True), cfg=cfg,
+            max_steps=2 * _STEPS_PER_ANCHOR)
         theta, conv = np.asarray(theta), np.asarray(conv)
         codes = np.asarray(new_anchor[0].result)[:, :n]
         ok = conv & np.all((codes == RESULTS.successful) | ~used[order][None, :], axis=1)
@@ -1820,7 +1826,8 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
         for part, padded in _chunks(idx):
             d_ref = np.stack([prep[i]["d_ref"] for i in padded])
             h0 = np.array([prep[i]["h0"] for i in padded])
-            out = jax.device_get(_sequences(cfg, d_ref, np.full(len(padded), _E_REF), h0, a, Re, 0.0, 0.0)[0])
+            out = jax.device_get(_sequences(cfg, d_ref, np.full(len(padded), _E_REF), h0, a, Re, 0.0, 0.0,
+                                            verify=not gravity)[0])
             delta = d_ref / Re
             for k, i in enumerate(part):
                 ref_out[i] = (take(out, k), seg_ref, delta[k])
@@ -1855,7 +1862,7 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
             h0 = np.array([prep[i]["h0"] for i in padded])
             d_pad = np.stack([prep[i]["d_pad"] for i in padded])
             if need_anchor:
-                anchor = _sequences(cfg, d_pad, E, h0, a, Re, rho, g)
+                anchor = _sequences(cfg, d_pad, E, h0, a, Re, rho, g, verify=False)
             else:
                 anchors = [start[i][2] for i in padded]
                 anchor = jax.tree_util.tree_map(lambda *v: np.stack([np.asarray(x) for x in v]), *anchors)
@@ -1865,7 +1872,7 @@ def _fit_many(curves: dict[int, dict], *, contact, a, Re, rho, g, depth_offset, 
                 theta0, theta0, _free(depth_offset, False), np.log(E), anchor, jnp.asarray(d_pad),
                 jnp.asarray(np.stack([prep[i]["F_pad"] for i in padded])),
                 jnp.asarray(np.stack([prep[i]["sw"] for i in padded])), jnp.asarray(h0), a, Re, rho, g,
-                np.asarray([prep[i]["dscale"] for i in padded]), np.float64(1.0), np.float64(tol),
+                np.asarray([prep[i]["dscale"] for i in padded]), np.float64(1.0), np.float64(tol), np.bool_(True),
                 cfg=cfg, max_steps=min(_STEPS_PER_ANCHOR, max_steps))
             theta, Fm, J, conv, steps = (np.asarray(v) for v in (theta, Fm, J, conv, steps))
             codes_all = np.asarray(new_anchor[0].result)
