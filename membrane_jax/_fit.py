@@ -829,7 +829,7 @@ def _one_fit(d, F, w, *, h0, contact, a, Re, rho, g, depth_offset, E0, absolute_
     an earlier fit of the same depths (its point and roots), where this fit starts
     (a reweighted refit: no cold-start sequence)."""
     n = d.size
-    # Sorted by depth: the cold-start sequence warm-starts each point from the last.
+    # Sorted by depth and padded to the bucket (`_sorted_setup`), as the LM program takes them.
     order, d_pad, F_pad, sw_pad = _sorted_setup(d, F, w)
     inverse = np.argsort(order)
     d, F, w = d[order], F[order], w[order]
