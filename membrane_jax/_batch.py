@@ -42,9 +42,6 @@ FIRST_INTEGRAL_TOL = 1e-6
 # estimated by two half steps) may be this multiple of `rtol`: measured against
 # solve_bvp, the force's relative error is 30-1000x below this estimate.
 DISCRETISATION_FACTOR = 10.0
-# Lanes per compiled chunk: one of `WIDTHS` (see `_programs.WIDTHS`), at most `CHUNK`.
-WIDTHS = _programs.WIDTHS
-CHUNK = WIDTHS[-1]
 # Above this many segments, chunks have one lane each (one hard lane would hold the
 # others in lockstep, and such cases are few).
 SINGLE_LANE_ABOVE = 1024
@@ -126,25 +123,19 @@ warm_batch = _programs.persistent(jax.jit(_warm_batch, static_argnums=(0, 1)), s
 _refined_x_jit = _programs.persistent(jax.jit(_refined_x, static_argnums=0), static_argnums=(0,))
 
 
-width_for = _programs.width_for
-chunk_plan = _programs.chunk_plan
-
-
 def _chunks(n: int, N: int, n_devices: int = 1):
-    """`(start, stop, size)` of each chunk: at most `CHUNK` lanes per device (one above
-    `SINGLE_LANE_ABOVE` segments), each device's share padded to one of `WIDTHS`."""
-    if N > SINGLE_LANE_ABOVE:
-        widths = (1,)
-    else:
-        widths = WIDTHS
+    """`(start, stop, size)` of each chunk: each device's share padded to one of the
+    batched programs' widths (`_programs.WIDTHS`; one lane above `SINGLE_LANE_ABOVE`
+    segments)."""
+    widths = (1,) if N > SINGLE_LANE_ABOVE else _programs.WIDTHS
     if n_devices == 1:
-        yield from chunk_plan(n, widths)
+        yield from _programs.chunk_plan(n, widths)
         return
     width = widths[-1] * n_devices
     for start in range(0, n, width):
         stop = min(n, start + width)
         lanes = -(-(stop - start) // n_devices)
-        yield start, stop, n_devices * width_for(lanes, widths)
+        yield start, stop, n_devices * _programs.width_for(lanes, widths)
 
 
 def local_devices(devices=None) -> tuple:

@@ -114,16 +114,16 @@ def _point(cfg: CurveConfig, a, delta, G, lp, x_w, scale_w, pressure_w, use):
     )
 
 
-def curve_batch(cfg: CurveConfig, verify: bool, sequential: bool, a, delta, G, warm=None, outer_axis=None,
+def curve_batch(cfg: CurveConfig, verify: bool, a, delta, G, warm=None, outer_axis=None,
                 prestretch=None):
     """Points of force-depth curves with their derivatives (the fit's model).
 
     Lanes `(a, delta, G, prestretch)` (nondimensional, 1-D; `prestretch` default 1). `warm`: `(x, scales, factors, use)`,
-    batched, a root to start each lane from (where `use`); otherwise (and with
-    `sequential`, kept for the fit's interface) every lane starts cold. With `verify`,
+    batched, a root to start each lane from (where `use`); otherwise every lane starts
+    cold. With `verify`,
     the points get `solve`'s checks (`curve_check`). Calls with and without `warm`
     run the same program."""
-    del sequential, outer_axis
+    del outer_axis
     if warm is None:
         n, m = jnp.shape(a)[0], cfg.mesh.n_unknowns
         warm = (jnp.zeros((n, m)), (jnp.ones((n, 5)), jnp.ones(n)), jnp.zeros(n), jnp.zeros(n, bool))

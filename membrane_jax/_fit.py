@@ -600,7 +600,7 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, t
                         jnp.broadcast_to(lp - lp_a, delta.shape)], axis=-1)
         x_w = out_a.x + jnp.einsum("nmk,nk->nm", out_a.dx, dp)
         warm = (x_w, out_a.scales, out_a.factors, use)
-        return curve_batch(cfg, False, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis,
+        return curve_batch(cfg, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis,
                            prestretch=lp * ones)
 
     if theta_a is None:
@@ -623,8 +623,8 @@ def _free(depth_offset: bool, fit_prestretch: bool) -> np.ndarray:
 
 
 def _columns(depth_offset: bool, fit_prestretch: bool) -> list[int]:
-    """The columns of the model's Jacobian that a fit's parameters are."""
-    return [0] + ([1] if depth_offset else []) + ([2] if fit_prestretch else [])
+    """The columns of the model's Jacobian that a fit's parameters are (the free ones)."""
+    return [int(i) for i in np.flatnonzero(_free(depth_offset, fit_prestretch))]
 
 
 def cold_anchor(n: int, n_unknowns: int):

@@ -213,13 +213,8 @@ def decay_number(a, delta, G, T0=0.0) -> onp.ndarray:
     a, delta, G, T0 = (
         onp.asarray(v, dtype=onp.float64).reshape(-1) for v in onp.broadcast_arrays(a, delta, G, T0)
     )
-    parts = []
-    for start, stop, width in _programs.chunk_plan(a.size):
-        def pad(v, start=start, stop=stop, width=width):
-            return onp.concatenate([v[start:stop], onp.full(width - (stop - start), v[stop - 1])])
-
-        k = _decay_number(pad(a), pad(delta), pad(G), pad(T0))
-        parts.append(onp.asarray(k)[: stop - start])
+    parts = [onp.asarray(_decay_number(*chunk))[: stop - start]
+             for start, stop, chunk in _programs.padded_chunks(a.size, a, delta, G, T0)]
     return onp.concatenate(parts) if parts else onp.zeros(0)
 
 

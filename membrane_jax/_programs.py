@@ -79,6 +79,17 @@ def chunk_plan(n: int, widths: tuple[int, ...] = WIDTHS):
         start = stop
 
 
+def padded_chunks(n: int, *arrays):
+    """`(start, stop, chunk)` per chunk of `chunk_plan(n)`: `chunk` the arrays' lanes
+    `start:stop` (leading axis), padded to the chunk's width by repeating the last (in
+    NumPy for NumPy arrays: no device operations, nothing to compile)."""
+    xp = np if all(isinstance(v, np.ndarray) for v in arrays) else jax.numpy
+    for start, stop, width in chunk_plan(n):
+        pad = width - (stop - start)
+        yield start, stop, [xp.concatenate([v[start:stop], xp.repeat(v[stop - 1 : stop], pad, axis=0)])
+                            for v in arrays]
+
+
 # In this process: key -> (callable on flat leaves, output structure), or None where
 # the program could not be exported.
 _loaded: dict[str, tuple[Callable, jax.tree_util.PyTreeDef] | None] = {}
@@ -111,6 +122,14 @@ def program_dir() -> str | None:
 
 def _is_concrete(leaf) -> bool:
     return not isinstance(leaf, jax.core.Tracer)
+
+
+def _strong(leaf):
+    """`leaf` as a strong-typed array: the JAX array it is, or a NumPy one (a weak-typed
+    JAX array, a Python scalar in practice, is copied to NumPy: no device operation)."""
+    if isinstance(leaf, jax.Array) and not leaf.weak_type:
+        return leaf
+    return np.asarray(leaf, dtype=np.result_type(leaf))
 
 
 def _platform(leaves) -> str:
@@ -218,9 +237,6 @@ def persistent(fn: Callable, static_argnums: Sequence[int] = (), static_argnames
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
-        directory = program_dir()
-        if directory is None:
-            return fn(*args, **kwargs)
         static = (
             tuple((i, args[i]) for i in static_argnums if i < len(args)),
             {k: kwargs[k] for k in static_argnames if k in kwargs},
@@ -233,19 +249,24 @@ def persistent(fn: Callable, static_argnums: Sequence[int] = (), static_argnames
         leaves, in_def = jax.tree_util.tree_flatten(dyn)
         if not all(_is_concrete(v) for v in leaves):
             return fn(*args, **kwargs)
-        platform = _platform(leaves)
-        key = _key(fn, static, in_def, leaves, platform)
-        keys.add(key)
-        if key not in _loaded:
-            _loaded[key] = _obtain(fn, static, in_def, leaves, platform, os.path.join(directory, key + _SUFFIX))
-        entry = _loaded[key]
+        # Strong-typed inputs, as the exported program takes them, whether or not it
+        # runs: a weak-typed array (e.g. `jnp.asarray(1.0)`) or a Python scalar where
+        # another call passes a NumPy one would make `jit` trace and compile it again.
+        arrays = [_strong(v) for v in leaves]
+        directory = program_dir()
+        entry = None
+        if directory is not None:
+            platform = _platform(arrays)
+            key = _key(fn, static, in_def, arrays, platform)
+            keys.add(key)
+            if key not in _loaded:
+                path = os.path.join(directory, key + _SUFFIX)
+                _loaded[key] = _obtain(fn, static, in_def, arrays, platform, path)
+            entry = _loaded[key]
         if entry is None:
-            return fn(*args, **kwargs)
+            dyn_args, dyn_kwargs = jax.tree_util.tree_unflatten(in_def, arrays)
+            return fn(*_merge(static[0], static[2], dyn_args), **static[1], **dyn_kwargs)
         program, out_def = entry
-        # As the exported program's inputs: strong types (a weak-typed array, e.g.
-        # `jnp.asarray(1.0)`, would make `jit` trace and compile the call again).
-        arrays = [(jax.numpy.asarray(v, dtype=v.dtype) if v.weak_type else v) if isinstance(v, jax.Array)
-                  else np.asarray(v, dtype=np.result_type(v)) for v in leaves]
         return jax.tree_util.tree_unflatten(out_def, program(*arrays))
 
     def cache_size() -> int:

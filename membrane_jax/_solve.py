@@ -138,13 +138,8 @@ def _padded(fn, n, mesh, *arrays):
     """`fn(mesh, *arrays)` on the lanes in chunks of the batched programs' widths
     (`_programs.chunk_plan`, each padded by repeating its last lane), so that batches
     of any size share a few programs; the padding is cut off."""
-    arrays = [jnp.asarray(v) for v in arrays]
-    parts = []
-    for start, stop, width in _programs.chunk_plan(n):
-        pad = width - (stop - start)
-        chunk = [jnp.concatenate([v[start:stop], jnp.repeat(v[stop - 1 : stop], pad, axis=0)])
-                 for v in arrays]
-        parts.append(jax.tree_util.tree_map(lambda v, k=stop - start: v[:k], fn(mesh, *chunk)))
+    parts = [jax.tree_util.tree_map(lambda v, k=stop - start: v[:k], fn(mesh, *chunk))
+             for start, stop, chunk in _programs.padded_chunks(n, *map(jnp.asarray, arrays))]
     return jax.tree_util.tree_map(lambda *v: jnp.concatenate(v), *parts)
 
 

@@ -23,12 +23,10 @@ sys.path.insert(0, _ROOT)
 # still fail its test). Both are set here, before equinox and JAX are imported; set
 # MEMBRANE_JAX_TEST_CACHE to "" to switch the cache off, or to another directory.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
-_CACHE = os.environ.get(
-    "MEMBRANE_JAX_TEST_CACHE", os.path.join(_ROOT, ".pytest_cache", "jax_compilation_cache")
-)
-
 import jax  # noqa: E402
 import pytest  # noqa: E402
+
+from helpers import TEST_CACHE as _CACHE  # noqa: E402 (no JAX import there)
 
 if _CACHE:
     jax.config.update("jax_compilation_cache_dir", _CACHE)

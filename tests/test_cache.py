@@ -502,3 +502,38 @@ def test_two_processes_export_one_program_at_once(tmp_path):
     assert len(program_files(directory)) == 1 and not list(Path(directory).glob(".tmp-*"))
     reader = run_program(child_env(tmp_path, MEMBRANE_JAX_CACHE_DIR=str(tmp_path / "cache")))
     assert reader["traced"] == writers[0]["traced"] - 1
+
+
+@pytest.mark.parametrize("cache", ["on", "off"])
+def test_scalars_of_any_type_run_one_compiled_program(cache):
+    """A kept program called with the same values as a Python float, a NumPy scalar and
+    a weak-typed JAX scalar compiles once, with the cache on and off (a weak-typed
+    input made `jit` trace and compile the whole program again)."""
+    import jax.monitoring
+    import jax.numpy as jnp
+    from membrane_jax import _programs
+
+    def scaled(x, s):
+        return x * s
+
+    scaled.__qualname__ = f"scaled_{cache}_{time.time_ns()}"  # a program of its own
+    program = _programs.persistent(jax.jit(scaled))
+    enabled = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", cache == "on")
+    events = []
+
+    def record(event, duration, **kwargs):
+        if event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/backend_compile_duration"):
+            events.append((event, kwargs.get("fun_name")))
+
+    try:
+        assert (_programs.program_dir() is not None) == (cache == "on")
+        np.testing.assert_array_equal(program(np.ones(3), 2.0), 2.0)
+        scalars = (np.float64(2.0), jnp.asarray(2.0), 2.0)
+        jax.monitoring.register_event_duration_secs_listener(record)
+        for s in scalars:
+            np.testing.assert_array_equal(program(np.ones(3), s), 2.0)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(record)
+        jax.config.update("jax_enable_compilation_cache", enabled)
+    assert events == []

@@ -111,3 +111,27 @@ def test_grad_runs_the_programs_solve_compiled():
     forward = {n for n in names["solve"] if "batch" in n}  # the batch driver's programs
     assert forward, names["solve"]
     assert not forward & set(names["grad"]), names["grad"]
+
+
+def test_a_batch_across_chunks_is_its_lanes_solved_apart():
+    """20 depths on one mesh run as two chunks of 16 lanes (the second padded): each
+    lane's force, profile and `jacfwd` derivative equal those of the same depths solved
+    as batches of their own chunk's lanes (the chunks are cut and joined lane for lane)."""
+    depth = np.linspace(1e-3, 8e-3, 20)
+    kw = dict(E=1e6, h0=1e-3, n_segments=32, rtol=1e-8)
+
+    def forces(d):
+        return mj.solve(depth=d, **kw).force
+
+    parts = (slice(0, 16), slice(16, 20))
+    J = np.diag(np.asarray(jax.jacfwd(forces)(depth)))
+    full = mj.solve(depth=depth, profiles=True, **kw)
+    assert bool(np.all(np.asarray(full.success)))
+    assert np.all(J > 0.0)
+    for part in parts:
+        alone = mj.solve(depth=depth[part], profiles=True, **kw)
+        np.testing.assert_array_equal(np.asarray(full.force)[part], np.asarray(alone.force))
+        for name in ("r", "z", "T_s"):
+            np.testing.assert_array_equal(np.asarray(getattr(full.profiles, name))[part],
+                                          np.asarray(getattr(alone.profiles, name)))
+        np.testing.assert_array_equal(J[part], np.diag(np.asarray(jax.jacfwd(forces)(depth[part]))))

@@ -130,7 +130,7 @@ def test_warm_batch_lanes_that_fall_back_to_the_cold_start(anchor):
     scales, factors = jax.tree_util.tree_map(lambda v: np.asarray(v)[pick], (out_a.scales, out_a.factors))
     use = jnp.asarray([True, False, True])
     ones = np.ones(3)
-    out = curve_batch(cfg, True, False, jnp.asarray(A / RE * ones), jnp.asarray(np.asarray(delta_a)[pick]),
+    out = curve_batch(cfg, True, jnp.asarray(A / RE * ones), jnp.asarray(np.asarray(delta_a)[pick]),
                       jnp.asarray(float(G_a) * ones), (jnp.asarray(x_w), scales, factors, use))
     assert np.all(np.asarray(out.result) == RESULTS.successful)
     assert int(np.asarray(out.evals)[2]) > int(np.asarray(out.evals)[0])
