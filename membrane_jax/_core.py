@@ -509,7 +509,8 @@ class Step(eqx.Module):
     failed: Array
 
 
-def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 / 256.0, trials: int = 5):
+def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 / 256.0, trials: int = 5,
+                keep_factors: bool = False):
     """One Newton step on `f` from `y`, damped by the natural monotonicity test.
 
     The Jacobian is linearised and factored once (`blocks_from_jvp`, `factor`); trial
@@ -518,7 +519,7 @@ def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 /
     `lam` quartered otherwise. Converged when a full step's simplified correction is
     below `atol`; the simplified correction is then applied too.
 
-    **Returns:** `(new_y, Step)`."""
+    **Returns:** `(new_y, Step)`, and the Jacobian's `Factors` at `y` with `keep_factors`."""
     fy, blocks = jacobian_blocks(f, y, n_segments)
     factors = factor(*blocks)
     dy = solve_factored(factors, fy)
@@ -543,13 +544,14 @@ def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 /
     converged = ok & (lam == 1.0) & (sbar <= atol)
     already = finite & (size <= 0.01 * atol)
     new_y = jnp.where(converged, trial - dbar, jnp.where(ok, trial, y))
-    return new_y, Step(
+    step = Step(
         size=size,
         damping=jnp.where(ok, lam, damping),
         evaluations=1 + n_trials,
         converged=converged | already,
         failed=~ok & ~already,
     )
+    return (new_y, step, factors) if keep_factors else (new_y, step)
 
 
 def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differentiable: bool = False):
@@ -599,6 +601,28 @@ def _root_at_jvp(mesh, primals, tangents):
     _, d_residual = jax.jvp(lambda p: residual(x, (mesh, p)), (problem,), (d_problem,))
     _, blocks = jacobian_blocks(lambda v: residual(v, (mesh, problem)), x, mesh.n_segments)
     factors = factor(*blocks)
+    return x, -solve_factored(factors, d_residual)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def root_with_factors(mesh: Mesh, problem: Problem, x: Array, factors: Factors) -> Array:
+    """`root_at` with the Jacobian's `factors` given: those of the last Newton step
+    (`continue_to_target(..., keep_factors=True)`), taken at the iterate before the
+    root. That step ended with a simplified correction below `tol`, so the iterate was
+    within about `sqrt(tol)` of the root (Newton's quadratic convergence; ~3e-6 in the
+    scaled unknowns at the fit's `tol` of 1e-11), and so is the derivative's relative
+    error; it costs no Jacobian of its own. For the fit's model, whose Jacobian steers
+    Levenberg-Marquardt and gives the standard errors (the root itself stays
+    `tol`-exact)."""
+    del factors
+    return x
+
+
+@root_with_factors.defjvp
+def _root_with_factors_jvp(mesh, primals, tangents):
+    problem, x, factors = primals
+    d_problem = tangents[0]
+    _, d_residual = jax.jvp(lambda p: residual(x, (mesh, p)), (problem,), (d_problem,))
     return x, -solve_factored(factors, d_residual)
 
 
@@ -743,7 +767,8 @@ class Continuation(eqx.Module):
 
 
 def continue_to_target(
-    mesh: Mesh, target: Problem, x_direct: Array, x_start: Array, delta_start, tol, budget: Budget
+    mesh: Mesh, target: Problem, x_direct: Array, x_start: Array, delta_start, tol, budget: Budget,
+    keep_factors: bool = False,
 ):
     """Predictor-corrector continuation from the easy problem to `target`.
 
@@ -756,7 +781,9 @@ def continue_to_target(
     flat loop of damped Newton steps (`damped_step`): a lane of a batch never waits
     inside a nested loop. One lane; not differentiated.
 
-    **Returns:** `(x, status, evaluations, max_alpha)` with status 1 done, 2 failed.
+    **Returns:** `(x, status, evaluations, max_alpha)` with status 1 done, 2 failed;
+    with `keep_factors` also the `Factors` of the last Newton step's Jacobian (for
+    `root_with_factors`).
     """
     N = mesh.n_segments
     one = jnp.ones((), x_direct.dtype)
@@ -765,14 +792,17 @@ def continue_to_target(
     )
     x_thin = pack(nodes, P0, rho, target)
 
-    def cond(c: Continuation):
+    def cond(carry):
+        c = carry[0] if keep_factors else carry
         return (c.status == _RUNNING) & (c.steps < budget.max_steps)
 
-    def body(c: Continuation):
+    def body(carry):
+        c = carry[0] if keep_factors else carry
         problem = path_problem(target, c.s_try, delta_start)
         at_target = c.s_try >= 1.0
         tol_here = jnp.where(at_target, tol, budget.path_tol)
-        x_new, step = damped_step(lambda v: residual(v, (mesh, problem)), c.it, c.damping, tol_here, N)
+        x_new, step, factors = damped_step(lambda v: residual(v, (mesh, problem)), c.it, c.damping, tol_here, N,
+                                           keep_factors=True)
         iterations = c.iterations + 1
         ok = step.converged & jnp.all(jnp.isfinite(x_new))
         finished = ok | step.failed | (iterations >= budget.newton_steps)
@@ -803,7 +833,7 @@ def continue_to_target(
         def pick(after, during):
             return jnp.where(finished, after, during)
 
-        return Continuation(
+        out = Continuation(
             it=pick(it_next, x_new),
             s_try=pick(s_next, c.s_try),
             damping=pick(jnp.ones_like(c.damping), step.damping),
@@ -820,6 +850,7 @@ def continue_to_target(
             steps=c.steps + finished.astype(c.steps.dtype),
             max_alpha=jnp.where(ok, jnp.maximum(c.max_alpha, jnp.abs(alpha0)), c.max_alpha),
         )
+        return (out, factors) if keep_factors else out
 
     # Every carry is derived from the (batched) inputs, so that `vmap` batches the loop
     # once instead of re-tracing it until the carry's batching settles.
@@ -842,8 +873,17 @@ def continue_to_target(
         steps=zi,
         max_alpha=z,
     )
-    out = jax.lax.while_loop(cond, body, init)
+    if keep_factors:
+        # Zeros of the factors' shapes, derived from `x_direct` (batched as it is).
+        f = lambda v: residual(v, (mesh, target))  # noqa: E731
+        shapes = jax.eval_shape(lambda v: factor(*jacobian_blocks(f, v, N)[1]), x_direct)
+        init = (init, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype) + z, shapes))
+        out, factors = jax.lax.while_loop(cond, body, init)
+    else:
+        out = jax.lax.while_loop(cond, body, init)
     status = jnp.where(out.status == _RUNNING, _FAILED, out.status)
+    if keep_factors:
+        return out.x, status, out.evaluations, out.max_alpha, factors
     return out.x, status, out.evaluations, out.max_alpha
 
 

@@ -4,8 +4,9 @@ Levenberg-Marquardt program).
 Every point is solved by the core's driver (`_core.continue_to_target`), started from a
 warm root where the caller has one (the previous evaluation's root, moved along its
 tangent) and otherwise from the cold start; its force and the derivatives with respect
-to `(delta, G, prestretch)` are the implicit derivative at the root (`_core.root_at`, the same
-derivative as `solve`'s). The mesh is fixed per call (`CurveConfig`, chosen by
+to `(delta, G, prestretch)` are the implicit derivative, through the factors of the
+Jacobian of the last Newton step (`_core.root_with_factors`: `solve`'s derivative to
+~3e-6 relative, without a Jacobian of its own at the root). The mesh is fixed per call (`CurveConfig`, chosen by
 the fit from its concrete data); `curve_check` verifies roots with `solve`'s checks.
 """
 
@@ -79,14 +80,17 @@ def _point(cfg: CurveConfig, a, delta, G, lp, x_w, scale_w, pressure_w, use):
     use = use & jnp.all(jnp.isfinite(moved))
     x_direct = jnp.where(use, moved, x_direct)
     tol = 0.1 * cfg.rtol
-    x, status, evals, max_alpha = _core.continue_to_target(
-        mesh, target, x_direct, x_start, delta_start, tol, _core.Budget()
+    x, status, evals, max_alpha, factors = _core.continue_to_target(
+        mesh, target, x_direct, x_start, delta_start, tol, _core.Budget(), keep_factors=True
     )
     converged = status == 1
+    x, factors = jax.lax.stop_gradient((x, factors))
 
     def edge(q):
+        # The derivative from the last Newton step's factors (`root_with_factors`): no
+        # Jacobian of its own, ~3e-6 relative.
         problem = eqx.tree_at(lambda p: p.prestretch, target.at(delta=q[0], G=q[1]), q[2])
-        root = _core.root_at(mesh, problem, jax.lax.stop_gradient(x))
+        root = _core.root_with_factors(mesh, problem, x, factors)
         return _core.edge_outputs(mesh, problem, root)[0], root
 
     q = jnp.stack([delta, G, lp])
