@@ -17,6 +17,7 @@ import csv
 import importlib
 import io
 import json
+import logging
 import math
 import os
 import sys
@@ -616,5 +617,31 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
 
 
+def entry() -> None:
+    """The `membrane-jax` console script: `main`, then a prompt exit with its code.
+
+    At exit JAX frees every compiled program and cache (its `atexit` clean-up): 0.6 s of
+    a 3.5 s warm `membrane-jax solve` on 2 cores, spent on nothing a finished command
+    needs. So once `main` has returned, pending device effects are awaited, logging and
+    the output streams are flushed, and the process ends with `os._exit`. Everything
+    the command writes (results, the compilation cache, exported programs) is written
+    and closed before `main` returns. A `jax.distributed` process (`--distributed`)
+    exits normally: it must tell its coordinator. An exception in `main` propagates as
+    usual."""
+    argv = sys.argv[1:]
+    code = main(argv)
+    if "--distributed" in argv:
+        sys.exit(code)
+    if "jax" in sys.modules:
+        sys.modules["jax"].effects_barrier()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`| head`): nothing more to say
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
