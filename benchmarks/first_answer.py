@@ -179,6 +179,11 @@ def child(name: str, result_path: str, curve: str | None) -> int:
     }
     with open(result_path, "w") as f:
         json.dump(result, f)
+    if name.startswith("cli-"):
+        # The console script's exit (`membrane_jax._cli.entry`): no JAX clean-up.
+        from membrane_jax._cli import exit_promptly
+
+        exit_promptly(0)
     return 0
 
 

@@ -632,6 +632,11 @@ def entry() -> None:
     code = main(argv)
     if "--distributed" in argv:
         sys.exit(code)
+    exit_promptly(code)
+
+
+def exit_promptly(code: int) -> None:
+    """End the process with `code` without JAX's exit clean-up (see `entry`)."""
     if "jax" in sys.modules:
         sys.modules["jax"].effects_barrier()
     logging.shutdown()

@@ -796,3 +796,28 @@ def test_warmup_steps_run_the_default_cases(fake, fake_fit, monkeypatch):
     assert fake_fit.calls == [
         dict(n=20, last=pytest.approx(1e6 * 1e-3 * 6e-3), h0=1e-3, contact="stick")
     ]
+
+
+@pytest.mark.integration
+def test_console_script_exit_keeps_every_output_and_exit_code(tmp_path):
+    """The console script ends without JAX's exit clean-up (`_cli.entry`): what it
+    printed into a pipe and wrote to a file is all there, and its exit code is the
+    command's (0 solved; 2 bad input, with the error and no traceback)."""
+    import subprocess
+    import sys
+
+    from helpers import subprocess_env
+
+    out = tmp_path / "out.json"
+    cmd = [sys.executable, "-m", "membrane_jax._cli", "solve"]
+    env = subprocess_env()
+    env.pop("PYTHONUNBUFFERED", None)  # stdout into a pipe is block-buffered, as a user's is
+    done = subprocess.run([*cmd, "--json", "--out", str(out), "--depth", "4e-3"], capture_output=True,
+                          text=True, timeout=600, env=env, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    printed = json.loads(done.stdout)  # the pipe's buffer was flushed whole
+    assert printed == json.loads(out.read_text())
+    assert printed["success"] is True and printed["depth"] == 4e-3
+    bad = subprocess.run([*cmd, "--E", "-3"], capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
+    assert bad.returncode == 2
+    assert "error: E must be" in bad.stderr and "Traceback" not in bad.stderr
