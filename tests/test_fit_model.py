@@ -55,6 +55,30 @@ def test_forces_and_jacobian_match_solve(anchor, theta):
     assert np.max(np.abs(np.asarray(J)[:, 0] / np.asarray(F) - 1)) > 1e-3
 
 
+def test_standard_errors_match_a_difference_jacobian_of_solve():
+    # The fit's covariance is (J^T W J)^-1 with the noise given (`absolute_sigma`), J its
+    # model's implicit derivative (through the last Newton step's factors, ~3e-6). With
+    # gravity and an unknown offset (two columns), it must be the covariance of the
+    # Jacobian of `solve`'s forces by central differences at the fitted point.
+    off = 0.2e-3
+    F = solve_forces(E)
+    Fn = F * (1 + 0.02 * np.random.default_rng(7).standard_normal(F.size))
+    r = fit(DEPTH - off, Fn, H0, "stick", A, RE, RHO, G, sigma=0.02 * F, absolute_sigma=True, depth_offset=True)
+    assert r.success, r.message
+    d = DEPTH - off + r.depth_offset
+
+    def forces(Ei, di):
+        return np.asarray(mj.solve(Ei, H0, di, "stick", A, RE, RHO, G, n_segments=r.n_segments).force)
+
+    h, hd = 1e-3, 1e-6
+    J = np.stack([(forces(r.E * math.exp(h), d) - forces(r.E * math.exp(-h), d)) / (2 * h),
+                  (forces(r.E, d + hd) - forces(r.E, d - hd)) / (2 * hd)], axis=1)
+    cov = np.linalg.inv(J.T @ (r.weights[:, None] * J))
+    np.testing.assert_allclose(r.covariance, cov, rtol=1e-4)
+    assert r.E_stderr == pytest.approx(r.E * math.sqrt(cov[0, 0]), rel=1e-4)
+    assert r.depth_offset == pytest.approx(off, abs=3 * r.depth_offset_stderr)
+
+
 # Slow: 276 s measured in a 2-worker run, most of it compilation. The offset is also
 # checked by test_fit.py::test_depth_offset_recovered (slow) and the CLI's offset checks.
 @pytest.mark.slow
