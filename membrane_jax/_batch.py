@@ -176,11 +176,7 @@ def _run_chunked(batch, mesh, budget, tol, n_lanes: int, N: int, arrays, devices
 
     parts = []
     for start, stop, size in _chunks(n_lanes, N, n_dev):
-        def pad(v, start=start, stop=stop, size=size):
-            v = np.asarray(v)[start:stop]
-            return np.concatenate([v, np.repeat(v[-1:], size - (stop - start), axis=0)])
-
-        padded = [pad(v) for v in arrays]
+        padded = [_programs.pad_lanes(np.asarray(v), start, stop, size) for v in arrays]
         if n_dev == 1:
             outs = [jax.device_get(fn(tol, *padded))]
         else:

@@ -45,8 +45,7 @@ class CurveOutput(eqx.Module):
     `F`: force / (C Re); `dF` `(n, 3)`: its derivatives with respect to
     `(delta, G, prestretch)`; `x`: the scaled unknowns of the root, `dx` `(n, m, 3)`
     their derivatives; `scales`:
-    `(state scales (n, 5), pressure scales (n,))` of the unknowns; `factors`: unused
-    (kept so the fit's warm-start tuples keep their shape); `result`: a `RESULTS` code;
+    `(state scales (n, 5), pressure scales (n,))` of the unknowns; `result`: a `RESULTS` code;
     `evals`: residual evaluations. `F`, `dF`, `x`, `dx` are NaN where a point failed.
     """
 
@@ -55,7 +54,6 @@ class CurveOutput(eqx.Module):
     x: jax.Array
     dx: jax.Array
     scales: tuple
-    factors: jax.Array
     result: jax.Array
     evals: jax.Array
 
@@ -112,7 +110,6 @@ def _point(cfg: CurveConfig, a, delta, G, lp, x_w, scale_w, pressure_w, use):
         x=jnp.where(ok, root, nan),
         dx=jnp.where(ok, droot, nan),
         scales=(target.scale, target.pressure_scale),
-        factors=jnp.zeros(()),
         result=result,
         evals=evals + 1,
     )
@@ -122,7 +119,7 @@ def curve_batch(cfg: CurveConfig, verify: bool, a, delta, G, warm=None, outer_ax
                 prestretch=None):
     """Points of force-depth curves with their derivatives (the fit's model).
 
-    Lanes `(a, delta, G, prestretch)` (nondimensional, 1-D; `prestretch` default 1). `warm`: `(x, scales, factors, use)`,
+    Lanes `(a, delta, G, prestretch)` (nondimensional, 1-D; `prestretch` default 1). `warm`: `(x, scales, use)`,
     batched, a root to start each lane from (where `use`); otherwise every lane starts
     cold. With `verify`,
     the points get `solve`'s checks (`curve_check`). Calls with and without `warm`
@@ -130,13 +127,13 @@ def curve_batch(cfg: CurveConfig, verify: bool, a, delta, G, warm=None, outer_ax
     del outer_axis
     if warm is None:
         n, m = jnp.shape(a)[0], cfg.mesh.n_unknowns
-        warm = (jnp.zeros((n, m)), (jnp.ones((n, 5)), jnp.ones(n)), jnp.zeros(n), jnp.zeros(n, bool))
+        warm = (jnp.zeros((n, m)), (jnp.ones((n, 5)), jnp.ones(n)), jnp.zeros(n, bool))
     prestretch = jnp.ones_like(delta) if prestretch is None else jnp.broadcast_to(prestretch, jnp.shape(delta))
     return _curve_batch(cfg, bool(verify), a, delta, G, prestretch, warm)
 
 
 def _curve_batch_traced(cfg, verify, a, delta, G, lp, warm):
-    x_w, (scale_w, pressure_w), _, use = warm
+    x_w, (scale_w, pressure_w), use = warm
     out = jax.vmap(functools.partial(_point, cfg))(a, delta, G, lp, x_w, scale_w, pressure_w, use)
     if verify:
         out = eqx.tree_at(lambda o: o.result, out, curve_check(cfg, a, delta, G, out, lp))

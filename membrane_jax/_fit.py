@@ -10,16 +10,17 @@ Data flow:
    solve is needed; with gravity it is a guess within a factor of a few.
 3. Otherwise (gravity, or a depth offset) an optimistix Levenberg-Marquardt fit of
    `log E` (and optionally the offset) in one jitted program. With gravity the start
-   point comes from a gravity-free reference at `_GUESS_POINTS` depths and its
+   point comes from a gravity-free reference at `_GUESS_POINTS` depths (padded to the
+   data's bucket, so that it runs the fit's program) and its
    derivative in `G`: to first order `F = E A + B` with `B` independent of `E`, a
    linear least-squares guess (measured 0.7 % from the optimum on the paper's case).
    The roots of every point at the start point, each from the cold start, are the
-   *anchor*: every later evaluation solves all points as one batch, each Newton solve
-   started from the anchor's root moved along its tangent `dx/d(delta, G)` and using
-   the anchor's Jacobian factors (one to three residual evaluations, no Jacobian), the
-   cold start as fallback. The Jacobian `dF/dtheta` comes from implicit
-   differentiation at each root (`root_sensitivities`: fixed-step variational
-   equations, within 1e-8 of the exact ones), never from unrolled iterations. The
+   *anchor*: every later evaluation solves all points as one batch by the core's
+   driver, each started from the anchor's root moved along its tangent
+   `dx/d(delta, G, prestretch)` where the anchor is near (a Newton solve or two), cold
+   elsewhere. The Jacobian `dF/dtheta` is the implicit derivative at each root, through
+   the factors of the last Newton step's Jacobian (`_core.root_with_factors`, ~3e-6
+   relative), never from unrolled iterations. The
    point where the fit stops is re-verified with `solve`'s dense checks. The number
    of shooting segments is chosen once from concrete values and re-checked after
    convergence (a softer fitted modulus may need more). The reference and the anchor
@@ -599,7 +600,7 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, t
         dp = jnp.stack([delta - delta_a, jnp.broadcast_to(G - G_a, delta.shape),
                         jnp.broadcast_to(lp - lp_a, delta.shape)], axis=-1)
         x_w = out_a.x + jnp.einsum("nmk,nk->nm", out_a.dx, dp)
-        warm = (x_w, out_a.scales, out_a.factors, use)
+        warm = (x_w, out_a.scales, use)
         return curve_batch(cfg, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis,
                            prestretch=lp * ones)
 
@@ -634,7 +635,7 @@ def cold_anchor(n: int, n_unknowns: int):
     free), so a fit compiles one large program, not that and a sequence program."""
     z = np.zeros
     out = CurveOutput(F=z(n), dF=z((n, 3)), x=z((n, n_unknowns)), dx=z((n, n_unknowns, 3)),
-                      scales=(np.ones((n, 5)), np.ones(n)), factors=z(n),
+                      scales=(np.ones((n, 5)), np.ones(n)),
                       result=np.full(n, RESULTS.no_convergence, np.int64), evals=z(n, np.int32))
     return out, z(n), np.float64(0.0), np.float64(1.0)
 

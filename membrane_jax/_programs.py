@@ -79,15 +79,18 @@ def chunk_plan(n: int, widths: tuple[int, ...] = WIDTHS):
         start = stop
 
 
+def pad_lanes(v, start: int, stop: int, width: int):
+    """Lanes `start:stop` of `v` (leading axis) padded to `width` by repeating the last
+    (in NumPy for a NumPy array: no device operation, nothing to compile)."""
+    xp = np if isinstance(v, np.ndarray) else jax.numpy
+    return xp.concatenate([v[start:stop], xp.repeat(v[stop - 1 : stop], width - (stop - start), axis=0)])
+
+
 def padded_chunks(n: int, *arrays):
     """`(start, stop, chunk)` per chunk of `chunk_plan(n)`: `chunk` the arrays' lanes
-    `start:stop` (leading axis), padded to the chunk's width by repeating the last (in
-    NumPy for NumPy arrays: no device operations, nothing to compile)."""
-    xp = np if all(isinstance(v, np.ndarray) for v in arrays) else jax.numpy
+    `start:stop`, each padded to the chunk's width (`pad_lanes`)."""
     for start, stop, width in chunk_plan(n):
-        pad = width - (stop - start)
-        yield start, stop, [xp.concatenate([v[start:stop], xp.repeat(v[stop - 1 : stop], pad, axis=0)])
-                            for v in arrays]
+        yield start, stop, [pad_lanes(v, start, stop, width) for v in arrays]
 
 
 # In this process: key -> (callable on flat leaves, output structure), or None where

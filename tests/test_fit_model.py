@@ -143,19 +143,18 @@ def test_vectorized_gravity_batch_matches_single_fits():
 # Slow: 120 s measured in a 2-worker run, most of it compilation.
 @pytest.mark.slow
 def test_warm_batch_lanes_that_fall_back_to_the_cold_start(anchor):
-    # The warm batch computes the cold start's guesses only when a lane falls back to
-    # them. Lanes: a good warm start, no warm start (the refined guess), and a garbage
-    # warm start that must fail and go on to the cold start's base problems (its
-    # evaluations exceed the warm budget). Each must give `solve`'s force.
+    # Lanes: a good warm start, no warm start (the refined guess), and a garbage warm
+    # start whose direct attempt fails and goes on to the continuation (more
+    # evaluations). Each must give `solve`'s force.
     cfg, (out_a, delta_a, G_a, _) = anchor
     pick = np.array([3, 10, 20])
     x_w = np.asarray(out_a.x)[pick].copy()
     x_w[2] = 5.0 * x_w[2] + 1.0
-    scales, factors = jax.tree_util.tree_map(lambda v: np.asarray(v)[pick], (out_a.scales, out_a.factors))
+    scales = jax.tree_util.tree_map(lambda v: np.asarray(v)[pick], out_a.scales)
     use = jnp.asarray([True, False, True])
     ones = np.ones(3)
     out = curve_batch(cfg, True, jnp.asarray(A / RE * ones), jnp.asarray(np.asarray(delta_a)[pick]),
-                      jnp.asarray(float(G_a) * ones), (jnp.asarray(x_w), scales, factors, use))
+                      jnp.asarray(float(G_a) * ones), (jnp.asarray(x_w), scales, use))
     assert np.all(np.asarray(out.result) == RESULTS.successful)
     assert int(np.asarray(out.evals)[2]) > int(np.asarray(out.evals)[0])
     C = E * H0 / 3
