@@ -85,9 +85,16 @@ class LaneResult(eqx.Module):
     midpoints: jax.Array
 
 
+# The lane axis of the batched programs (`_core.any_lane`: a Newton step computes the
+# Jacobian only when a lane of the chunk needs one).
+LANES = "lanes"
+
+
 def _lane_cold(mesh, budget, tol, a, delta, G, prestretch, contact):
     target, x_direct, x_start, delta_start = _core.target_problem(mesh, a, delta, G, contact, prestretch)
-    x, status, evals, max_alpha = _core.continue_to_target(mesh, target, x_direct, x_start, delta_start, tol, budget)
+    x, status, evals, max_alpha = _core.continue_to_target(
+        mesh, target, x_direct, x_start, delta_start, tol, budget, lane_axis=LANES
+    )
     out, mid = _core.verify(mesh, target, x)
     out = eqx.tree_at(lambda o: o.max_alpha, out, jnp.maximum(out.max_alpha, max_alpha))
     return LaneResult(out, x, target.scale, target.pressure_scale, status, evals, mid)
@@ -96,7 +103,7 @@ def _lane_cold(mesh, budget, tol, a, delta, G, prestretch, contact):
 def _lane_warm(mesh, budget, tol, a, delta, G, prestretch, contact, scale, pressure_scale, x0):
     one = jnp.ones((), x0.dtype)
     problem = _core.Problem(a, delta, G, contact, one, scale, pressure_scale, prestretch)
-    x, ok, evals = _core.newton(mesh, problem, x0, tol, budget.newton_steps)
+    x, ok, evals = _core.newton(mesh, problem, x0, tol, budget.newton_steps, lane_axis=LANES)
     out, mid = _core.verify(mesh, problem, x)
     status = jnp.where(ok, 1, 2)
     return LaneResult(out, x, scale, pressure_scale, status, evals, mid)
@@ -104,13 +111,13 @@ def _lane_warm(mesh, budget, tol, a, delta, G, prestretch, contact, scale, press
 
 def _cold_batch(mesh, budget, tol, a, delta, G, prestretch, contact) -> LaneResult:
     """Cold starts of a batch of lanes on `mesh` (the continuation driver)."""
-    return jax.vmap(functools.partial(_lane_cold, mesh, budget, tol))(a, delta, G, prestretch, contact)
+    return jax.vmap(functools.partial(_lane_cold, mesh, budget, tol), axis_name=LANES)(a, delta, G, prestretch, contact)
 
 
 def _warm_batch(mesh, budget, tol, a, delta, G, prestretch, contact, scale, pressure_scale, x0) -> LaneResult:
     """Newton from given unknowns on `mesh` (the refinement step)."""
     lane = functools.partial(_lane_warm, mesh, budget, tol)
-    return jax.vmap(lane)(a, delta, G, prestretch, contact, scale, pressure_scale, x0)
+    return jax.vmap(lane, axis_name=LANES)(a, delta, G, prestretch, contact, scale, pressure_scale, x0)
 
 
 def _refined_x(mesh, x, mid):

@@ -507,21 +507,66 @@ class Step(eqx.Module):
     evaluations: Array  # residual evaluations
     converged: Array
     failed: Array
+    contracted: Array  # a full step whose simplified correction shrank enough for a chord step
+
+
+def any_lane(flag: Array, lane_axis: str | None) -> Array:
+    """`flag` of one lane, or whether any lane of the named `vmap` axis has it (the same
+    for every lane: a `lax.cond` on it stays a branch instead of both branches' select)."""
+    if lane_axis is None:
+        return flag
+    return jax.lax.psum(flag.astype(jnp.int32), lane_axis) > 0
+
+
+# Chord steps: a Newton step reuses the previous step's factored Jacobian when that step
+# was a full one whose simplified correction contracted by at least this factor
+# (`|dbar| <= CHORD_CONTRACTION |dy|`); the chord iteration then converges linearly at
+# about that rate, each step one residual instead of a Jacobian (~9 residuals).
+CHORD_CONTRACTION = 0.1
+
+
+def linearise(f, y, n_segments: int, factors: Factors, reuse: Array, active: Array, lane_axis: str | None = None):
+    """`f(y)` and the factored Jacobian for a Newton step from `y`: the given `factors`
+    where `reuse` (a chord step), else the Jacobian at `y`. The Jacobian is computed when
+    any `active` lane of the batch (`lane_axis`, see `any_lane`) needs it, and only then.
+
+    **Returns:** `(f(y), factors, fresh)`, `fresh` whether the factors are at `y`."""
+    fy = f(y)
+    need = ~reuse
+
+    def at_y(_):
+        return factor(*jacobian_blocks(f, y, n_segments)[1])
+
+    new = jax.lax.cond(any_lane(need & active, lane_axis), at_y, lambda _: factors, None)
+    factors = jax.tree_util.tree_map(lambda n, o: jnp.where(need, n, o), new, factors)
+    return fy, factors, need
+
+
+def _zero_factors(mesh: Mesh, problem: Problem, x: Array) -> Factors:
+    """Zeros of the factors' shapes, derived from `x` (batched as it is)."""
+    f = lambda v: residual(v, (mesh, problem))  # noqa: E731
+    shapes = jax.eval_shape(lambda v: factor(*jacobian_blocks(f, v, mesh.n_segments)[1]), x)
+    z = jnp.zeros_like(x[0])
+    return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype) + z, shapes)
 
 
 def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 / 256.0, trials: int = 5,
-                keep_factors: bool = False):
+                keep_factors: bool = False, linear: tuple | None = None):
     """One Newton step on `f` from `y`, damped by the natural monotonicity test.
 
-    The Jacobian is linearised and factored once (`blocks_from_jvp`, `factor`); trial
+    The Jacobian is linearised and factored once (`blocks_from_jvp`, `factor`), or given
+    with `f(y)` as `linear = (f(y), factors)` (`linearise`); trial
     points `y - lam dy` start from `lam = min(1, 4 * damping)` and are accepted when
     the simplified correction `J^-1 f(trial)` is below `(1 - lam/4) |dy|` (rms), with
     `lam` quartered otherwise. Converged when a full step's simplified correction is
     below `atol`; the simplified correction is then applied too.
 
     **Returns:** `(new_y, Step)`, and the Jacobian's `Factors` at `y` with `keep_factors`."""
-    fy, blocks = jacobian_blocks(f, y, n_segments)
-    factors = factor(*blocks)
+    if linear is None:
+        fy, blocks = jacobian_blocks(f, y, n_segments)
+        factors = factor(*blocks)
+    else:
+        fy, factors = linear
     dy = solve_factored(factors, fy)
     size = _rms(dy)
     finite = jnp.isfinite(size)
@@ -550,16 +595,20 @@ def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 /
         evaluations=1 + n_trials,
         converged=converged | already,
         failed=~ok & ~already,
+        contracted=ok & (lam == 1.0) & (sbar <= CHORD_CONTRACTION * size),
     )
     return (new_y, step, factors) if keep_factors else (new_y, step)
 
 
-def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differentiable: bool = False):
+def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differentiable: bool = False,
+           lane_axis: str | None = None):
     """Damped Newton on `residual` from `x0`: `(root, converged, evaluations)`.
 
     With `differentiable`, through `optx.root_find` with `_rootfind.DampedNewton`, so that the
     root carries the implicit derivative with respect to `problem` (`ImplicitAdjoint`
-    with `BlockSolver`, at the root); otherwise the same steps in a plain loop."""
+    with `BlockSolver`, at the root); otherwise the same steps in a plain loop, with
+    chord steps (`linearise`; `lane_axis` the batch's `vmap` axis, if named), `max_steps`
+    counting Jacobians."""
     if differentiable:
         from ._rootfind import root_find
 
@@ -568,18 +617,22 @@ def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differe
     def f(v):
         return residual(v, (mesh, problem))
 
-    def cond(c):
-        _, _, converged, failed, _, i = c
-        return ~converged & ~failed & (i < max_steps)
+    def running(c):
+        return ~c[2] & ~c[3] & (c[5] < max_steps)
 
     def body(c):
-        x, damping, _, _, evals, i = c
-        x, step = damped_step(f, x, damping, tol, mesh.n_segments)
-        return x, step.damping, step.converged, step.failed, evals + step.evaluations, i + 1
+        x, damping, _, _, evals, i, factors, reuse = c
+        fy, factors, fresh = linearise(f, x, mesh.n_segments, factors, reuse, running(c), lane_axis)
+        x, step = damped_step(f, x, damping, tol, mesh.n_segments, linear=(fy, factors))
+        # A chord step that finds no acceptable damping is taken again with the Jacobian.
+        failed = step.failed & fresh
+        reuse = step.contracted & ~step.converged
+        return x, step.damping, step.converged, failed, evals + step.evaluations, i + fresh.astype(i.dtype), factors, reuse
 
     zero = jnp.zeros_like(x0[0], dtype=jnp.int32)
-    init = (x0, jnp.ones_like(x0[0]), zero.astype(bool), zero.astype(bool), zero, zero)
-    x, _, converged, _, evals, _ = jax.lax.while_loop(cond, body, init)
+    no = zero.astype(bool)
+    init = (x0, jnp.ones_like(x0[0]), no, no, zero, zero, _zero_factors(mesh, problem, x0), no)
+    x, _, converged, _, evals, _, _, _ = jax.lax.while_loop(running, body, init)
     return x, converged & jnp.all(jnp.isfinite(x)), evals
 
 
@@ -764,11 +817,13 @@ class Continuation(eqx.Module):
     evaluations: Array
     steps: Array  # correctors finished
     max_alpha: Array
+    factors: Factors  # the last Newton step's factored Jacobian
+    reuse: Array  # whether the next Newton step reuses them (a chord step)
 
 
 def continue_to_target(
     mesh: Mesh, target: Problem, x_direct: Array, x_start: Array, delta_start, tol, budget: Budget,
-    keep_factors: bool = False,
+    keep_factors: bool = False, lane_axis: str | None = None,
 ):
     """Predictor-corrector continuation from the easy problem to `target`.
 
@@ -779,7 +834,10 @@ def continue_to_target(
     quartered after a failed corrector and doubled after a quick one (at most 4
     iterations). Stops when an accepted state has its edge angle at pi/2 (a fold). One
     flat loop of damped Newton steps (`damped_step`): a lane of a batch never waits
-    inside a nested loop. One lane; not differentiated.
+    inside a nested loop. Within a corrector the Jacobian is reused while it
+    contracts (chord steps, `linearise`; `lane_axis` names the batch's `vmap` axis, so that
+    a step computes Jacobians only when a lane needs one), except with `keep_factors`.
+    One lane; not differentiated.
 
     **Returns:** `(x, status, evaluations, max_alpha)` with status 1 done, 2 failed;
     with `keep_factors` also the `Factors` of the last Newton step's Jacobian (for
@@ -792,20 +850,22 @@ def continue_to_target(
     )
     x_thin = pack(nodes, P0, rho, target)
 
-    def cond(carry):
-        c = carry[0] if keep_factors else carry
+    def cond(c):
         return (c.status == _RUNNING) & (c.steps < budget.max_steps)
 
-    def body(carry):
-        c = carry[0] if keep_factors else carry
+    def body(c):
         problem = path_problem(target, c.s_try, delta_start)
         at_target = c.s_try >= 1.0
         tol_here = jnp.where(at_target, tol, budget.path_tol)
-        x_new, step, factors = damped_step(lambda v: residual(v, (mesh, problem)), c.it, c.damping, tol_here, N,
-                                           keep_factors=True)
-        iterations = c.iterations + 1
+        f = lambda v: residual(v, (mesh, problem))  # noqa: E731
+        fy, factors, fresh = linearise(f, c.it, N, c.factors, c.reuse, cond(c), lane_axis)
+        x_new, step = damped_step(f, c.it, c.damping, tol_here, N, linear=(fy, factors))
+        # Newton iterations count Jacobians; a chord step without an acceptable damping
+        # is taken again with the Jacobian.
+        iterations = c.iterations + fresh.astype(c.iterations.dtype)
+        failed = step.failed & fresh
         ok = step.converged & jnp.all(jnp.isfinite(x_new))
-        finished = ok | step.failed | (iterations >= budget.newton_steps)
+        finished = ok | failed | (iterations >= budget.newton_steps)
         first, start = c.mode == _DIRECT, c.mode == _START
         direct = first | (c.mode == _THIN)
         alpha0 = x_new[2] * target.scale[2]
@@ -849,8 +909,10 @@ def continue_to_target(
             evaluations=c.evaluations + step.evaluations,
             steps=c.steps + finished.astype(c.steps.dtype),
             max_alpha=jnp.where(ok, jnp.maximum(c.max_alpha, jnp.abs(alpha0)), c.max_alpha),
+            factors=factors,
+            reuse=~finished & step.contracted & (not keep_factors),
         )
-        return (out, factors) if keep_factors else out
+        return out
 
     # Every carry is derived from the (batched) inputs, so that `vmap` batches the loop
     # once instead of re-tracing it until the carry's batching settles.
@@ -872,18 +934,13 @@ def continue_to_target(
         evaluations=zi,
         steps=zi,
         max_alpha=z,
+        factors=_zero_factors(mesh, target, x_direct),
+        reuse=z > 1.0,
     )
-    if keep_factors:
-        # Zeros of the factors' shapes, derived from `x_direct` (batched as it is).
-        f = lambda v: residual(v, (mesh, target))  # noqa: E731
-        shapes = jax.eval_shape(lambda v: factor(*jacobian_blocks(f, v, N)[1]), x_direct)
-        init = (init, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype) + z, shapes))
-        out, factors = jax.lax.while_loop(cond, body, init)
-    else:
-        out = jax.lax.while_loop(cond, body, init)
+    out = jax.lax.while_loop(cond, body, init)
     status = jnp.where(out.status == _RUNNING, _FAILED, out.status)
     if keep_factors:
-        return out.x, status, out.evaluations, out.max_alpha, factors
+        return out.x, status, out.evaluations, out.max_alpha, out.factors
     return out.x, status, out.evaluations, out.max_alpha
 
 
