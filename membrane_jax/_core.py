@@ -508,6 +508,7 @@ class Step(eqx.Module):
     converged: Array
     failed: Array
     contracted: Array  # a full step whose simplified correction shrank enough for a chord step
+    residual: Array  # the residual at the new iterate (unless converged: it is one correction on)
 
 
 def any_lane(flag: Array, lane_axis: str | None) -> Array:
@@ -525,13 +526,19 @@ def any_lane(flag: Array, lane_axis: str | None) -> Array:
 CHORD_CONTRACTION = 0.1
 
 
-def linearise(f, y, n_segments: int, factors: Factors, reuse: Array, active: Array, lane_axis: str | None = None):
+def linearise(f, y, n_segments: int, factors: Factors, reuse: Array, active: Array, lane_axis: str | None = None,
+              fy: Array | None = None, known: Array | None = None):
     """`f(y)` and the factored Jacobian for a Newton step from `y`: the given `factors`
-    where `reuse` (a chord step), else the Jacobian at `y`. The Jacobian is computed when
-    any `active` lane of the batch (`lane_axis`, see `any_lane`) needs it, and only then.
+    where `reuse` (a chord step), else the Jacobian at `y`; `f(y)` is `fy` where `known`
+    (the last step's trial residual). Each is computed when any `active` lane of the
+    batch (`lane_axis`, see `any_lane`) needs it, and only then.
 
     **Returns:** `(f(y), factors, fresh)`, `fresh` whether the factors are at `y`."""
-    fy = f(y)
+    if fy is None:
+        fy = f(y)
+    else:
+        fy = jax.lax.cond(any_lane(~known & active, lane_axis), lambda _: jnp.where(known, fy, f(y)),
+                          lambda _: fy, None)
     need = ~reuse
 
     def at_y(_):
@@ -573,19 +580,20 @@ def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 /
     lam0 = jnp.minimum(1.0, 4.0 * damping)
 
     def trial_cond(c):
-        lam, _, _, _, ok, i = c
+        lam, _, _, _, _, ok, i = c
         return ~ok & (i < trials) & (lam >= min_damping) & finite
 
     def trial_body(c):
-        lam, _, _, _, _, i = c
+        lam, _, _, _, _, _, i = c
         trial = y - lam * dy
-        dbar = solve_factored(factors, f(trial))
+        f_trial = f(trial)
+        dbar = solve_factored(factors, f_trial)
         sbar = _rms(dbar)
         ok = jnp.isfinite(sbar) & (sbar <= (1.0 - 0.25 * lam) * size)
-        return jnp.where(ok, lam, lam / 4.0), trial, dbar, sbar, ok, i + 1
+        return jnp.where(ok, lam, lam / 4.0), trial, f_trial, dbar, sbar, ok, i + 1
 
-    init = (lam0, y, jnp.zeros_like(y), size * jnp.inf, ~finite & finite, jnp.zeros_like(size, dtype=jnp.int32))
-    lam, trial, dbar, sbar, ok, n_trials = jax.lax.while_loop(trial_cond, trial_body, init)
+    init = (lam0, y, fy, jnp.zeros_like(y), size * jnp.inf, ~finite & finite, jnp.zeros_like(size, dtype=jnp.int32))
+    lam, trial, f_trial, dbar, sbar, ok, n_trials = jax.lax.while_loop(trial_cond, trial_body, init)
     converged = ok & (lam == 1.0) & (sbar <= atol)
     already = finite & (size <= 0.01 * atol)
     new_y = jnp.where(converged, trial - dbar, jnp.where(ok, trial, y))
@@ -596,6 +604,7 @@ def damped_step(f, y, damping, atol, n_segments: int, min_damping: float = 1.0 /
         converged=converged | already,
         failed=~ok & ~already,
         contracted=ok & (lam == 1.0) & (sbar <= CHORD_CONTRACTION * size),
+        residual=jnp.where(ok, f_trial, fy),
     )
     return (new_y, step, factors) if keep_factors else (new_y, step)
 
@@ -621,18 +630,21 @@ def newton(mesh: Mesh, problem: Problem, x0: Array, tol, max_steps: int, differe
         return ~c[2] & ~c[3] & (c[5] < max_steps)
 
     def body(c):
-        x, damping, _, _, evals, i, factors, reuse = c
-        fy, factors, fresh = linearise(f, x, mesh.n_segments, factors, reuse, running(c), lane_axis)
-        x, step = damped_step(f, x, damping, tol, mesh.n_segments, linear=(fy, factors))
+        x, damping, _, _, evals, i, factors, reuse, fx, known = c
+        fx, factors, fresh = linearise(f, x, mesh.n_segments, factors, reuse, running(c), lane_axis, fx, known)
+        x, step = damped_step(f, x, damping, tol, mesh.n_segments, linear=(fx, factors))
         # A chord step that finds no acceptable damping is taken again with the Jacobian.
         failed = step.failed & fresh
         reuse = step.contracted & ~step.converged
-        return x, step.damping, step.converged, failed, evals + step.evaluations, i + fresh.astype(i.dtype), factors, reuse
+        evals = evals + step.evaluations - known.astype(evals.dtype)
+        return (x, step.damping, step.converged, failed, evals, i + fresh.astype(i.dtype), factors, reuse,
+                step.residual, ~step.converged)
 
     zero = jnp.zeros_like(x0[0], dtype=jnp.int32)
     no = zero.astype(bool)
-    init = (x0, jnp.ones_like(x0[0]), no, no, zero, zero, _zero_factors(mesh, problem, x0), no)
-    x, _, converged, _, evals, _, _, _ = jax.lax.while_loop(running, body, init)
+    init = (x0, jnp.ones_like(x0[0]), no, no, zero, zero, _zero_factors(mesh, problem, x0), no, jnp.zeros_like(x0),
+            no)
+    x, _, converged, _, evals, *_ = jax.lax.while_loop(running, body, init)
     return x, converged & jnp.all(jnp.isfinite(x)), evals
 
 
@@ -819,6 +831,8 @@ class Continuation(eqx.Module):
     max_alpha: Array
     factors: Factors  # the last Newton step's factored Jacobian
     reuse: Array  # whether the next Newton step reuses them (a chord step)
+    residual: Array  # the residual at `it`, where `known`
+    known: Array
 
 
 def continue_to_target(
@@ -858,7 +872,7 @@ def continue_to_target(
         at_target = c.s_try >= 1.0
         tol_here = jnp.where(at_target, tol, budget.path_tol)
         f = lambda v: residual(v, (mesh, problem))  # noqa: E731
-        fy, factors, fresh = linearise(f, c.it, N, c.factors, c.reuse, cond(c), lane_axis)
+        fy, factors, fresh = linearise(f, c.it, N, c.factors, c.reuse, cond(c), lane_axis, c.residual, c.known)
         x_new, step = damped_step(f, c.it, c.damping, tol_here, N, linear=(fy, factors))
         # Newton iterations count Jacobians; a chord step without an acceptable damping
         # is taken again with the Jacobian.
@@ -906,11 +920,13 @@ def continue_to_target(
             ds=pick(ds, c.ds),
             mode=pick(mode, c.mode),
             status=pick(status, c.status),
-            evaluations=c.evaluations + step.evaluations,
+            evaluations=c.evaluations + step.evaluations - c.known.astype(c.evaluations.dtype),
             steps=c.steps + finished.astype(c.steps.dtype),
             max_alpha=jnp.where(ok, jnp.maximum(c.max_alpha, jnp.abs(alpha0)), c.max_alpha),
             factors=factors,
             reuse=~finished & step.contracted & (not keep_factors),
+            residual=step.residual,
+            known=~finished & ~step.converged,
         )
         return out
 
@@ -936,6 +952,8 @@ def continue_to_target(
         max_alpha=z,
         factors=_zero_factors(mesh, target, x_direct),
         reuse=z > 1.0,
+        residual=jnp.zeros_like(x_direct),
+        known=z > 1.0,
     )
     out = jax.lax.while_loop(cond, body, init)
     status = jnp.where(out.status == _RUNNING, _FAILED, out.status)
