@@ -91,9 +91,9 @@ LANES = "lanes"
 
 
 def _lane_cold(mesh, budget, tol, a, delta, G, prestretch, contact):
-    target, x_direct, x_start, delta_start = _core.target_problem(mesh, a, delta, G, contact, prestretch)
+    target, x_direct, delta_start, thin = _core.target_problem(mesh, a, delta, G, contact, prestretch)
     x, status, evals, max_alpha = _core.continue_to_target(
-        mesh, target, x_direct, x_start, delta_start, tol, budget, lane_axis=LANES
+        mesh, target, x_direct, thin, delta_start, tol, budget, lane_axis=LANES
     )
     out, mid = _core.verify(mesh, target, x)
     out = eqx.tree_at(lambda o: o.max_alpha, out, jnp.maximum(out.max_alpha, max_alpha))

@@ -511,8 +511,8 @@ class Step(eqx.Module):
     residual: Array  # the residual at the new iterate (unless converged: it is one correction on)
 
 
-def any_lane(flag: Array, lane_axis: str | None) -> Array:
-    """`flag` of one lane, or whether any lane of the named `vmap` axis has it (the same
+def any_lane(flag: Array, lane_axis: str | tuple[str, ...] | None) -> Array:
+    """`flag` of one lane, or whether any lane of the named `vmap` axis (or axes) has it (the same
     for every lane: a `lax.cond` on it stays a branch instead of both branches' select)."""
     if lane_axis is None:
         return flag
@@ -836,7 +836,7 @@ class Continuation(eqx.Module):
 
 
 def continue_to_target(
-    mesh: Mesh, target: Problem, x_direct: Array, x_start: Array, delta_start, tol, budget: Budget,
+    mesh: Mesh, target: Problem, x_direct: Array, thin: Array, delta_start, tol, budget: Budget,
     keep_factors: bool = False, lane_axis: str | None = None,
 ):
     """Predictor-corrector continuation from the easy problem to `target`.
@@ -844,7 +844,8 @@ def continue_to_target(
     First a direct attempt on the target from `x_direct`; if it fails and the target has
     a thin gravity layer (more than `THIN_LAYER_DECAY` decay lengths), a second one from
     the unrefined guess, whose strains are the layer's (the refined guess's
-    finite-difference profile is poor there); then the easy problem from `x_start`, then steps along `path_problem` with a secant predictor, the step
+    finite-difference profile is poor there); then the easy problem (`easy_start`), then
+    steps along `path_problem` with a secant predictor, the step
     quartered after a failed corrector and doubled after a quick one (at most 4
     iterations). Stops when an accepted state has its edge angle at pi/2 (a fold). One
     flat loop of damped Newton steps (`damped_step`): a lane of a batch never waits
@@ -858,11 +859,6 @@ def continue_to_target(
     `root_with_factors`).
     """
     N = mesh.n_segments
-    one = jnp.ones((), x_direct.dtype)
-    nodes, P0, rho, thin = cold_start(
-        mesh, target.a, target.delta, target.G, target.contact, one, refined=False, prestretch=target.prestretch
-    )
-    x_thin = pack(nodes, P0, rho, target)
 
     def cond(c):
         return (c.status == _RUNNING) & (c.steps < budget.max_steps)
@@ -902,6 +898,15 @@ def continue_to_target(
         s_next = jnp.where(mode == _START, 0.0, jnp.where(mode == _THIN, 1.0, jnp.minimum(1.0, s + ds)))
         slope = (x - x_prev) / jnp.where(have_prev, s - s_prev, 1.0)
         predicted = x + jnp.where(have_prev, s_next - s, 0.0) * slope
+        # The other cold starts are computed when a lane of the batch needs one.
+        active, restart = cond(c), finished & (status == _RUNNING)
+
+        def start_for(needed, start):
+            none = jnp.zeros_like(c.it)
+            return jax.lax.cond(any_lane(needed & active, lane_axis), lambda _: start(), lambda _: none, None)
+
+        x_start = start_for(restart & (mode == _START), lambda: easy_start(mesh, target, delta_start))
+        x_thin = start_for(restart & (mode == _THIN), lambda: thin_start(mesh, target))
         it_next = jnp.where(mode == _START, x_start, jnp.where(mode == _THIN, x_thin, predicted))
 
         def pick(after, during):
@@ -963,21 +968,43 @@ def continue_to_target(
 
 
 def target_problem(mesh: Mesh, a, delta, G, contact, prestretch=1.0):
-    """The target problem with its scales, and the two cold starts (direct, easy)."""
+    """The target problem with its scales, the direct attempt's cold start, the easy
+    problem's depth and whether the target has a thin gravity layer (`cold_start`):
+    `(target, x_direct, delta_start, thin)`."""
     one = jnp.ones((), jnp.result_type(float))
-    nodes, P0, rho, _ = cold_start(mesh, a, delta, G, contact, one, refined=True, prestretch=prestretch)
+    nodes, P0, rho, thin = cold_start(mesh, a, delta, G, contact, one, refined=True, prestretch=prestretch)
     scale, pressure_scale = scales_of(nodes, P0, a, delta)
     target = Problem(
         a=a, delta=delta, G=G, contact=contact, theta=one, scale=scale, pressure_scale=pressure_scale,
         prestretch=prestretch,
     )
     x_direct = pack(nodes, P0, rho, target)
-    delta_start = jnp.minimum(jnp.minimum(delta, EASY_DEPTH), EASY_DEPTH_PER_RADIUS * a)
-    nodes0, P00, rho0, _ = cold_start(
-        mesh, a, delta_start, 0.0 * G, contact, 0.0 * one, refined=False, prestretch=prestretch
+    return target, x_direct, easy_depth(a, delta), thin
+
+
+def easy_depth(a, delta):
+    """The easy problem's depth / Re (`EASY_DEPTH`)."""
+    return jnp.minimum(jnp.minimum(delta, EASY_DEPTH), EASY_DEPTH_PER_RADIUS * a)
+
+
+def easy_start(mesh: Mesh, target: Problem, delta_start) -> Array:
+    """The easy problem's cold start (rounded edge, no gravity, depth `delta_start`; the
+    unrefined guess), in the target's scales."""
+    zero = jnp.zeros_like(target.theta)
+    nodes, P0, rho, _ = cold_start(
+        mesh, target.a, delta_start, zero * target.G, target.contact, zero, refined=False,
+        prestretch=target.prestretch,
     )
-    x_start = pack(nodes0, P00, rho0, target)
-    return target, x_direct, x_start, delta_start
+    return pack(nodes, P0, rho, target)
+
+
+def thin_start(mesh: Mesh, target: Problem) -> Array:
+    """The target's unrefined cold start (a thin gravity layer's second attempt)."""
+    nodes, P0, rho, _ = cold_start(
+        mesh, target.a, target.delta, target.G, target.contact, jnp.ones_like(target.theta), refined=False,
+        prestretch=target.prestretch,
+    )
+    return pack(nodes, P0, rho, target)
 
 
 # ---------------------------------------------------------------------------------

@@ -25,6 +25,9 @@ from ._solution import RESULTS
 __all__ = ["CURVES", "CurveConfig", "CurveOutput", "curve_batch", "curve_check", "make_config", "segments_for"]
 
 CURVES = "curves"
+# The points' `vmap` axis: with the curves' (`outer_axis`), a Newton step computes a
+# Jacobian, or a cold start, only when a point of the batch needs one (`_core.any_lane`).
+POINTS = "points"
 
 
 class CurveConfig(eqx.Module):
@@ -58,28 +61,21 @@ class CurveOutput(eqx.Module):
     evals: jax.Array
 
 
-def _any(flag, axis_name):
-    """`flag` for one lane, or whether any lane of the named `vmap` axis has it."""
-    if axis_name is None:
-        return flag
-    return jax.lax.psum(flag.astype(jnp.int32), axis_name) > 0
-
-
 def _scale_vector(mesh: _core.Mesh, scale, pressure_scale):
     return jnp.concatenate([jnp.tile(scale, mesh.n_segments + 1), jnp.stack([pressure_scale, scale[1]])])
 
 
-def _point(cfg: CurveConfig, a, delta, G, lp, x_w, scale_w, pressure_w, use):
+def _point(cfg: CurveConfig, lane_axis, a, delta, G, lp, x_w, scale_w, pressure_w, use):
     mesh = cfg.mesh
     contact = jnp.asarray(cfg.contact)
-    target, x_direct, x_start, delta_start = _core.target_problem(mesh, a, delta, G, contact, lp)
+    target, x_direct, delta_start, thin = _core.target_problem(mesh, a, delta, G, contact, lp)
     # The warm root, in this point's scales.
     moved = x_w * _scale_vector(mesh, scale_w, pressure_w) / _scale_vector(mesh, target.scale, target.pressure_scale)
     use = use & jnp.all(jnp.isfinite(moved))
     x_direct = jnp.where(use, moved, x_direct)
     tol = 0.1 * cfg.rtol
     x, status, evals, max_alpha, factors = _core.continue_to_target(
-        mesh, target, x_direct, x_start, delta_start, tol, _core.Budget(), keep_factors=True
+        mesh, target, x_direct, thin, delta_start, tol, _core.Budget(), keep_factors=True, lane_axis=lane_axis
     )
     converged = status == 1
     x, factors = jax.lax.stop_gradient((x, factors))
@@ -123,25 +119,27 @@ def curve_batch(cfg: CurveConfig, verify: bool, a, delta, G, warm=None, outer_ax
     batched, a root to start each lane from (where `use`); otherwise every lane starts
     cold. With `verify`,
     the points get `solve`'s checks (`curve_check`). Calls with and without `warm`
-    run the same program."""
-    del outer_axis
+    run the same program. `outer_axis`: the name of the `vmap` over curves this runs
+    under, if any (the points' branches are then taken once for every curve)."""
     if warm is None:
         n, m = jnp.shape(a)[0], cfg.mesh.n_unknowns
         warm = (jnp.zeros((n, m)), (jnp.ones((n, 5)), jnp.ones(n)), jnp.zeros(n, bool))
     prestretch = jnp.ones_like(delta) if prestretch is None else jnp.broadcast_to(prestretch, jnp.shape(delta))
-    return _curve_batch(cfg, bool(verify), a, delta, G, prestretch, warm)
+    lanes = (POINTS,) if outer_axis is None else (POINTS, outer_axis)
+    return _curve_batch(cfg, bool(verify), lanes, a, delta, G, prestretch, warm)
 
 
-def _curve_batch_traced(cfg, verify, a, delta, G, lp, warm):
+def _curve_batch_traced(cfg, verify, lanes, a, delta, G, lp, warm):
     x_w, (scale_w, pressure_w), use = warm
-    out = jax.vmap(functools.partial(_point, cfg))(a, delta, G, lp, x_w, scale_w, pressure_w, use)
+    point = functools.partial(_point, cfg, lanes)
+    out = jax.vmap(point, axis_name=POINTS)(a, delta, G, lp, x_w, scale_w, pressure_w, use)
     if verify:
         out = eqx.tree_at(lambda o: o.result, out, curve_check(cfg, a, delta, G, out, lp))
     return out
 
 
 # Kept between processes as an exported program (`_programs`).
-_curve_batch = _programs.persistent(jax.jit(_curve_batch_traced, static_argnums=(1,)), static_argnums=(1,))
+_curve_batch = _programs.persistent(jax.jit(_curve_batch_traced, static_argnums=(1, 2)), static_argnums=(1, 2))
 
 
 def curve_check(cfg: CurveConfig, a, delta, G, out: CurveOutput, prestretch=None):

@@ -63,8 +63,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from . import _programs, _validate
-from ._curves import CURVES, CurveOutput, _any, curve_batch, curve_check, make_config, segments_for
+from . import _core, _programs, _validate
+from ._curves import CURVES, CurveOutput, curve_batch, curve_check, make_config, segments_for
 from ._solution import RESULTS
 
 __all__ = [
@@ -562,7 +562,7 @@ def _pad(x: np.ndarray, n: int, fill: float) -> np.ndarray:
 
 def _all(flag, axis_name):
     """`flag`, or whether it holds on every lane of the named `vmap` axis."""
-    return ~_any(~flag, axis_name)
+    return ~_core.any_lane(~flag, axis_name)
 
 
 def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, theta_a=None, outer_axis=None):
