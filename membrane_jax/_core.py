@@ -771,8 +771,8 @@ def pack(nodes: Array, P0: Array, rho: Array, problem: Problem) -> Array:
 class Budget(eqx.Module):
     """Work limits and tolerances of the continuation (static; see docs/numerics.md).
 
-    - `newton_steps`: Newton iterations per solve (the direct attempt, the easy
-      problem and each corrector on the path).
+    - `newton_steps`: Jacobians per solve (the direct attempt, the easy problem and
+      each corrector on the path; chord steps between them do not count).
     - `max_steps`: continuation steps (corrector solves), attempts included.
     - `first_step`, `min_step`: the path step after the start, and the smallest one.
     - `path_tol`: Newton tolerance at intermediate points of the path.
@@ -847,7 +847,7 @@ def continue_to_target(
     finite-difference profile is poor there); then the easy problem (`easy_start`), then
     steps along `path_problem` with a secant predictor, the step
     quartered after a failed corrector and doubled after a quick one (at most 4
-    iterations). Stops when an accepted state has its edge angle at pi/2 (a fold). One
+    Jacobians). Stops when an accepted state has its edge angle at pi/2 (a fold). One
     flat loop of damped Newton steps (`damped_step`): a lane of a batch never waits
     inside a nested loop. Within a corrector the Jacobian is reused while it
     contracts (chord steps, `linearise`; `lane_axis` names the batch's `vmap` axis, so that
