@@ -40,7 +40,7 @@ import numpy as np
 
 from ._custom_types import Array
 from ._material import AbstractMaterial, NeoHookean, Prestretched, Relaxed, Switched
-from ._ode import mesh_map, rhs_R, rhs_u
+from ._ode import mesh_map, rhs_R_components, rhs_u
 
 STICK, SLIP, ROUNDED = 0, 1, 2
 CONTACT_CODES = {"stick": STICK, "slip": SLIP, "rounded": ROUNDED}
@@ -155,21 +155,28 @@ def _rk_coefficients():
 
 def rk_step(f, t0, h, y0):
     """One explicit Runge-Kutta step (order 8) of `dy/dt = f(t, y)`, with the state
-    on the leading axis of `y0` (`(5, ...)`: every segment of a mesh at once). The
-    stages run in a `fori_loop` (the vector field is traced once) and combine by
-    products and sums over the leading stage axis, so that each stage is a few fused
-    elementwise kernels over contiguous rows."""
+    on the leading axis of `y0` (`(d, ...)`: every segment of a mesh at once). The
+    stages run in a `fori_loop` (the vector field is traced once). The stages' slopes
+    are kept per state component (`d` arrays, stage axis first) and combined per
+    component: the vector field's stacked output is then only ever sliced, which XLA
+    folds away, so each stage is one fused kernel per component sharing the field's
+    common terms. Stacked slopes (one `(stages, d, ...)` array) made the field's
+    kernels recompute those terms for every component: a residual of 64 lanes at 32
+    segments took 3-4x longer (measured 8 ms against 2 ms, its Jacobian 80 against
+    20 ms)."""
     rk = _rk_coefficients()
     n = rk[2].shape[0]
     a, c, b = (jnp.asarray(v, jnp.result_type(y0)) for v in rk)
-    expand = (slice(None),) + (None,) * y0.ndim
+    d = y0.shape[0]
 
     def stage(i, ks):
-        y = y0 + h * jnp.sum(a[i][expand] * ks, axis=0)
-        return ks.at[i].set(f(t0 + c[i] * h, y))
+        y = jnp.stack([y0[m] + h * jnp.tensordot(a[i], ks[m], axes=1) for m in range(d)])
+        k = f(t0 + c[i] * h, y)
+        return tuple(ks[m].at[i].set(k[m]) for m in range(d))
 
-    ks = jax.lax.fori_loop(0, n, stage, jnp.zeros((n,) + y0.shape, y0.dtype))
-    return y0 + h * jnp.sum(b[expand] * ks, axis=0)
+    zeros = tuple(jnp.zeros((n,) + y0.shape[1:], y0.dtype) for _ in range(d))
+    ks = jax.lax.fori_loop(0, n, stage, zeros)
+    return jnp.stack([y0[m] + h * jnp.tensordot(b, ks[m], axes=1) for m in range(d)])
 
 
 # Switch points located per step and lane (over all of its segments at once); more in
@@ -713,7 +720,7 @@ def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool, prestretc
     zero = jnp.zeros_like(a)
     T0 = tension_under_punch(material, zero)
     N = mesh.n_segments
-    per_segment = max(2, -(-2048 // N))
+    per_segment = max(2, -(-GUESS_POINTS // N))
     u = jnp.linspace(0.0, 1.0, N * per_segment + 1)
     g, _ = mesh_map(u, mesh.cluster)
     R = a + (1.0 - a) * g
@@ -741,6 +748,10 @@ def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool, prestretc
     V = jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (f[1:] + f[:-1]) * jnp.diff(R))])
     nodes = jnp.stack([e_s, e_phi, alpha, z, V], axis=1)[::per_segment]
     return nodes, P0, e_phi[0], thin
+
+
+# Grid intervals of the guess's finite differences (at least 2 per segment).
+GUESS_POINTS = 2048
 
 
 # Beyond this many decay lengths `1/k` in `Re - a` the unrefined guess takes the
@@ -1058,12 +1069,12 @@ def _augmented_field(mesh: Mesh, problem: Problem, P0, R0):
         g, dg = mesh_map(u, mesh.cluster)
         R = R0 + (1.0 - R0) * g
         dR = (1.0 - R0) * dg
-        scale = problem.scale.reshape((N_STATE,) + (1,) * (w.ndim - 1))
-        y = w[:N_STATE] * scale
-        dy = rhs_R(R, y, P0, problem.G, material)
+        scale = problem.scale
+        y = [w[i] * scale[i] for i in range(N_STATE)]
+        dy = rhs_R_components(R, y, P0, problem.G, material)
         r = R * (1.0 + y[1])
         dI = jnp.pi * problem.G * r**2 * dy[3]
-        return jnp.concatenate([dy / scale, dI[None]]) * dR
+        return jnp.stack([dy[i] * (dR / scale[i]) for i in range(N_STATE)] + [dI * dR])
 
     return f
 

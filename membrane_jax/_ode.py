@@ -91,7 +91,14 @@ def rhs_R(
 
     **Returns:** `dy/dR`, shape (5,).
     """
-    e_s, e_phi, alpha, z, _ = y
+    return jnp.stack(rhs_R_components(R, y, P0, G, material))
+
+
+def rhs_R_components(R: Scalar, y, P0: Scalar, G: Scalar, material: AbstractMaterial) -> tuple:
+    """`rhs_R` as a tuple of its 5 components (`y` a sequence of the 5 components):
+    scaled and combined per component, the components' common terms are computed once
+    per fused kernel (see `_core.rk_step`)."""
+    e_s, e_phi, alpha, z = y[0], y[1], y[2], y[3]
     lam_s = 1.0 + e_s
     lam_phi = 1.0 + e_phi
     r = R * lam_phi
@@ -110,7 +117,7 @@ def rhs_R(
     d_alpha = -lam_s * (pressure + T_phi * sin_a / r) / T_s
     d_lam_s = (lam_s * cos_a * T_diff / r - dTs_dlam_phi * d_lam_phi) / dTs_dlam_s
     d_V = 2.0 * jnp.pi * r * z * lam_s * cos_a
-    return jnp.stack([d_lam_s, d_lam_phi, d_alpha, d_z, d_V])
+    return d_lam_s, d_lam_phi, d_alpha, d_z, d_V
 
 
 def rhs_u(
@@ -123,8 +130,11 @@ def rhs_u(
     beta: float,
     material: AbstractMaterial,
 ) -> Array:
-    """`d(y/scales)/du`: the vector field integrated by diffrax."""
+    """`d(y/scales)/du`: the vector field integrated by the solver (the state on the
+    leading axis of `y_scaled`, `scales` broadcasting with it)."""
     g, dg = mesh_map(u, beta)
     R = R0 + (1.0 - R0) * g
     dR_du = (1.0 - R0) * dg
-    return rhs_R(R, y_scaled * scales, P0, G, material) * dR_du / scales
+    y = [y_scaled[i] * scales[i] for i in range(5)]
+    dy = rhs_R_components(R, y, P0, G, material)
+    return jnp.stack([dy[i] * (dR_du / scales[i]) for i in range(5)])
