@@ -750,8 +750,12 @@ def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool, prestretc
     return nodes, P0, e_phi[0], thin
 
 
-# Grid intervals of the guess's finite differences (at least 2 per segment).
-GUESS_POINTS = 2048
+# Grid intervals of the guess's finite differences (at least 2 per segment). Measured
+# over the stability map's 1650 cases that start on 512 segments or fewer: with 512
+# instead of 2048 every result code is the same and the Newton evaluations 7 % more in
+# all (the same on the 200 cases of `benchmarks/bench_solve.py`), and a 64-lane chunk
+# at 32 segments 25 % faster (the guess's finite differences were a third of it).
+GUESS_POINTS = 512
 
 
 # Beyond this many decay lengths `1/k` in `Re - a` the unrefined guess takes the
