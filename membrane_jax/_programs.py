@@ -148,7 +148,24 @@ def _dummy(treedef):
     return jax.tree_util.tree_unflatten(treedef, list(range(treedef.num_leaves)))
 
 
+# Keys computed in this process, by what they are a digest of (the digest pickles the
+# static arguments: about 1 ms a call, a large part of a small solve's host time).
+_keys: dict = {}
+
+
 def _key(fn, static, in_def, leaves, platform: str) -> str:
+    try:
+        memo = (fn, static[0], tuple(sorted(static[1].items())), static[2], in_def, platform,
+                tuple((np.shape(v), np.result_type(v)) for v in leaves))
+        key = _keys.get(memo)
+    except TypeError:  # an unhashable static argument: no memo
+        return _digest(fn, static, in_def, leaves, platform)
+    if key is None:
+        key = _keys[memo] = _digest(fn, static, in_def, leaves, platform)
+    return key
+
+
+def _digest(fn, static, in_def, leaves, platform: str) -> str:
     h = hashlib.sha256(_environment_tag())
     h.update(f"{fn.__module__}.{getattr(fn, '__qualname__', fn)}|{platform}|".encode())
     h.update(pickle.dumps((static, _dummy(in_def)), protocol=4))
