@@ -859,7 +859,7 @@ def continue_to_target(
     First a direct attempt on the target from `x_direct`; if it fails and the target has
     a thin gravity layer (more than `THIN_LAYER_DECAY` decay lengths), a second one from
     the unrefined guess, whose strains are the layer's (the refined guess's
-    finite-difference profile is poor there); then the easy problem (`easy_start`), then
+    finite-difference profile is poor there); then the easy problem (`unrefined_start`), then
     steps along `path_problem` with a secant predictor, the step
     quartered after a failed corrector and doubled after a quick one (at most 4
     Jacobians). Stops when an accepted state has its edge angle at pi/2 (a fold). One
@@ -920,9 +920,9 @@ def continue_to_target(
             none = jnp.zeros_like(c.it)
             return jax.lax.cond(any_lane(needed & active, lane_axis), lambda _: start(), lambda _: none, None)
 
-        x_start = start_for(restart & (mode == _START), lambda: easy_start(mesh, target, delta_start))
-        x_thin = start_for(restart & (mode == _THIN), lambda: thin_start(mesh, target))
-        it_next = jnp.where(mode == _START, x_start, jnp.where(mode == _THIN, x_thin, predicted))
+        cold = (mode == _START) | (mode == _THIN)
+        x_cold = start_for(restart & cold, lambda: unrefined_start(mesh, target, mode == _START, delta_start))
+        it_next = jnp.where(cold, x_cold, predicted)
 
         def pick(after, during):
             return jnp.where(finished, after, during)
@@ -1002,22 +1002,15 @@ def easy_depth(a, delta):
     return jnp.minimum(jnp.minimum(delta, EASY_DEPTH), EASY_DEPTH_PER_RADIUS * a)
 
 
-def easy_start(mesh: Mesh, target: Problem, delta_start) -> Array:
-    """The easy problem's cold start (rounded edge, no gravity, depth `delta_start`; the
-    unrefined guess), in the target's scales."""
-    zero = jnp.zeros_like(target.theta)
+def unrefined_start(mesh: Mesh, target: Problem, easy: Array, delta_start) -> Array:
+    """The unrefined cold start (`cold_start`), in the target's scales: where `easy`,
+    the easy problem's (rounded edge, no gravity, depth `delta_start`), otherwise the
+    target's own (a thin gravity layer's second attempt). One guess serves both, so
+    that a program holds one copy of it."""
+    on = jnp.where(easy, 0.0, 1.0) * jnp.ones_like(target.theta)
     nodes, P0, rho, _ = cold_start(
-        mesh, target.a, delta_start, zero * target.G, target.contact, zero, refined=False,
-        prestretch=target.prestretch,
-    )
-    return pack(nodes, P0, rho, target)
-
-
-def thin_start(mesh: Mesh, target: Problem) -> Array:
-    """The target's unrefined cold start (a thin gravity layer's second attempt)."""
-    nodes, P0, rho, _ = cold_start(
-        mesh, target.a, target.delta, target.G, target.contact, jnp.ones_like(target.theta), refined=False,
-        prestretch=target.prestretch,
+        mesh, target.a, jnp.where(easy, delta_start, target.delta), on * target.G, target.contact, on,
+        refined=False, prestretch=target.prestretch,
     )
     return pack(nodes, P0, rho, target)
 
