@@ -127,12 +127,18 @@ def _is_concrete(leaf) -> bool:
     return not isinstance(leaf, jax.core.Tracer)
 
 
+def _dtype(leaf) -> np.dtype:
+    """`leaf`'s dtype (an array's own: NumPy deprecates `result_type` of a JAX array)."""
+    dtype = getattr(leaf, "dtype", None)
+    return np.dtype(dtype) if dtype is not None else np.result_type(leaf)
+
+
 def _strong(leaf):
     """`leaf` as a strong-typed array: the JAX array it is, or a NumPy one (a weak-typed
     JAX array, a Python scalar in practice, is copied to NumPy: no device operation)."""
     if isinstance(leaf, jax.Array) and not leaf.weak_type:
         return leaf
-    return np.asarray(leaf, dtype=np.result_type(leaf))
+    return np.asarray(leaf, dtype=_dtype(leaf))
 
 
 def _platform(leaves) -> str:
@@ -156,7 +162,7 @@ _keys: dict = {}
 def _key(fn, static, in_def, leaves, platform: str) -> str:
     try:
         memo = (fn, static[0], tuple(sorted(static[1].items())), static[2], in_def, platform,
-                tuple((np.shape(v), np.result_type(v)) for v in leaves))
+                tuple((np.shape(v), _dtype(v)) for v in leaves))
         key = _keys.get(memo)
     except TypeError:  # an unhashable static argument: no memo
         return _digest(fn, static, in_def, leaves, platform)
@@ -170,7 +176,7 @@ def _digest(fn, static, in_def, leaves, platform: str) -> str:
     h.update(f"{fn.__module__}.{getattr(fn, '__qualname__', fn)}|{platform}|".encode())
     h.update(pickle.dumps((static, _dummy(in_def)), protocol=4))
     for leaf in leaves:
-        h.update(f"{np.shape(leaf)}:{np.result_type(leaf)};".encode())
+        h.update(f"{np.shape(leaf)}:{_dtype(leaf)};".encode())
     return h.hexdigest()[:40]
 
 
@@ -217,7 +223,7 @@ def _export(fn, static, in_def, leaves, platform: str):
         return out_leaves
 
     flat.__name__ = flat.__qualname__ = getattr(fn, "__name__", "program")
-    specs = [jax.ShapeDtypeStruct(np.shape(v), np.result_type(v)) for v in leaves]
+    specs = [jax.ShapeDtypeStruct(np.shape(v), _dtype(v)) for v in leaves]
     # JAX's serialization guards custom calls (LAPACK's, here) for programs read by
     # other versions; the key holds the exact jaxlib version, so none is; host
     # callbacks (whose address would be stale in another process) are refused below.
