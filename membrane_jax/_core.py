@@ -40,7 +40,7 @@ import numpy as np
 
 from ._custom_types import Array
 from ._material import AbstractMaterial, NeoHookean, Prestretched, Relaxed, Switched
-from ._ode import mesh_map, rhs_R_components, rhs_u
+from ._ode import mesh_map, rhs_R, rhs_u
 
 STICK, SLIP, ROUNDED = 0, 1, 2
 CONTACT_CODES = {"stick": STICK, "slip": SLIP, "rounded": ROUNDED}
@@ -1068,7 +1068,7 @@ def _augmented_field(mesh: Mesh, problem: Problem, P0, R0):
         dR = (1.0 - R0) * dg
         scale = problem.scale
         y = [w[i] * scale[i] for i in range(N_STATE)]
-        dy = rhs_R_components(R, y, P0, problem.G, material)
+        dy = rhs_R(R, y, P0, problem.G, material)
         r = R * (1.0 + y[1])
         dI = jnp.pi * problem.G * r**2 * dy[3]
         return jnp.stack([dy[i] * (dR / scale[i]) for i in range(N_STATE)] + [dI * dR])

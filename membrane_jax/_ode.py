@@ -72,32 +72,22 @@ def mesh_map(u: Array, beta: float) -> tuple[Array, Array]:
     return u - beta * s / two_pi, 1.0 - beta * c
 
 
-def rhs_R(
-    R: Scalar,
-    y: Array,
-    P0: Scalar,
-    G: Scalar,
-    material: AbstractMaterial,
-) -> Array:
+def rhs_R(R: Scalar, y, P0: Scalar, G: Scalar, material: AbstractMaterial) -> tuple:
     """`dy/dR` for the physical (unscaled) state `y = (e_s, e_phi, alpha, z, V)`.
 
     **Arguments:**
 
     - `R`: material radius / `Re`.
-    - `y`: `(lam_s - 1, lam_phi - 1, alpha [rad], z / Re, V / Re^3)`.
+    - `y`: `(lam_s - 1, lam_phi - 1, alpha [rad], z / Re, V / Re^3)`, a sequence (or
+      an array with the state on its leading axis).
     - `P0`: pressure constant / (`C / Re`); the liquid pushes with `p = P0 - G z`.
     - `G`: gravity number `rho g Re^2 / C`.
     - `material`: the strain-energy law.
 
-    **Returns:** `dy/dR`, shape (5,).
+    **Returns:** `dy/dR` as a tuple of its 5 components: scaled and combined per
+    component, their common terms are computed once per fused kernel (see
+    `_core.rk_step`).
     """
-    return jnp.stack(rhs_R_components(R, y, P0, G, material))
-
-
-def rhs_R_components(R: Scalar, y, P0: Scalar, G: Scalar, material: AbstractMaterial) -> tuple:
-    """`rhs_R` as a tuple of its 5 components (`y` a sequence of the 5 components):
-    scaled and combined per component, the components' common terms are computed once
-    per fused kernel (see `_core.rk_step`)."""
     e_s, e_phi, alpha, z = y[0], y[1], y[2], y[3]
     lam_s = 1.0 + e_s
     lam_phi = 1.0 + e_phi
@@ -136,5 +126,5 @@ def rhs_u(
     R = R0 + (1.0 - R0) * g
     dR_du = (1.0 - R0) * dg
     y = [y_scaled[i] * scales[i] for i in range(5)]
-    dy = rhs_R_components(R, y, P0, G, material)
+    dy = rhs_R(R, y, P0, G, material)
     return jnp.stack([dy[i] * (dR_du / scales[i]) for i in range(5)])

@@ -150,3 +150,29 @@ def test_sincos_matches_numpy_to_an_ulp():
     np.testing.assert_allclose(np.asarray(ds), np.cos(x[:1000]), rtol=0, atol=3e-16)
     bad = jax.jit(sincos)(np.array([np.nan, np.inf, -np.inf]))
     assert np.all(np.isnan(np.asarray(bad)))
+
+
+def test_runge_kutta_step_is_eighth_order_on_a_coupled_system():
+    """One `rk_step` on a coupled linear system (a rotation plus a decaying third
+    component fed by the first two), the state on the leading axis and several columns
+    at once: the error against the exact solution shrinks by ~2^9 per halving of the
+    step (local error of an order-8 method), and a mixed-up component would not."""
+    omega = jnp.array([1.0, 2.0, 3.5])  # one frequency per column
+
+    def f(t, y):
+        return jnp.stack([omega * y[1], -omega * y[0], y[0] - 0.5 * y[2] + jnp.cos(t)])
+
+    def exact(t):
+        c, s = jnp.cos(omega * t), jnp.sin(omega * t)
+        # y2' + y2/2 = cos(omega t) + cos(t), y2(0) = 0.
+        def forced(w):
+            return (0.5 * jnp.cos(w * t) + w * jnp.sin(w * t) - 0.5 * jnp.exp(-0.5 * t)) / (0.25 + w**2)
+        return jnp.stack([c, -s, forced(omega) + forced(jnp.ones_like(omega))])
+
+    y0 = exact(0.0)
+    errors = []
+    for h in (0.4, 0.2, 0.1):
+        y1 = _core.rk_step(f, jnp.zeros(3), jnp.full(3, h), y0)
+        errors.append(float(jnp.max(jnp.abs(y1 - exact(h)))))
+    assert errors[-1] < 1e-11
+    assert errors[0] / errors[1] > 200.0 and errors[1] / errors[2] > 200.0, errors
