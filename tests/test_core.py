@@ -166,7 +166,8 @@ def test_runge_kutta_step_is_eighth_order_on_a_coupled_system():
         c, s = jnp.cos(omega * t), jnp.sin(omega * t)
         # y2' + y2/2 = cos(omega t) + cos(t), y2(0) = 0.
         def forced(w):
-            return (0.5 * jnp.cos(w * t) + w * jnp.sin(w * t) - 0.5 * jnp.exp(-0.5 * t)) / (0.25 + w**2)
+            wave = 0.5 * jnp.cos(w * t) + w * jnp.sin(w * t)
+            return (wave - 0.5 * jnp.exp(-0.5 * t)) / (0.25 + w**2)
         return jnp.stack([c, -s, forced(omega) + forced(jnp.ones_like(omega))])
 
     y0 = exact(0.0)
