@@ -61,18 +61,24 @@ class CurveOutput(eqx.Module):
     evals: jax.Array
 
 
-def _scale_vector(mesh: _core.Mesh, scale, pressure_scale):
-    return jnp.concatenate([jnp.tile(scale, mesh.n_segments + 1), jnp.stack([pressure_scale, scale[1]])])
-
-
 def _point(cfg: CurveConfig, lane_axis, a, delta, G, lp, x_w, scale_w, pressure_w, use):
     mesh = cfg.mesh
     contact = jnp.asarray(cfg.contact)
-    target, x_direct, delta_start, thin = _core.target_problem(mesh, a, delta, G, contact, lp)
-    # The warm root, in this point's scales.
-    moved = x_w * _scale_vector(mesh, scale_w, pressure_w) / _scale_vector(mesh, target.scale, target.pressure_scale)
-    use = use & jnp.all(jnp.isfinite(moved))
-    x_direct = jnp.where(use, moved, x_direct)
+    use = use & jnp.all(jnp.isfinite(x_w))
+
+    def guessed(_):
+        target, x_direct, _, _ = _core.target_problem(mesh, a, delta, G, contact, lp)
+        return target.scale, target.pressure_scale, x_direct
+
+    # A warm point keeps its warm root's scales; the guess (a quarter of a warm
+    # evaluation) is computed only when a point of the batch starts cold.
+    cold = _core.any_lane(~use, lane_axis)
+    guess = jax.lax.cond(cold, guessed, lambda _: (scale_w, pressure_w, x_w), None)
+    scale, pressure_scale, x_direct = jax.tree_util.tree_map(
+        lambda w, g: jnp.where(use, w, g), (scale_w, pressure_w, x_w), guess)
+    one = jnp.ones((), x_w.dtype)
+    target = _core.Problem(a, delta, G, contact, one, scale, pressure_scale, lp)
+    delta_start, thin = _core.easy_depth(a, delta), _core.thin_layer(mesh, a, delta, G, lp)
     tol = 0.1 * cfg.rtol
     x, status, evals, max_alpha, factors = _core.continue_to_target(
         mesh, target, x_direct, thin, delta_start, tol, _core.Budget(), keep_factors=True, lane_axis=lane_axis

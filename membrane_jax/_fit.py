@@ -16,9 +16,11 @@ Data flow:
    linear least-squares guess (measured 0.7 % from the optimum on the paper's case).
    The roots of every point at the start point, each from the cold start, are the
    *anchor*: every later evaluation solves all points as one batch by the core's
-   driver, each started from the anchor's root moved along its tangent
-   `dx/d(delta, G, prestretch)` where the anchor is near (a Newton solve or two), cold
-   elsewhere. The Jacobian `dF/dtheta` is the implicit derivative at each root, through
+   driver, each started from the root of the anchor's point nearest in depth, moved
+   along its tangent `dx/d(delta, G, prestretch)` where that point is near (a Newton
+   solve or two; a fitted depth offset shifts every point towards its neighbour's
+   depth), cold elsewhere; a warm-started point keeps its anchor's scales, and the
+   cold-start guess is computed only when a point needs it. The Jacobian `dF/dtheta` is the implicit derivative at each root, through
    the factors of the last Newton step's Jacobian (`_core.root_with_factors`, ~3e-6
    relative), never from unrolled iterations. The
    point where the fit stops is re-verified with `solve`'s dense checks. The number
@@ -589,18 +591,21 @@ def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, t
     ones = jnp.ones_like(delta)
 
     def evaluate(_):
-        # Every point starts from the anchor's root moved along its tangent where the
-        # anchor is near (in log G and depth); elsewhere from the cold start (one
-        # program either way: the start is data).
+        # Every point starts from a root of the anchor moved along its tangent: that of
+        # the anchor's point nearest in depth, where it is near (in log G and depth: a
+        # fitted depth offset moves every point towards a neighbour's anchor depth);
+        # elsewhere from the cold start (one program either way: the start is data).
         log_G = jnp.log(jnp.maximum(G, 1e-300) / jnp.maximum(G_a, 1e-300))
         near_G = (jnp.abs(log_G) <= _NEAR_LOG_G) | ((G == 0.0) & (G_a == 0.0))
         near_lp = jnp.abs(lp - lp_a) <= _NEAR_PRESTRETCH * (lp_a - 1.0)
-        near = near_G & near_lp & (jnp.abs(delta - delta_a) <= _NEAR_DEPTH * delta_a)
-        use = near & (out_a.result == RESULTS.successful)
-        dp = jnp.stack([delta - delta_a, jnp.broadcast_to(G - G_a, delta.shape),
+        ok_a = out_a.result == RESULTS.successful
+        gap = jnp.where(ok_a[None, :], jnp.abs(delta[:, None] - delta_a[None, :]), jnp.inf)
+        j = jnp.argmin(gap, axis=1)
+        near = near_G & near_lp & (jnp.min(gap, axis=1) <= _NEAR_DEPTH * delta_a[j])
+        dp = jnp.stack([delta - delta_a[j], jnp.broadcast_to(G - G_a, delta.shape),
                         jnp.broadcast_to(lp - lp_a, delta.shape)], axis=-1)
-        x_w = out_a.x + jnp.einsum("nmk,nk->nm", out_a.dx, dp)
-        warm = (x_w, out_a.scales, use)
+        x_w = out_a.x[j] + jnp.einsum("nmk,nk->nm", out_a.dx[j], dp)
+        warm = (x_w, jax.tree_util.tree_map(lambda v: v[j], out_a.scales), near)
         return curve_batch(cfg, False, a / Re * ones, delta, G * ones, warm, outer_axis=outer_axis,
                            prestretch=lp * ones)
 
