@@ -138,8 +138,10 @@ def _padded(fn, n, mesh, *arrays):
     """`fn(mesh, *arrays)` on the lanes in chunks of the batched programs' widths
     (`_programs.chunk_plan`, each padded by repeating its last lane), so that batches
     of any size share a few programs; the padding is cut off."""
-    parts = [jax.tree_util.tree_map(lambda v, k=stop - start: v[:k], fn(mesh, *chunk))
-             for start, stop, chunk in _programs.padded_chunks(n, *map(jnp.asarray, arrays))]
+    parts = [jax.tree_util.tree_map(lambda v, k=stop - start: v if k == v.shape[0] else v[:k], fn(mesh, *chunk))
+             for start, stop, chunk in _programs.padded_chunks(n, *arrays)]
+    if len(parts) == 1:
+        return parts[0]
     return jax.tree_util.tree_map(lambda *v: jnp.concatenate(v), *parts)
 
 
@@ -194,9 +196,12 @@ def _forward_and_sensitivities(config: _Config, a, delta, G, lp):
     out, groups = _forward(a, delta, G, lp, config)
     out = tuple(jnp.asarray(v) for v in out)
     groups = [(idx, mesh, lanes) for idx, mesh, lanes in groups if len(idx)]
+    # Concrete inputs: the lanes gathered and padded in NumPy (no device operation each).
+    xp = np if _is_concrete(a, delta, G, lp) else jnp
+    a, delta, G, lp = (xp.asarray(v) for v in (a, delta, G, lp))
     parts = tuple(
         _padded(_edge_sensitivities, len(idx), mesh, a[idx], delta[idx], G[idx], lp[idx],
-                jnp.full((len(idx),), config.code), lanes.scale, lanes.pressure_scale, lanes.x)
+                xp.full((len(idx),), config.code), *(xp.asarray(v) for v in (lanes.scale, lanes.pressure_scale, lanes.x)))
         for idx, mesh, lanes in groups
     )
     return out, groups, parts
