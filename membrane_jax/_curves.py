@@ -17,6 +17,7 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _core, _programs
 from ._batch import result_codes, segments_for
@@ -31,15 +32,16 @@ POINTS = "points"
 
 
 class CurveConfig(eqx.Module):
-    """The mesh and contact law (static) and the tolerance `rtol` (traced)."""
+    """The mesh (static), the contact law's code and the tolerance `rtol` (both data:
+    fits under every contact law run one program per mesh)."""
 
     mesh: _core.Mesh = eqx.field(static=True)
-    contact: int = eqx.field(static=True)
+    contact: jax.Array | int = 0
     rtol: float = 1e-10
 
 
 def make_config(contact: str, n_segments: int, rtol: float = 1e-10, wrinkling: str = "taut") -> CurveConfig:
-    return CurveConfig(_core.Mesh(int(n_segments), wrinkling=wrinkling), _core.CONTACT_CODES[contact], rtol)
+    return CurveConfig(_core.Mesh(int(n_segments), wrinkling=wrinkling), np.int64(_core.CONTACT_CODES[contact]), rtol)
 
 
 class CurveOutput(eqx.Module):

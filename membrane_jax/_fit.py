@@ -28,8 +28,9 @@ Data flow:
    convergence (a softer fitted modulus may need more). The reference and the anchor
    are computed by the LM program itself with no parameter free (one evaluation, from
    an anchor marked failed: `cold_anchor`), and which parameters are fitted, the
-   tolerance and the pre-stretch are data: a fit compiles one large program per mesh,
-   shared by every fit, profile and sequence on that mesh and number of points.
+   contact law, the tolerance and the pre-stretch are data: a fit compiles one large
+   program per mesh, shared by every fit, profile and sequence on that mesh and number
+   of points, under every contact law.
 4. Noise model and loss (`_reweighted`): with relative or mixed noise, or the Huber
    loss, the fit is repeated with weights from the model's forces at the last estimate
    (and Huber's weights of the standardized residuals), each refit started from the
