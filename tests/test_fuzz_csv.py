@@ -89,20 +89,26 @@ CLI_SETTINGS = settings(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
 
-_DIR = tempfile.mkdtemp(prefix="membrane_jax_fuzz_")
+# Made by the first test that writes a file (not at import: every pytest-xdist worker
+# imports this module, and only the one that runs it removes the directory).
+_DIR: list[str] = []
 _COUNTER = [0]
 
 
 @pytest.fixture(scope="module", autouse=True)
 def _remove_fuzz_files():
     yield
-    shutil.rmtree(_DIR, ignore_errors=True)
+    for directory in _DIR:
+        shutil.rmtree(directory, ignore_errors=True)
+    _DIR.clear()
 
 
 def write_file(data: bytes | str, name: str = "fuzz.csv") -> Path:
     """A fresh file in its own directory (so that leftover temporary files show)."""
+    if not _DIR:
+        _DIR.append(tempfile.mkdtemp(prefix="membrane_jax_fuzz_"))
     _COUNTER[0] += 1
-    directory = Path(_DIR) / f"f{_COUNTER[0]}"
+    directory = Path(_DIR[0]) / f"f{_COUNTER[0]}"
     directory.mkdir()
     path = directory / name
     path.write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
