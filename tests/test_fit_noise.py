@@ -300,8 +300,9 @@ def test_cli_noise_robust_and_interval_options(truth, tmp_path, capsys):
 def test_noise_models_robust_loss_and_profile_compile_no_program_of_their_own(truth):
     """The options are data for one compiled Levenberg-Marquardt program: after a plain
     fit with a depth offset, fits under every noise model, the Huber loss, the profile
-    interval, another tolerance and without the offset (the closed form: its reference
-    is that program's too) compile (or load) nothing new in this process."""
+    interval, another tolerance, the other contact laws and without the offset (the
+    closed form: its reference is that program's too) compile (or load) nothing new in
+    this process."""
     import jax.monitoring
 
     F = noisy(truth["stick"], rel=0.01, seed=12)
@@ -318,6 +319,7 @@ def test_noise_models_robust_loss_and_profile_compile_no_program_of_their_own(tr
     try:
         for kw in (dict(noise="relative"), dict(noise="mixed"), dict(loss="huber"),
                    dict(noise="relative", loss="huber", interval="profile"), dict(noise="absolute", tol=1e-9),
+                   dict(noise="absolute", contact="slip"), dict(noise="absolute", contact="rounded"),
                    dict(noise="absolute", depth_offset=False)):
             r = fit(DEPTH, F, H0, **{**base, **kw})
             assert r.success, (kw, r.message)
