@@ -20,9 +20,11 @@ Data flow:
    along its tangent `dx/d(delta, G, prestretch)` where that point is near (a Newton
    solve or two; a fitted depth offset shifts every point towards its neighbour's
    depth), cold elsewhere; a warm-started point keeps its anchor's scales, and the
-   cold-start guess is computed only when a point needs it. The Jacobian `dF/dtheta` is the implicit derivative at each root, through
-   the factors of the last Newton step's Jacobian (`_core.root_with_factors`, ~3e-6
-   relative), never from unrolled iterations. The
+   cold-start guess is computed only when a point needs it. Within a Levenberg-Marquardt
+   run the anchor is the last accepted point's roots (`LastAccepted`). The Jacobian
+   `dF/dtheta` is the implicit derivative at each root, through the factors of the last
+   Newton step's Jacobian (`_core.root_with_factors`, ~3e-6 relative), never from
+   unrolled iterations. The
    point where the fit stops is re-verified with `solve`'s dense checks. The number
    of shooting segments is chosen once from concrete values and re-checked after
    convergence (a softer fitted modulus may need more). The reference and the anchor
