@@ -6,9 +6,10 @@ h0 = 1 mm, 2 % noise; compilation included), the median and minimum of warm sing
 over chunks of curves) and one by one, on the same curves, with their largest
 disagreement in E.
 
-How long, on the 2-core CPU machine: with gravity (the default `--rho 1000`) ~3 min for
-the first fit and ~10 min in all with the batch of 100 (the vectorized batch compiles its
-own programs); with `--rho 0` (closed form) well under a minute.
+How long, on the 2-core CPU machine: with gravity (the default `--rho 1000`) ~35 s for
+the first fit (compilation) and ~0.3 s for each later one, so ~1 min with `--batch 20`
+and ~2 min with the batch of 100 (measured with `--batch 20`); with `--rho 0` (closed
+form) well under a minute.
 
 Where it writes: stdout and `benchmarks/results/bench_fit.txt` (`--out FILE` elsewhere,
 `--out -` for stdout only).

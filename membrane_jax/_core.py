@@ -727,7 +727,7 @@ def cold_start(mesh: Mesh, a, delta, G, contact, theta, refined: bool, prestretc
     z, dz, e_mean, T_guess, P0 = profile_guess(R[None], a, delta, G, T0)
     z, dz, e_mean, T_guess, P0 = z[0], dz[0], e_mean[0], T_guess[0], P0[0]
     free = jnp.where(contact == STICK, 1.0 - theta, 1.0)
-    thin = _thin(a, G, T_guess)
+    thin = jnp.sqrt(G / T_guess) * (1.0 - a) > THIN_LAYER_DECAY
     if refined:
         edge_law = jnp.where(contact == STICK, theta, 0.0)
         e_s, e_phi, alpha, z, P0 = refine_profile(R, z, a, delta, G, edge_law, material)
@@ -762,20 +762,15 @@ GUESS_POINTS = 512
 THIN_LAYER_DECAY = 20.0
 
 
-def _thin(a, G, T_guess):
-    return jnp.sqrt(G / T_guess) * (1.0 - a) > THIN_LAYER_DECAY
-
-
 def thin_layer(mesh: Mesh, a, delta, G, prestretch=1.0):
-    """Whether the problem has a thin gravity layer (`cold_start`'s flag, without the
-    guess's profile: its tension comes from a fixed coarse grid)."""
-    from ._guess import profile_guess
+    """Whether the problem (one lane) has a thin gravity layer: `cold_start`'s flag
+    from the guess's decay number alone (`_guess.traced_decay_number`, the same tension),
+    without the guess's profile."""
+    from ._guess import traced_decay_number
 
     a, delta, G, prestretch = jax.lax.stop_gradient((a, delta, G, prestretch))
     T0 = tension_under_punch(Prestretched(mesh.material, prestretch), jnp.zeros_like(a))
-    R = a + (1.0 - a) * jnp.linspace(0.0, 1.0, 2)
-    T_guess = profile_guess(R[None], a, delta, G, T0)[3][0]
-    return _thin(a, G, T_guess)
+    return traced_decay_number(*(jnp.reshape(v, (1,)) for v in (a, delta, G, T0)))[0] > THIN_LAYER_DECAY
 
 
 def scales_of(nodes: Array, P0: Array, a, delta) -> tuple[Array, Array]:

@@ -2,8 +2,9 @@
 Levenberg-Marquardt program).
 
 Every point is solved by the core's driver (`_core.continue_to_target`), started from a
-warm root where the caller has one (the previous evaluation's root, moved along its
-tangent) and otherwise from the cold start; its force and the derivatives with respect
+warm root where the caller has one (an earlier evaluation's root, moved along its
+tangent; the point then keeps that root's scales) and otherwise from the cold start,
+whose guess is computed only when a point of the batch needs it; its force and the derivatives with respect
 to `(delta, G, prestretch)` are the implicit derivative, through the factors of the
 Jacobian of the last Newton step (`_core.root_with_factors`: `solve`'s derivative to
 ~3e-6 relative, without a Jacobian of its own at the root). The mesh is fixed per call (`CurveConfig`, chosen by
@@ -69,18 +70,21 @@ def _point(cfg: CurveConfig, lane_axis, a, delta, G, lp, x_w, scale_w, pressure_
     use = use & jnp.all(jnp.isfinite(x_w))
 
     def guessed(_):
-        target, x_direct, _, _ = _core.target_problem(mesh, a, delta, G, contact, lp)
-        return target.scale, target.pressure_scale, x_direct
+        target, x_direct, _, thin = _core.target_problem(mesh, a, delta, G, contact, lp)
+        return target.scale, target.pressure_scale, x_direct, thin
 
-    # A warm point keeps its warm root's scales; the guess (a quarter of a warm
-    # evaluation) is computed only when a point of the batch starts cold.
-    cold = _core.any_lane(~use, lane_axis)
-    guess = jax.lax.cond(cold, guessed, lambda _: (scale_w, pressure_w, x_w), None)
+    def anchored(_):
+        return scale_w, pressure_w, x_w, _core.thin_layer(mesh, a, delta, G, lp)
+
+    # A warm point keeps its warm root's scales; the guess (a quarter to a third of a
+    # warm evaluation) is computed only when a point of the batch starts cold. The
+    # thin-layer flag is the same from either branch.
+    guess = jax.lax.cond(_core.any_lane(~use, lane_axis), guessed, anchored, None)
     scale, pressure_scale, x_direct = jax.tree_util.tree_map(
-        lambda w, g: jnp.where(use, w, g), (scale_w, pressure_w, x_w), guess)
+        lambda w, g: jnp.where(use, w, g), (scale_w, pressure_w, x_w), guess[:3])
     one = jnp.ones((), x_w.dtype)
     target = _core.Problem(a, delta, G, contact, one, scale, pressure_scale, lp)
-    delta_start, thin = _core.easy_depth(a, delta), _core.thin_layer(mesh, a, delta, G, lp)
+    delta_start, thin = _core.easy_depth(a, delta), guess[3]
     tol = 0.1 * cfg.rtol
     x, status, evals, max_alpha, factors = _core.continue_to_target(
         mesh, target, x_direct, thin, delta_start, tol, _core.Budget(), keep_factors=True, lane_axis=lane_axis
@@ -124,8 +128,8 @@ def curve_batch(cfg: CurveConfig, verify: bool, a, delta, G, warm=None, outer_ax
     """Points of force-depth curves with their derivatives (the fit's model).
 
     Lanes `(a, delta, G, prestretch)` (nondimensional, 1-D; `prestretch` default 1). `warm`: `(x, scales, use)`,
-    batched, a root to start each lane from (where `use`); otherwise every lane starts
-    cold. With `verify`,
+    batched, a root in those scales to start each lane from, where `use` (the lane then
+    solves in them); otherwise every lane starts cold. With `verify`,
     the points get `solve`'s checks (`curve_check`). Calls with and without `warm`
     run the same program. `outer_axis`: the name of the `vmap` over curves this runs
     under, if any (the points' branches are then taken once for every curve)."""

@@ -572,8 +572,9 @@ def _all(flag, axis_name):
 
 def _model(logE, theta, anchor, depth, h0, a, Re, rho, g, dscale, lp0, *, cfg, theta_a=None, outer_axis=None):
     """Forces (N) at `theta = (log(E/E_a), delta/dscale, log((lp - 1)/(lp0 - 1)))` and
-    their Jacobian (n, 3), every point's Newton solve warm-started from the anchor's
-    root by its tangent (cold where the anchor is far, or failed: `cold_anchor`).
+    their Jacobian (n, 3), every point's Newton solve warm-started by its tangent from
+    the root of the anchor's successful point nearest in depth (cold where that point
+    is far, or none succeeded: `cold_anchor`).
     `lp0`: the pre-stretch (the start of a fitted one). A component the fit does not
     fit is held at 0 (`_free`): the depth offset is then 0 and the pre-stretch `lp0`,
     so every fit is the same program whichever parameters it fits. At

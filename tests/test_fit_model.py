@@ -55,6 +55,28 @@ def test_forces_and_jacobian_match_solve(anchor, theta):
     assert np.max(np.abs(np.asarray(J)[:, 0] / np.asarray(F) - 1)) > 1e-3
 
 
+def test_shifted_points_start_from_their_neighbours_roots_and_match_solve(anchor):
+    # A depth offset of one grid step moves every point next to its neighbour's anchor
+    # depth (within 10 %), where it starts from that point's root and scales (the first
+    # point, not near any, starts cold): the forces and the Jacobian must be solve's.
+    cfg, anc = anchor
+    shift = 1.02 * (DEPTH[1] - DEPTH[0])
+    dscale = float(DEPTH.max())
+    F, J, (out, _, _, _) = _fit._model(
+        jnp.asarray(math.log(E)), jnp.asarray([0.0, shift / dscale, 0.0]), anc, jnp.asarray(DEPTH), H0, A, RE,
+        RHO, G, dscale, jnp.asarray(1.0), cfg=cfg,
+    )
+    assert np.all(np.asarray(out.result) == RESULTS.successful)
+
+    def forces(Ei, shift):
+        return np.asarray(mj.solve(Ei, H0, DEPTH + shift, "stick", A, RE, RHO, G, n_segments=32).force)
+
+    np.testing.assert_allclose(np.asarray(F), forces(E, shift), rtol=1e-9)
+    h = 1e-3
+    fd = (forces(E * math.exp(h), shift) - forces(E * math.exp(-h), shift)) / (2 * h)
+    np.testing.assert_allclose(np.asarray(J)[:, 0], fd, rtol=2e-6)
+
+
 def test_standard_errors_match_a_difference_jacobian_of_solve():
     # The fit's covariance is (J^T W J)^-1 with the noise given (`absolute_sigma`), J its
     # model's implicit derivative (through the last Newton step's factors, ~3e-6). With
